@@ -1,0 +1,74 @@
+"""Engine configuration: one frozen parameter set per model, loadable from TOML.
+
+A TOML file has one table per model; every key is optional::
+
+    [neighbors]
+    radius_m = 80.0
+
+    [field]
+    beta = 1.5
+    angle = "velocity"
+    k_by_kind = { pedestrian = 1.0, bicycle = 0.8 }
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from risknet.field import FieldParams
+from risknet.neighbors import NeighborParams
+
+
+class ConfigError(ValueError):
+    """A parameter file or override that cannot be used; the message is one line."""
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    neighbors: NeighborParams = field(default_factory=NeighborParams)
+    field: FieldParams = field(default_factory=FieldParams)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_CLASSES = {"neighbors": NeighborParams, "field": FieldParams}
+
+
+def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConfig:
+    unknown = set(data) - set(_CLASSES)
+    if unknown:
+        raise ConfigError(f"{source}: unknown section(s) {sorted(unknown)}; known: {sorted(_CLASSES)}")
+    parts = {}
+    for section, cls in _CLASSES.items():
+        values = data.get(section, {})
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table")
+        known = {f.name for f in dataclasses.fields(cls)}
+        bad = set(values) - known
+        if bad:
+            raise ConfigError(
+                f"{source}: unknown key(s) {sorted(bad)} in [{section}]; known: {sorted(known)}"
+            )
+        try:
+            parts[section] = cls(**values)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{source}: [{section}] {exc}") from None
+    return EngineConfig(**parts)
+
+
+def load_config(path: str | Path) -> EngineConfig:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"parameter file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read parameter file {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return config_from_dict(data, source=str(path))

@@ -1,0 +1,66 @@
+import numpy as np
+import pytest
+
+from risknet.frame import AgentKind, Frame
+from risknet.neighbors import NeighborParams, interacting_pairs
+
+
+def random_frame(rng, n, size=600.0):
+    kind = rng.integers(0, len(AgentKind), n).astype(np.int8)
+    return Frame.from_kinematics(
+        step=0, time=0.0, agent_id=[f"a{k}" for k in range(n)], kind=kind,
+        x=rng.uniform(0, size, n), y=rng.uniform(0, size / 4, n),
+        heading=rng.uniform(-np.pi, np.pi, n), speed=rng.uniform(0, 35, n),
+        length=np.full(n, 4.5), width=np.full(n, 1.8),
+    )
+
+
+def brute_force(frame, p):
+    """Dense N x N version of the indicator, written independently of the module."""
+    dx = frame.x[None, :] - frame.x[:, None]
+    dy = frame.y[None, :] - frame.y[:, None]
+    close = np.hypot(dx, dy) <= p.radius_m
+    np.fill_diagonal(close, False)
+    if p.opposing_lateral_cutoff_m is not None:
+        h = frame.heading
+        opposing = np.cos(h[:, None] - h[None, :]) < np.cos(np.deg2rad(p.opposing_angle_deg))
+        lat_row = np.abs(-np.sin(h)[:, None] * dx + np.cos(h)[:, None] * dy)
+        lat = np.minimum(lat_row, lat_row.T)
+        road = frame.kind != AgentKind.PEDESTRIAN
+        both_road = road[:, None] & road[None, :]
+        close &= ~(opposing & both_road & (lat > p.opposing_lateral_cutoff_m))
+    i, j = np.nonzero(close)
+    return set(zip(i.tolist(), j.tolist(), strict=True))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("cutoff", [None, 4.5])
+def test_equals_brute_force(seed, cutoff):
+    rng = np.random.default_rng(seed)
+    frame = random_frame(rng, 400)
+    p = NeighborParams(radius_m=60.0, opposing_lateral_cutoff_m=cutoff)
+    pairs = interacting_pairs(frame, p)
+    got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
+    assert len(got) == pairs.size  # no duplicates
+    assert got == brute_force(frame, p)
+    assert pairs.i.dtype == np.int32 and pairs.j.dtype == np.int32
+
+
+def test_oncoming_carriageway_is_excluded_but_adjacent_oncoming_lane_kept(frame_factory):
+    frame = frame_factory([
+        dict(id="east", x=0.0, y=0.0, heading=0.0, speed=30.0),
+        dict(id="west_far", x=40.0, y=8.0, heading=np.pi, speed=30.0),  # behind a median
+        dict(id="west_near", x=40.0, y=3.2, heading=np.pi, speed=15.0),  # undivided road
+    ])
+    pairs = interacting_pairs(frame)
+    got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
+    assert (0, 1) not in got and (1, 0) not in got
+    assert (0, 2) in got and (2, 0) in got
+    everything = interacting_pairs(frame, NeighborParams(opposing_lateral_cutoff_m=None))
+    assert everything.size == 6
+
+
+def test_small_frames():
+    rng = np.random.default_rng(0)
+    assert interacting_pairs(random_frame(rng, 0)).size == 0
+    assert interacting_pairs(random_frame(rng, 1)).size == 0
