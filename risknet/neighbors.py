@@ -30,7 +30,7 @@ from risknet.frame import AgentKind, Frame, PairIndex
 class NeighborParams:
     radius_m: float = 100.0
     """[m] centre-to-centre distance within which two agents may interact."""
-    opposing_lateral_cutoff_m: float | None = 4.5
+    opposing_lateral_cutoff_m: float | None = 4.0
     """[m] opposing road vehicles further apart than this across their headings
     do not interact (a median or island separates them); None disables."""
     opposing_angle_deg: float = 150.0
@@ -63,12 +63,16 @@ def _opposing_separated(frame: Frame, a: np.ndarray, b: np.ndarray, p: NeighborP
     dy = frame.y[b] - frame.y[a]
     ha, hb = frame.heading[a], frame.heading[b]
     opposing = np.cos(ha - hb) < np.cos(np.deg2rad(p.opposing_angle_deg))
-    # Lateral offset of the other agent across each one's own heading.
-    lat_a = np.abs(-np.sin(ha) * dx + np.cos(ha) * dy)
-    lat_b = np.abs(-np.sin(hb) * dx + np.cos(hb) * dy)
+    # Lateral offset across the common axis of travel: the bisector of a's
+    # heading and b's reversed heading. A lane change tilts one heading by a
+    # few hundredths of a radian; the bisector halves that tilt, which keeps
+    # the offset of two oncoming vehicles 100 m apart within about 2 m.
+    ux = np.cos(ha) - np.cos(hb)
+    uy = np.sin(ha) - np.sin(hb)
+    lateral = np.abs(ux * dy - uy * dx) / np.maximum(np.hypot(ux, uy), 1e-12)
     road = (frame.kind[a] != AgentKind.PEDESTRIAN) & (frame.kind[b] != AgentKind.PEDESTRIAN)
     cutoff = p.opposing_lateral_cutoff_m
-    return opposing & road & (np.minimum(lat_a, lat_b) > cutoff)
+    return opposing & road & (lateral > cutoff)
 
 
 def interacting_pairs(frame: Frame, params: NeighborParams | None = None) -> PairIndex:

@@ -24,8 +24,11 @@ def brute_force(frame, p):
     if p.opposing_lateral_cutoff_m is not None:
         h = frame.heading
         opposing = np.cos(h[:, None] - h[None, :]) < np.cos(np.deg2rad(p.opposing_angle_deg))
-        lat_row = np.abs(-np.sin(h)[:, None] * dx + np.cos(h)[:, None] * dy)
-        lat = np.minimum(lat_row, lat_row.T)
+        ux = np.cos(h)[:, None] - np.cos(h)[None, :]
+        uy = np.sin(h)[:, None] - np.sin(h)[None, :]
+        norm = np.hypot(ux, uy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lat = np.abs(ux * dy - uy * dx) / norm
         road = frame.kind != AgentKind.PEDESTRIAN
         both_road = road[:, None] & road[None, :]
         close &= ~(opposing & both_road & (lat > p.opposing_lateral_cutoff_m))
@@ -34,7 +37,7 @@ def brute_force(frame, p):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("cutoff", [None, 4.5])
+@pytest.mark.parametrize("cutoff", [None, 4.0])
 def test_equals_brute_force(seed, cutoff):
     rng = np.random.default_rng(seed)
     frame = random_frame(rng, 400)
@@ -58,6 +61,18 @@ def test_oncoming_carriageway_is_excluded_but_adjacent_oncoming_lane_kept(frame_
     assert (0, 2) in got and (2, 0) in got
     everything = interacting_pairs(frame, NeighborParams(opposing_lateral_cutoff_m=None))
     assert everything.size == 6
+
+
+def test_oncoming_carriageway_excluded_while_ego_changes_lanes(frame_factory):
+    # Seen in a highway run: an eastbound car changing lanes (heading tilted by
+    # 0.033 rad) and a westbound car 88 m ahead behind a 3 m median (lane
+    # centres 7.1 m apart). Measured across the ego's tilted heading the offset
+    # is only 4.2 m; across the common axis it is 5.6 m, above the 4 m cutoff.
+    frame = frame_factory([
+        dict(id="eb", x=176.6, y=-3.86, heading=0.033, speed=30.2),
+        dict(id="wb", x=264.6, y=3.25, heading=np.pi, speed=33.5),
+    ])
+    assert interacting_pairs(frame).size == 0
 
 
 def test_small_frames():

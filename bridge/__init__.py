@@ -1,0 +1,1 @@
+"""Co-simulation side: the libsumo stepper, sinks, runs and the risknet command."""

@@ -1,0 +1,284 @@
+"""The ``risknet`` command.
+
+Errors in user input print one line on stderr and exit with code 2, before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """Bad input from the user: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not usage + error
+        raise UserError(f"{message} (see '{self.prog} --help')")
+
+
+def _terminal():
+    """A stream on the real stderr that stays there while SUMO's output is redirected."""
+    return os.fdopen(os.dup(2), "w", buffering=1)
+
+
+def _console():
+    from rich.console import Console
+
+    stream = _terminal()
+    # Off a terminal (CI logs, pipes) rich would squeeze tables into 80 columns.
+    return Console(file=stream, highlight=False, width=None if stream.isatty() else 140)
+
+
+def _parse_params(items: Sequence[str]) -> dict[str, str]:
+    params: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--param expects KEY=VALUE, got {item!r}")
+        params[key.strip()] = value.strip()
+    return params
+
+
+def check_writable_dir(path: Path) -> None:
+    """Refuse an output folder that cannot be created or written, without creating it."""
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise UserError(f"--out {path}: {probe} exists and is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UserError(f"--out {path}: {probe} is not writable")
+    if path.exists():
+        try:
+            with tempfile.NamedTemporaryFile(dir=path, prefix=".risknet-probe-"):
+                pass
+        except OSError as exc:
+            raise UserError(f"--out {path}: cannot write there ({exc.strerror})") from None
+
+
+# -- scenarios ---------------------------------------------------------------
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    import sumo_scenarios
+
+    if args.json:
+        out = {
+            name: {
+                "description": fam.description,
+                "params": {
+                    p.name: {
+                        "type": p.kind.__name__,
+                        "default": p.default,
+                        "help": p.help,
+                        "choices": list(p.choices) if p.choices else None,
+                        "minimum": p.minimum,
+                        "maximum": p.maximum,
+                    }
+                    for p in fam.params
+                },
+            }
+            for name, fam in sumo_scenarios.FAMILIES.items()
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
+    for name, fam in sumo_scenarios.FAMILIES.items():
+        table = Table(title=f"[bold]{name}[/bold]: {fam.description}", title_justify="left")
+        for col in ("parameter", "type", "default", "allowed", "meaning"):
+            table.add_column(col)
+        for p in fam.params:
+            if p.choices:
+                allowed = ", ".join(map(str, p.choices))
+            elif p.minimum is not None or p.maximum is not None:
+                allowed = f"{p.minimum if p.minimum is not None else ''}..{p.maximum if p.maximum is not None else ''}"
+            else:
+                allowed = ""
+            table.add_row(p.name, p.kind.__name__, str(p.default), allowed, p.help)
+        console.print(table)
+    console.print("Set a parameter with: risknet run FAMILY --param NAME=VALUE")
+    return 0
+
+
+# -- run ---------------------------------------------------------------------
+def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
+    import sumo_scenarios
+    from bridge.run import RunSpec
+    from risknet.config import ConfigError, EngineConfig, load_config
+
+    try:
+        params = sumo_scenarios.resolve_params(scenario, _parse_params(args.param or []))
+    except sumo_scenarios.ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        engine = load_config(args.config) if args.config else EngineConfig()
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        sumo_args = tuple(shlex.split(args.sumo_args or ""))
+    except ValueError as exc:
+        raise UserError(f"--sumo-args: {exc}") from None
+    try:
+        return RunSpec(
+            scenario=scenario,
+            params=params,
+            seed=args.seed,
+            duration=args.duration,
+            step_length=args.step_length,
+            out=out,
+            sumo_args=sumo_args,
+            engine=engine,
+            run_id=getattr(args, "run_id", None),
+        )
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _run_with_progress(spec, console, show_progress: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from bridge.run import execute_run
+    from bridge.stepper import SumoError
+
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:>6.1f}/{task.total:.0f} s sim"),
+        TextColumn("{task.fields[agents]:>4} agents {task.fields[pairs]:>6} pairs"),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, disable=not show_progress, transient=False) as bar:
+        task = bar.add_task(spec.scenario, total=spec.duration, agents=0, pairs=0)
+
+        def on_step(sim_time: float, agents: int, pairs: int) -> None:
+            bar.update(task, completed=sim_time, agents=agents, pairs=pairs)
+
+        try:
+            return execute_run(spec, on_step=on_step)
+        except SumoError as exc:
+            raise UserError(str(exc)) from None
+
+
+def _print_summary(console, summaries) -> None:
+    from rich.table import Table
+
+    runs = Table(title="Runs", title_justify="left")
+    for col in ("run", "status", "sim s", "wall s", "agents", "by kind", "agent-steps",
+                "pairs scored", "collisions"):
+        runs.add_column(col)
+    for s in summaries:
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted(s.agents_by_kind.items()))
+        runs.add_row(s.run_id, s.status, f"{s.sim_time_s:.1f}", f"{s.wall_time_s:.1f}",
+                     str(s.agents), kinds, f"{s.agent_steps:,}", f"{s.pairs_scored:,}",
+                     str(s.collisions))
+    console.print(runs)
+    top = Table(title="Top-risk pairs (highest RiskNet field per pair)", title_justify="left")
+    for col in ("scenario", "t [s]", "ego", "other", "kinds", "field [N]", "dist [m]",
+                "|dv| [m/s]"):
+        top.add_column(col)
+    for s in summaries:
+        for t in s.top_pairs[:5]:
+            top.add_row(s.scenario, f"{t.time:.1f}", t.ego_id, t.other_id,
+                        f"{t.ego_kind}/{t.other_kind}", f"{t.field:,.0f}", f"{t.distance:.1f}",
+                        f"{t.rel_speed:.1f}")
+    console.print(top)
+    root = summaries[0].out.resolve() if summaries else None
+    console.print(f"Data: {root}  (runs.parquet, agents/, pairs/, collisions/)")
+    console.print(
+        "Read it: python -c \"import pyarrow.dataset as ds; "
+        f"print(ds.dataset('{root}/pairs', partitioning='hive').to_table().to_pandas()"
+        ".nlargest(5, 'field'))\""
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    spec = _spec_from_args(args, args.scenario, out)
+    check_writable_dir(out)
+    console = _console()
+    console.print(f"run {args.scenario}: seed {spec.seed}, {spec.duration:g} s at "
+                  f"{spec.step_length:g} s steps -> {out}")
+    summary = _run_with_progress(spec, console, not args.no_progress)
+    _print_summary(console, [summary])
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    specs = [_spec_from_args(args, family, out) for family in ("highway", "intersection",
+                                                               "roundabout")]
+    check_writable_dir(out)
+    console = _console()
+    console.print(f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
+                  f"scored every {args.step_length:g} s step -> {out}")
+    summaries = [_run_with_progress(spec, console, not args.no_progress) for spec in specs]
+    _print_summary(console, summaries)
+    return 0
+
+
+def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
+    p.add_argument("--seed", type=int, default=1, help="seed of demand and SUMO (default 1)")
+    p.add_argument("--duration", type=float, default=duration,
+                   help=f"simulated seconds (default {duration:g})")
+    p.add_argument("--step-length", type=float, default=0.1,
+                   help="SUMO step length in seconds (default 0.1)")
+    p.add_argument("--out", default="risknet-data", help="dataset root folder")
+    p.add_argument("--param", action="append", metavar="KEY=VALUE",
+                   help="scenario parameter (see 'risknet scenarios'); repeatable")
+    p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
+    p.add_argument("--sumo-args", metavar="'ARGS'", default="",
+                   help="extra SUMO options, passed unchanged (e.g. '--fcd-output fcd.xml')")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="risknet", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("scenarios", help="list scenario families and their parameters")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("run", help="one headless simulation, scored every step, into Parquet")
+    p.add_argument("scenario", help="scenario family: highway, intersection or roundabout")
+    _add_run_options(p, duration=60.0)
+    p.add_argument("--run-id", help="run id (default: scenario, seed, time stamp)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
+    _add_run_options(p, duration=120.0)
+    p.set_defaults(func=cmd_demo, out="risknet-demo")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "demo" and args.param:
+            raise UserError("demo takes no --param; use 'risknet run FAMILY --param ...'")
+        return args.func(args)
+    except UserError as exc:
+        print(f"risknet: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("risknet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

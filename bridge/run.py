@@ -1,0 +1,293 @@
+"""One headless run: build the scenario, step SUMO, score every step, feed the sinks.
+
+The step loop is the one place where work between steps happens: ``hooks``
+run before every step (event injectors today; external commands and
+forecasts later) and every sink receives every step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import secrets
+import shutil
+import time as wallclock
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+import sumo_scenarios
+from bridge.runs import RunRecord, upsert_run
+from bridge.sinks import ParquetSink, Sink
+from bridge.stepper import SumoError, SumoSession, build_sumo_command
+from risknet.config import EngineConfig
+from risknet.engine import score_frame
+from risknet.frame import AgentKind
+
+INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs skip it
+
+
+class StepHook(Protocol):
+    def before_step(self, session: SumoSession, step: int) -> None: ...
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    scenario: str
+    params: dict = field(default_factory=dict)
+    seed: int = 1
+    duration: float = 60.0  # [s] simulated
+    step_length: float = 0.1  # [s]
+    out: Path = Path("risknet-data")
+    sumo_args: tuple[str, ...] = ()
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    run_id: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration must be a positive number of seconds, got {self.duration}")
+        if not (math.isfinite(self.step_length) and 0 < self.step_length <= 10):
+            raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+@dataclass
+class TopPair:
+    field: float
+    time: float
+    ego_id: str
+    other_id: str
+    ego_kind: str
+    other_kind: str
+    distance: float
+    rel_speed: float
+
+
+@dataclass
+class RunSummary:
+    run_id: str
+    scenario: str
+    status: str
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    agents_by_kind: dict[str, int]
+    agent_steps: int
+    pairs_scored: int
+    collisions: int
+    max_agents_per_step: int
+    top_pairs: list[TopPair]
+    out: Path
+    engine_time_s: float = 0.0
+    sink_time_s: float = 0.0
+
+    @property
+    def agents(self) -> int:
+        return sum(self.agents_by_kind.values())
+
+
+def new_run_id(scenario: str, seed: int) -> str:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+    return f"{scenario}-s{seed}-{stamp}-{secrets.token_hex(3)}"
+
+
+class _TopPairs:
+    """The highest-field encounters of a run, one entry per unordered pair (vectorised per step)."""
+
+    def __init__(self, keep: int = 10) -> None:
+        self.keep = keep
+        self.best: dict[tuple[str, str], TopPair] = {}
+
+    def update(self, scores) -> None:
+        values = scores.measures["field"]
+        if values.size == 0:
+            return
+        k = min(values.size, 2 * self.keep)
+        top = np.argpartition(-values, k - 1)[:k]
+        frame, pairs = scores.frame, scores.pairs
+        for idx in top[np.argsort(-values[top])]:
+            i, j = int(pairs.i[idx]), int(pairs.j[idx])
+            ego, other = str(frame.agent_id[i]), str(frame.agent_id[j])
+            key = (min(ego, other), max(ego, other))
+            value = float(values[idx])
+            if key in self.best and self.best[key].field >= value:
+                continue
+            self.best[key] = TopPair(
+                field=value,
+                time=frame.time,
+                ego_id=ego,
+                other_id=other,
+                ego_kind=AgentKind(int(frame.kind[i])).label,
+                other_kind=AgentKind(int(frame.kind[j])).label,
+                distance=float(scores.measures["distance"][idx]),
+                rel_speed=float(
+                    np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])
+                ),
+            )
+        if len(self.best) > 5 * self.keep:
+            self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].field)[: self.keep])
+
+    def result(self) -> list[TopPair]:
+        return sorted(self.best.values(), key=lambda t: -t.field)[: self.keep]
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return ""
+
+
+def execute_run(
+    spec: RunSpec,
+    *,
+    hooks: Sequence[StepHook] = (),
+    extra_sinks: Sequence[Sink] = (),
+    on_step: Callable[[float, int, int], None] | None = None,
+    writer_options: dict | None = None,
+) -> RunSummary:
+    """Run one simulation to ``spec.duration`` and return its summary.
+
+    ``on_step(sim_time, agents, pairs)`` is called after each step (progress).
+    The run's row in ``runs.parquet`` is kept up to date whatever happens.
+    """
+    params = sumo_scenarios.resolve_params(spec.scenario, spec.params)
+    run_id = spec.run_id or new_run_id(spec.scenario, spec.seed)
+    root = Path(spec.out)
+    inputs = root / INPUTS_DIR / run_id
+    inputs.mkdir(parents=True, exist_ok=True)
+    built = sumo_scenarios.build(spec.scenario, params, spec.seed, spec.duration, inputs)
+    command = build_sumo_command(
+        net_file=str(built.net_file),
+        route_files=tuple(str(p) for p in built.route_files),
+        additional_files=tuple(str(p) for p in built.additional_files),
+        scenario_options=tuple(built.sumo_options),
+        step_length=spec.step_length,
+        seed=spec.seed,
+        duration=spec.duration,
+        extra_args=spec.sumo_args,
+    )
+    started = wallclock.perf_counter()
+    record = RunRecord(
+        run_id=run_id,
+        scenario=spec.scenario,
+        params=json.dumps(params, sort_keys=True),
+        seed=spec.seed,
+        events="[]",
+        duration_s=spec.duration,
+        step_length_s=spec.step_length,
+        status="running",
+        started_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        sumo_args=" ".join(spec.sumo_args),
+        engine_config=json.dumps(spec.engine.to_dict(), sort_keys=True),
+        net_hash=built.net_hash,
+        sumo_version=_version("eclipse-sumo"),
+        risknet_version=_version("risknet"),
+    )
+    session = SumoSession(command, log_path=inputs / "sumo.log")
+    try:
+        session.start()
+    except SumoError:
+        # A refused start leaves nothing behind: no inputs, no empty folders.
+        shutil.rmtree(inputs, ignore_errors=True)
+        for folder in (root / INPUTS_DIR, root):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+    sinks: list[Sink] = []
+    try:
+        sinks.append(ParquetSink(root, spec.scenario, run_id, **(writer_options or {})))
+        sinks.extend(extra_sinks)
+    except BaseException:
+        session.close()
+        raise
+    upsert_run(root, record)
+
+    steps = agent_steps = pairs_scored = collisions = max_agents = 0
+    engine_time = sink_time = 0.0
+    top = _TopPairs()
+    max_field = 0.0
+    status, error = "failed", None
+    try:
+        step = 0
+        while session.time + 0.5 * session.step_length < spec.duration:
+            for hook in hooks:
+                hook.before_step(session, step)
+            state = session.step()
+            step += 1
+            t0 = wallclock.perf_counter()
+            scores = score_frame(state.frame, spec.engine)
+            t1 = wallclock.perf_counter()
+            for sink in sinks:
+                sink.write(state, scores)
+            sink_time += wallclock.perf_counter() - t1
+            engine_time += t1 - t0
+            top.update(scores)
+            steps += 1
+            agent_steps += state.frame.n
+            pairs_scored += scores.pairs.size
+            collisions += len(state.collisions)
+            max_agents = max(max_agents, state.frame.n)
+            if scores.pairs.size:
+                max_field = max(max_field, float(scores.measures["field"].max()))
+            if on_step is not None:
+                on_step(state.frame.time, state.frame.n, scores.pairs.size)
+        status = "completed"
+    except KeyboardInterrupt:
+        status, error = "interrupted", "interrupted by the user"
+        raise
+    except BaseException as exc:
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        sim_time = session.last_time
+        session.close()
+        t1 = wallclock.perf_counter()
+        for sink in sinks:
+            sink.close(status)
+        sink_time += wallclock.perf_counter() - t1
+        wall = wallclock.perf_counter() - started
+        by_kind = {k.label: session.departed_by_kind[int(k)] for k in AgentKind
+                   if session.departed_by_kind[int(k)]}
+        record.status = status
+        record.error = error
+        record.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
+        record.wall_time_s = wall
+        record.sim_time_s = sim_time
+        record.steps = steps
+        record.agents = sum(by_kind.values())
+        record.agents_by_kind = json.dumps(by_kind, sort_keys=True)
+        record.agent_steps = agent_steps
+        record.pairs_scored = pairs_scored
+        record.collisions = collisions
+        record.teleports = session.teleports
+        record.max_field = max_field
+        upsert_run(root, record)
+
+    return RunSummary(
+        run_id=run_id,
+        scenario=spec.scenario,
+        status=status,
+        steps=steps,
+        sim_time_s=sim_time,
+        wall_time_s=wall,
+        agents_by_kind=by_kind,
+        agent_steps=agent_steps,
+        pairs_scored=pairs_scored,
+        collisions=collisions,
+        max_agents_per_step=max_agents,
+        top_pairs=top.result(),
+        out=root,
+        engine_time_s=engine_time,
+        sink_time_s=sink_time,
+    )
+
+
+__all__ = ["RunSpec", "RunSummary", "StepHook", "TopPair", "execute_run", "new_run_id"]

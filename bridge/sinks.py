@@ -1,0 +1,157 @@
+"""Sinks receive every step of a run. The Parquet sink is the durable record.
+
+Layout under the dataset root (hive partitions)::
+
+    ROOT/agents/scenario=S/run=R/part-00000.parquet
+    ROOT/pairs/scenario=S/run=R/part-00000.parquet
+    ROOT/collisions/scenario=S/run=R/part-00000.parquet
+
+Crash safety: a part file is written as ``.part-K.parquet.tmp`` and renamed
+to ``part-K.parquet`` only once its footer is written. Readers skip
+dot-prefixed files (pyarrow.dataset) and ``*.tmp`` (DuckDB's and polars'
+``**/*.parquet`` globs), so a run killed with SIGKILL leaves a dataset that
+reads back, missing at most the part being written. Steps are buffered and
+written as one row group per flush (few, large row groups; zstd).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Protocol
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bridge.stepper import StepState
+from bridge.tables import (
+    AGENTS_SCHEMA,
+    COLLISIONS_SCHEMA,
+    agents_table,
+    collisions_table,
+    pairs_schema,
+    pairs_table,
+)
+from risknet.frame import PairScores
+from risknet.measures import COLUMNS
+
+TABLES = ("agents", "pairs", "collisions")
+
+
+class Sink(Protocol):
+    def write(self, state: StepState, scores: PairScores) -> None: ...
+    def close(self, status: str) -> None: ...
+
+
+def partition_dir(root: Path, table: str, scenario: str, run_id: str) -> Path:
+    return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"
+
+
+class PartWriter:
+    """Buffered writer of one table's part files in one partition folder."""
+
+    def __init__(
+        self,
+        folder: Path,
+        schema: pa.Schema,
+        *,
+        flush_rows: int = 250_000,
+        flush_steps: int = 200,
+        row_groups_per_part: int = 4,
+    ) -> None:
+        self.folder = folder
+        self.schema = schema
+        self.flush_rows = flush_rows
+        self.flush_steps = flush_steps
+        self.row_groups_per_part = row_groups_per_part
+        self._buffer: list[pa.Table] = []
+        self._buffered_rows = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._part = 0
+        self._groups_in_part = 0
+        self.rows_written = 0
+        self.files: list[Path] = []
+
+    def _paths(self) -> tuple[Path, Path]:
+        name = f"part-{self._part:05d}.parquet"
+        return self.folder / f".{name}.tmp", self.folder / name
+
+    def append(self, table: pa.Table) -> None:
+        self._buffer.append(table)
+        self._buffered_rows += table.num_rows
+        if self._buffered_rows >= self.flush_rows or len(self._buffer) >= self.flush_steps:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._buffer:
+            return
+        table = pa.concat_tables(self._buffer)
+        self._buffer, self._buffered_rows = [], 0
+        if table.num_rows == 0:
+            return
+        if self._writer is None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp, _ = self._paths()
+            self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd")
+        self._writer.write_table(table, row_group_size=table.num_rows)
+        self.rows_written += table.num_rows
+        self._groups_in_part += 1
+        if self._groups_in_part >= self.row_groups_per_part:
+            self._finish_part()
+
+    def _finish_part(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.close()
+        self._writer = None
+        tmp, final = self._paths()
+        os.replace(tmp, final)
+        self.files.append(final)
+        self._part += 1
+        self._groups_in_part = 0
+
+    def close(self) -> None:
+        self.flush()
+        self._finish_part()
+        if not self.files:
+            # An empty part keeps the schema visible to readers of this run.
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp, final = self._paths()
+            pq.write_table(self.schema.empty_table(), tmp, compression="zstd")
+            os.replace(tmp, final)
+            self.files.append(final)
+
+
+class ParquetSink:
+    """Writes agents, pairs and collisions of one run into the dataset root."""
+
+    def __init__(self, root: str | Path, scenario: str, run_id: str, **writer_options) -> None:
+        self.root = Path(root)
+        measure_columns = list(COLUMNS)
+        schemas = {
+            "agents": AGENTS_SCHEMA,
+            "pairs": pairs_schema(measure_columns),
+            "collisions": COLLISIONS_SCHEMA,
+        }
+        for table in TABLES:
+            if partition_dir(self.root, table, scenario, run_id).exists():
+                raise FileExistsError(f"run {run_id} already has data under {self.root / table}")
+        self.writers = {
+            table: PartWriter(partition_dir(self.root, table, scenario, run_id), schema,
+                              **writer_options)
+            for table, schema in schemas.items()
+        }
+        self._closed = False
+
+    def write(self, state: StepState, scores: PairScores) -> None:
+        self.writers["agents"].append(agents_table(scores))
+        self.writers["pairs"].append(pairs_table(scores))
+        if state.collisions:
+            self.writers["collisions"].append(collisions_table(state.collisions))
+
+    def close(self, status: str = "completed") -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for writer in self.writers.values():
+            writer.close()
