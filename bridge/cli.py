@@ -32,10 +32,11 @@ def _terminal():
     return os.fdopen(os.dup(2), "w", buffering=1)
 
 
-def _console():
+def _console(stream=None):
+    """Progress goes to stderr (kept there while SUMO's output is redirected), results to stdout."""
     from rich.console import Console
 
-    stream = _terminal()
+    stream = stream or _terminal()
     # Off a terminal (CI logs, pipes) rich would squeeze tables into 80 columns.
     return Console(file=stream, highlight=False, width=None if stream.isatty() else 140)
 
@@ -51,22 +52,18 @@ def _parse_params(items: Sequence[str]) -> dict[str, str]:
 
 
 def check_writable_dir(path: Path) -> None:
-    """Refuse an output folder that cannot be created or written, without creating it."""
-    probe = path
-    while not probe.exists():
-        if probe.parent == probe:
-            break
-        probe = probe.parent
-    if probe.exists() and not probe.is_dir():
-        raise UserError(f"--out {path}: {probe} exists and is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UserError(f"--out {path}: {probe} is not writable")
-    if path.exists():
-        try:
-            with tempfile.NamedTemporaryFile(dir=path, prefix=".risknet-probe-"):
-                pass
-        except OSError as exc:
-            raise UserError(f"--out {path}: cannot write there ({exc.strerror})") from None
+    """Refuse an output folder that cannot be created or written; leaves nothing behind."""
+    existing = path
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"--out {path}: {existing} exists and is not a folder")
+    try:
+        # A real write, not os.access: root passes access checks on read-only
+        # mounts and pseudo file systems.
+        tempfile.TemporaryDirectory(dir=existing, prefix=".risknet-probe-").cleanup()
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot write in {existing} ({exc.strerror})") from None
 
 
 # -- scenarios ---------------------------------------------------------------
@@ -105,7 +102,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
             if p.choices:
                 allowed = ", ".join(map(str, p.choices))
             elif p.minimum is not None or p.maximum is not None:
-                allowed = f"{p.minimum if p.minimum is not None else ''}..{p.maximum if p.maximum is not None else ''}"
+                low = "" if p.minimum is None else p.minimum
+                high = "" if p.maximum is None else p.maximum
+                allowed = f"{low}..{high}"
             else:
                 allowed = ""
             table.add_row(p.name, p.kind.__name__, str(p.default), allowed, p.help)
@@ -148,7 +147,7 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         raise UserError(str(exc)) from None
 
 
-def _run_with_progress(spec, console, show_progress: bool):
+def _run_with_progress(spec, console, show_progress: bool, flush_steps: int):
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from bridge.run import execute_run
@@ -168,7 +167,7 @@ def _run_with_progress(spec, console, show_progress: bool):
             bar.update(task, completed=sim_time, agents=agents, pairs=pairs)
 
         try:
-            return execute_run(spec, on_step=on_step)
+            return execute_run(spec, on_step=on_step, writer_options={"flush_steps": flush_steps})
         except SumoError as exc:
             raise UserError(str(exc)) from None
 
@@ -177,29 +176,61 @@ def _print_summary(console, summaries) -> None:
     from rich.table import Table
 
     runs = Table(title="Runs", title_justify="left")
-    for col in ("run", "status", "sim s", "wall s", "agents", "by kind", "agent-steps",
-                "pairs scored", "collisions"):
+    for col in (
+        "run",
+        "status",
+        "sim s",
+        "wall s",
+        "agents",
+        "by kind",
+        "agent-steps",
+        "pairs scored",
+        "collisions",
+    ):
         runs.add_column(col)
     for s in summaries:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(s.agents_by_kind.items()))
-        runs.add_row(s.run_id, s.status, f"{s.sim_time_s:.1f}", f"{s.wall_time_s:.1f}",
-                     str(s.agents), kinds, f"{s.agent_steps:,}", f"{s.pairs_scored:,}",
-                     str(s.collisions))
+        runs.add_row(
+            s.run_id,
+            s.status,
+            f"{s.sim_time_s:.1f}",
+            f"{s.wall_time_s:.1f}",
+            str(s.agents),
+            kinds,
+            f"{s.agent_steps:,}",
+            f"{s.pairs_scored:,}",
+            str(s.collisions),
+        )
     console.print(runs)
     top = Table(title="Top-risk pairs (highest RiskNet field per pair)", title_justify="left")
-    for col in ("scenario", "t [s]", "ego", "other", "kinds", "field [N]", "dist [m]",
-                "|dv| [m/s]"):
+    for col in (
+        "scenario",
+        "t [s]",
+        "ego",
+        "other",
+        "kinds",
+        "field [N]",
+        "dist [m]",
+        "|dv| [m/s]",
+    ):
         top.add_column(col)
     for s in summaries:
         for t in s.top_pairs[:5]:
-            top.add_row(s.scenario, f"{t.time:.1f}", t.ego_id, t.other_id,
-                        f"{t.ego_kind}/{t.other_kind}", f"{t.field:,.0f}", f"{t.distance:.1f}",
-                        f"{t.rel_speed:.1f}")
+            top.add_row(
+                s.scenario,
+                f"{t.time:.1f}",
+                t.ego_id,
+                t.other_id,
+                f"{t.ego_kind}/{t.other_kind}",
+                f"{t.field:,.0f}",
+                f"{t.distance:.1f}",
+                f"{t.rel_speed:.1f}",
+            )
     console.print(top)
     root = summaries[0].out.resolve() if summaries else None
     console.print(f"Data: {root}  (runs.parquet, agents/, pairs/, collisions/)")
     console.print(
-        "Read it: python -c \"import pyarrow.dataset as ds; "
+        'Read it: python -c "import pyarrow.dataset as ds; '
         f"print(ds.dataset('{root}/pairs', partitioning='hive').to_table().to_pandas()"
         ".nlargest(5, 'field'))\""
     )
@@ -210,38 +241,72 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = _spec_from_args(args, args.scenario, out)
     check_writable_dir(out)
     console = _console()
-    console.print(f"run {args.scenario}: seed {spec.seed}, {spec.duration:g} s at "
-                  f"{spec.step_length:g} s steps -> {out}")
-    summary = _run_with_progress(spec, console, not args.no_progress)
-    _print_summary(console, [summary])
+    _console(sys.stdout).print(
+        f"run {args.scenario}: seed {spec.seed}, {spec.duration:g} s at "
+        f"{spec.step_length:g} s steps -> {out}"
+    )
+    summary = _run_with_progress(spec, console, not args.no_progress, args.flush_steps)
+    _print_summary(_console(sys.stdout), [summary])
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    specs = [_spec_from_args(args, family, out) for family in ("highway", "intersection",
-                                                               "roundabout")]
+    specs = [
+        _spec_from_args(args, family, out) for family in ("highway", "intersection", "roundabout")
+    ]
     check_writable_dir(out)
     console = _console()
-    console.print(f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
-                  f"scored every {args.step_length:g} s step -> {out}")
-    summaries = [_run_with_progress(spec, console, not args.no_progress) for spec in specs]
-    _print_summary(console, summaries)
+    _console(sys.stdout).print(
+        f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
+        f"scored every {args.step_length:g} s step -> {out}"
+    )
+    summaries = [
+        _run_with_progress(spec, console, not args.no_progress, args.flush_steps) for spec in specs
+    ]
+    _print_summary(_console(sys.stdout), summaries)
     return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
     p.add_argument("--seed", type=int, default=1, help="seed of demand and SUMO (default 1)")
-    p.add_argument("--duration", type=float, default=duration,
-                   help=f"simulated seconds (default {duration:g})")
-    p.add_argument("--step-length", type=float, default=0.1,
-                   help="SUMO step length in seconds (default 0.1)")
+    p.add_argument(
+        "--duration", type=float, default=duration, help=f"simulated seconds (default {duration:g})"
+    )
+    p.add_argument(
+        "--step-length", type=float, default=0.1, help="SUMO step length in seconds (default 0.1)"
+    )
     p.add_argument("--out", default="risknet-data", help="dataset root folder")
-    p.add_argument("--param", action="append", metavar="KEY=VALUE",
-                   help="scenario parameter (see 'risknet scenarios'); repeatable")
+    p.add_argument(
+        "--param",
+        action="append",
+        metavar="KEY=VALUE",
+        help="scenario parameter (see 'risknet scenarios'); repeatable",
+    )
     p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
-    p.add_argument("--sumo-args", metavar="'ARGS'", default="",
-                   help="extra SUMO options, passed unchanged (e.g. '--fcd-output fcd.xml')")
+    p.add_argument(
+        "--sumo-args",
+        metavar="'ARGS'",
+        default="",
+        help="extra SUMO options, passed unchanged (e.g. '--fcd-output fcd.xml')",
+    )
+    p.add_argument(
+        "--flush-steps",
+        type=_positive_int,
+        default=200,
+        help="steps buffered per Parquet row group (default 200); a part file "
+        "holds 4 row groups, so a killed run loses at most 4x this many steps",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

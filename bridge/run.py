@@ -127,9 +127,7 @@ class _TopPairs:
                 ego_kind=AgentKind(int(frame.kind[i])).label,
                 other_kind=AgentKind(int(frame.kind[j])).label,
                 distance=float(scores.measures["distance"][idx]),
-                rel_speed=float(
-                    np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])
-                ),
+                rel_speed=float(np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])),
             )
         if len(self.best) > 5 * self.keep:
             self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].field)[: self.keep])
@@ -254,8 +252,11 @@ def execute_run(
             sink.close(status)
         sink_time += wallclock.perf_counter() - t1
         wall = wallclock.perf_counter() - started
-        by_kind = {k.label: session.departed_by_kind[int(k)] for k in AgentKind
-                   if session.departed_by_kind[int(k)]}
+        by_kind = {
+            k.label: session.departed_by_kind[int(k)]
+            for k in AgentKind
+            if session.departed_by_kind[int(k)]
+        }
         record.status = status
         record.error = error
         record.finished_at = datetime.now(UTC).isoformat(timespec="seconds")

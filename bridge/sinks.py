@@ -137,8 +137,9 @@ class ParquetSink:
             if partition_dir(self.root, table, scenario, run_id).exists():
                 raise FileExistsError(f"run {run_id} already has data under {self.root / table}")
         self.writers = {
-            table: PartWriter(partition_dir(self.root, table, scenario, run_id), schema,
-                              **writer_options)
+            table: PartWriter(
+                partition_dir(self.root, table, scenario, run_id), schema, **writer_options
+            )
             for table, schema in schemas.items()
         }
         self._closed = False

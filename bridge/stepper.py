@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from risknet.frame import DEFAULT_MASS_KG, AgentKind, Frame
-
 # traci.constants holds the variable ids; libsumo has no constants module.
 from traci import constants as tc
+
+from risknet.frame import DEFAULT_MASS_KG, AgentKind, Frame
 
 VEHICLE_VARS = (
     tc.VAR_POSITION,

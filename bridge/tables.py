@@ -125,5 +125,6 @@ def pairs_table(scores: PairScores) -> pa.Table:
 
 def collisions_table(collisions) -> pa.Table:
     names = COLLISIONS_SCHEMA.names
-    return pa.Table.from_pylist([{k: getattr(c, k) for k in names} for c in collisions],
-                                schema=COLLISIONS_SCHEMA)
+    return pa.Table.from_pylist(
+        [{k: getattr(c, k) for k in names} for c in collisions], schema=COLLISIONS_SCHEMA
+    )

@@ -42,7 +42,9 @@ _CLASSES = {"neighbors": NeighborParams, "field": FieldParams}
 def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConfig:
     unknown = set(data) - set(_CLASSES)
     if unknown:
-        raise ConfigError(f"{source}: unknown section(s) {sorted(unknown)}; known: {sorted(_CLASSES)}")
+        raise ConfigError(
+            f"{source}: unknown section(s) {sorted(unknown)}; known: {sorted(_CLASSES)}"
+        )
     parts = {}
     for section, cls in _CLASSES.items():
         values = data.get(section, {})

@@ -58,7 +58,9 @@ def _unordered_within_radius(frame: Frame, radius_m: float) -> np.ndarray:
     return pairs[order]
 
 
-def _opposing_separated(frame: Frame, a: np.ndarray, b: np.ndarray, p: NeighborParams) -> np.ndarray:
+def _opposing_separated(
+    frame: Frame, a: np.ndarray, b: np.ndarray, p: NeighborParams
+) -> np.ndarray:
     dx = frame.x[b] - frame.x[a]
     dy = frame.y[b] - frame.y[a]
     ha, hb = frame.heading[a], frame.heading[b]

@@ -126,15 +126,21 @@ class ScenarioFamily:
     description: str
     params: tuple[ParamSpec, ...]
     # internal builders
-    network: Callable[[Mapping[str, object]], NetSource] = field(repr=False, compare=False, default=None)  # type: ignore[assignment]
-    demand: Callable[..., Demand] = field(repr=False, compare=False, default=None)  # type: ignore[assignment]
+    network: Callable[[Mapping[str, object]], NetSource] = field(  # type: ignore[assignment]
+        repr=False, compare=False, default=None
+    )
+    demand: Callable[..., Demand] = field(  # type: ignore[assignment]
+        repr=False, compare=False, default=None
+    )
     sumo_options: Callable[[Mapping[str, object]], tuple[str, ...]] = field(
         repr=False, compare=False, default=lambda p: ()
     )
     record_area: Callable[[Mapping[str, object]], tuple[float, float, float, float] | None] = field(
         repr=False, compare=False, default=lambda p: None
     )
-    check: Callable[[Mapping[str, object]], None] = field(repr=False, compare=False, default=lambda p: None)
+    check: Callable[[Mapping[str, object]], None] = field(
+        repr=False, compare=False, default=lambda p: None
+    )
 
     def param(self, name: str) -> ParamSpec:
         for p in self.params:

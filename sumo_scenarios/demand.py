@@ -154,29 +154,99 @@ def choose(rng: np.random.Generator, options: Sequence, probs: Sequence[float]):
 
 # ---- standard vehicle types (realistic sizes; mass is handled downstream by kind) ----
 
+
 def car_type(id: str = "car", speed_factor: str = "normc(1,0.1,0.2,2)", **extra: str) -> VType:
-    return VType(id, "passenger", "car", 4.5, 1.8, 2.6, 4.5, 9.0, 50.0, speed_factor,
-                 2.5, tuple(extra.items()), "yellow")
+    return VType(
+        id,
+        "passenger",
+        "car",
+        4.5,
+        1.8,
+        2.6,
+        4.5,
+        9.0,
+        50.0,
+        speed_factor,
+        2.5,
+        tuple(extra.items()),
+        "yellow",
+    )
 
 
-def truck_type(id: str = "truck", speed_factor: str = "normc(1,0.05,0.5,1.5)", max_speed=25.0,
-               length: float = 14.0, **extra: str) -> VType:
-    return VType(id, "truck", "truck", length, 2.55, 1.1, 4.0, 7.0, max_speed, speed_factor,
-                 3.0, tuple(extra.items()), "blue")
+def truck_type(
+    id: str = "truck",
+    speed_factor: str = "normc(1,0.05,0.5,1.5)",
+    max_speed=25.0,
+    length: float = 14.0,
+    **extra: str,
+) -> VType:
+    return VType(
+        id,
+        "truck",
+        "truck",
+        length,
+        2.55,
+        1.1,
+        4.0,
+        7.0,
+        max_speed,
+        speed_factor,
+        3.0,
+        tuple(extra.items()),
+        "blue",
+    )
 
 
 def bus_type(id: str = "bus", **extra: str) -> VType:
-    return VType(id, "bus", "bus", 12.0, 2.55, 1.2, 4.0, 7.0, 22.0, "normc(1,0.05,0.5,1.5)",
-                 2.5, tuple(extra.items()), "green")
+    return VType(
+        id,
+        "bus",
+        "bus",
+        12.0,
+        2.55,
+        1.2,
+        4.0,
+        7.0,
+        22.0,
+        "normc(1,0.05,0.5,1.5)",
+        2.5,
+        tuple(extra.items()),
+        "green",
+    )
 
 
 def bicycle_type(id: str = "bicycle", **extra: str) -> VType:
-    return VType(id, "bicycle", "bicycle", 1.8, 0.65, 1.2, 3.0, 7.0, 7.0, "normc(1,0.15,0.5,1.5)",
-                 0.5, tuple(extra.items()), "magenta")
+    return VType(
+        id,
+        "bicycle",
+        "bicycle",
+        1.8,
+        0.65,
+        1.2,
+        3.0,
+        7.0,
+        7.0,
+        "normc(1,0.15,0.5,1.5)",
+        0.5,
+        tuple(extra.items()),
+        "magenta",
+    )
 
 
 def pedestrian_type(id: str = "ped", **extra: str) -> VType:
     # desiredMaxSpeed 1.39 m/s (5 km/h) scaled by speedFactor
-    return VType(id, "pedestrian", "pedestrian", 0.25, 0.6, 1.5, 2.0, 5.0, 2.5,
-                 "normc(1,0.15,0.5,1.5)", 0.25, (("desiredMaxSpeed", "1.39"),) + tuple(extra.items()),
-                 "red")
+    return VType(
+        id,
+        "pedestrian",
+        "pedestrian",
+        0.25,
+        0.6,
+        1.5,
+        2.0,
+        5.0,
+        2.5,
+        "normc(1,0.15,0.5,1.5)",
+        0.25,
+        (("desiredMaxSpeed", "1.39"),) + tuple(extra.items()),
+        "red",
+    )

@@ -23,30 +23,85 @@ from . import demand as dm
 from ._types import Demand, NetSource, ParamSpec, ScenarioError, ScenarioFamily
 
 LANE_WIDTH = 3.5
+#: vehicle classes allowed on motorway lanes
+ROAD_CLASSES = (
+    "private passenger taxi evehicle delivery truck trailer bus coach motorcycle moped "
+    "emergency authority"
+)
 ACCEL_LANE = 250.0  # m, length of the acceleration lane
 MERGE_BEFORE = 350.0  # m, start of the acceleration lane before the recorded segment
 RAMP_LENGTH = 300.0  # m (x extent) of the ramp edge
 
 PARAMS = (
     ParamSpec("lanes", int, 3, "lanes per direction", choices=(2, 3)),
-    ParamSpec("length", float, 2000.0, "total length of the motorway (m)", minimum=1200.0,
-              maximum=5000.0),
-    ParamSpec("median", float, 3.0, "width of the central median between the carriageways (m)",
-              minimum=0.5, maximum=20.0),
-    ParamSpec("speed_limit", float, 33.33, "speed limit (m/s); 33.33 = 120 km/h", minimum=16.0,
-              maximum=50.0),
-    ParamSpec("on_ramp", bool, False, "add an on-ramp merging into the rightmost eastbound lane "
-              "before the recorded segment"),
-    ParamSpec("demand", float, 2000.0, "inflow per direction (veh/h)", minimum=0.0,
-              maximum=6000.0, affects_network=False),
-    ParamSpec("truck_share", float, 0.2, "share of trucks in the demand (fraction, 0..1)",
-              minimum=0.0, maximum=1.0, affects_network=False),
-    ParamSpec("ramp_demand", float, 300.0, "on-ramp inflow (veh/h); used only with on_ramp",
-              minimum=0.0, maximum=1500.0, affects_network=False),
-    ParamSpec("record_length", float, 420.0, "length of the recorded segment centred on the "
-              "road (m)", minimum=100.0, maximum=1000.0, affects_network=False),
-    ParamSpec("initial_fill", bool, True, "populate the road at t=0 so it starts near steady "
-              "state", affects_network=False),
+    ParamSpec(
+        "length", float, 2000.0, "total length of the motorway (m)", minimum=1200.0, maximum=5000.0
+    ),
+    ParamSpec(
+        "median",
+        float,
+        3.0,
+        "width of the central median between the carriageways (m)",
+        minimum=0.5,
+        maximum=20.0,
+    ),
+    ParamSpec(
+        "speed_limit",
+        float,
+        33.33,
+        "speed limit (m/s); 33.33 = 120 km/h",
+        minimum=16.0,
+        maximum=50.0,
+    ),
+    ParamSpec(
+        "on_ramp",
+        bool,
+        False,
+        "add an on-ramp merging into the rightmost eastbound lane before the recorded segment",
+    ),
+    ParamSpec(
+        "demand",
+        float,
+        3000.0,
+        "inflow per direction (veh/h)",
+        minimum=0.0,
+        maximum=6000.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "truck_share",
+        float,
+        0.2,
+        "share of trucks in the demand (fraction, 0..1)",
+        minimum=0.0,
+        maximum=1.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "ramp_demand",
+        float,
+        300.0,
+        "on-ramp inflow (veh/h); used only with on_ramp",
+        minimum=0.0,
+        maximum=1500.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "record_length",
+        float,
+        420.0,
+        "length of the recorded segment centred on the road (m)",
+        minimum=100.0,
+        maximum=1000.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "initial_fill",
+        bool,
+        True,
+        "populate the road at t=0 so it starts near steady state",
+        affects_network=False,
+    ),
 )
 
 
@@ -66,8 +121,9 @@ def check(p: Mapping[str, object]) -> None:
         )
     if p["on_ramp"] and x0 - MERGE_BEFORE - RAMP_LENGTH < 10.0:
         raise ScenarioError(
-            f"highway: on_ramp needs length >= record_length + {2 * (MERGE_BEFORE + RAMP_LENGTH) + 20:g}"
-            f" m; got length {L:g} m with record_length {p['record_length']:g} m"
+            f"highway: on_ramp needs length >= record_length + "
+            f"{2 * (MERGE_BEFORE + RAMP_LENGTH) + 20:g} m; got length {L:g} m with "
+            f"record_length {p['record_length']:g} m"
         )
 
 
@@ -90,11 +146,13 @@ def network(p: Mapping[str, object]) -> NetSource:
     v = float(p["speed_limit"])  # type: ignore[arg-type]
     w = LANE_WIDTH
     nodes = [
-        ("eb_start", 0.0, -ym), ("eb_end", L, -ym),
-        ("wb_start", L, ym), ("wb_end", 0.0, ym),
+        ("eb_start", 0.0, -ym),
+        ("eb_end", L, -ym),
+        ("wb_start", L, ym),
+        ("wb_end", 0.0, ym),
     ]
     common = f'priority="10" speed="{v:.2f}" width="{w}" type="highway.motorway"'
-    ebx = 'disallow="pedestrian bicycle"'
+    ebx = f'allow="{ROAD_CLASSES}"'
     edges = [f'    <edge id="wb" from="wb_start" to="wb_end" numLanes="{n}" {common} {ebx}/>']
     cons: list[str] = []
     if p["on_ramp"]:
@@ -113,7 +171,7 @@ def network(p: Mapping[str, object]) -> NetSource:
         edges += [
             f'    <edge id="eb_up" from="eb_start" to="eb_merge0" numLanes="{n}" {common} {ebx}/>',
             f'    <edge id="eb_merge" from="eb_merge0" to="eb_merge1" numLanes="{n + 1}" '
-            f'{common} {ebx}/>',
+            f"{common} {ebx}/>",
             f'    <edge id="eb" from="eb_merge1" to="eb_end" numLanes="{n}" {common} {ebx}/>',
             f'    <edge id="ramp" from="ramp_start" to="eb_merge0" numLanes="1" priority="5" '
             f'speed="{min(v, 22.22):.2f}" width="{w}" type="highway.motorway_link" {ebx} '
@@ -121,23 +179,35 @@ def network(p: Mapping[str, object]) -> NetSource:
         ]
         cons.append('    <connection from="ramp" to="eb_merge" fromLane="0" toLane="0"/>')
         for i in range(n):
-            cons.append(f'    <connection from="eb_up" to="eb_merge" fromLane="{i}" toLane="{i + 1}"/>')
+            cons.append(
+                f'    <connection from="eb_up" to="eb_merge" fromLane="{i}" toLane="{i + 1}"/>'
+            )
         # acceleration lane ends: it merges into the rightmost through lane
         cons.append('    <connection from="eb_merge" to="eb" fromLane="0" toLane="0"/>')
         for i in range(n):
-            cons.append(f'    <connection from="eb_merge" to="eb" fromLane="{i + 1}" toLane="{i}"/>')
+            cons.append(
+                f'    <connection from="eb_merge" to="eb" fromLane="{i + 1}" toLane="{i}"/>'
+            )
     else:
-        edges.append(f'    <edge id="eb" from="eb_start" to="eb_end" numLanes="{n}" {common} {ebx}/>')
+        edges.append(
+            f'    <edge id="eb" from="eb_start" to="eb_end" numLanes="{n}" {common} {ebx}/>'
+        )
     nod = (
         '<?xml version="1.0" encoding="UTF-8"?>\n<nodes>\n'
-        + "".join(f'    <node id="{i}" x="{x:.2f}" y="{y:.2f}" type="priority"/>\n' for i, x, y in nodes)
+        + "".join(
+            f'    <node id="{i}" x="{x:.2f}" y="{y:.2f}" type="priority"/>\n' for i, x, y in nodes
+        )
         + "</nodes>\n"
     )
     edg = '<?xml version="1.0" encoding="UTF-8"?>\n<edges>\n' + "\n".join(edges) + "\n</edges>\n"
     files = [("plain.nod.xml", nod), ("plain.edg.xml", edg)]
     args = ["--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml"]
     if cons:
-        con = '<?xml version="1.0" encoding="UTF-8"?>\n<connections>\n' + "\n".join(cons) + "\n</connections>\n"
+        con = (
+            '<?xml version="1.0" encoding="UTF-8"?>\n<connections>\n'
+            + "\n".join(cons)
+            + "\n</connections>\n"
+        )
         files.append(("plain.con.xml", con))
         args += ["--connection-files", "plain.con.xml"]
     args += ["--no-turnarounds", "true", "--junctions.corner-detail", "5"]
@@ -145,11 +215,20 @@ def network(p: Mapping[str, object]) -> NetSource:
 
 
 def _vtypes(p: Mapping[str, object]) -> list[dm.VType]:
-    sl = {"laneChangeModel": "SL2015", "latAlignment": "center", "maxSpeedLat": "1.0",
-          "lcSublane": "1.0"}
+    sl = {
+        "laneChangeModel": "SL2015",
+        "latAlignment": "center",
+        "maxSpeedLat": "1.0",
+        "lcSublane": "1.0",
+    }
     car = dm.car_type("car", "normc(1,0.1,0.2,2)", **sl)
-    truck = dm.truck_type("truck", "normc(1,0.05,0.5,1.5)", 25.0, 14.0,
-                          **{**sl, "maxSpeedLat": "0.6", "lcSublane": "0.5"})
+    truck = dm.truck_type(
+        "truck",
+        "normc(1,0.05,0.5,1.5)",
+        25.0,
+        14.0,
+        **{**sl, "maxSpeedLat": "0.6", "lcSublane": "0.5"},
+    )
     return [car, truck]
 
 
@@ -179,22 +258,26 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
     # inflow at both carriageway entries (and the ramp)
     streams = [("eb", eb_route, q), ("wb", ["wb"], q)]
     if ramp:
-        streams.append(("ramp", ["ramp", "eb_merge", "eb"], float(p["ramp_demand"])))  # type: ignore[arg-type]
+        q_ramp = float(p["ramp_demand"])  # type: ignore[arg-type]
+        streams.append(("ramp", ["ramp", "eb_merge", "eb"], q_ramp))
     for name, route, rate in streams:
         for k, t in enumerate(dm.poisson_times(rng, rate, duration)):
             vt, lane = kind_lane(rng)
             if name == "ramp":
                 lane = 0
-            items.append(dm.Vehicle(float(t), f"{name}.{k}", vt, route, str(lane), "base",
-                                    "desired"))
+            items.append(dm.Vehicle(float(t), f"{name}.{k}", vt, route, str(lane), "base", "max"))
     if p["initial_fill"] and q > 0:
         # initial population: density = flow / speed, per carriageway
-        mean_speed = min(vlim, 33.0) * (1 - share) + min(vlim, 25.0) * share
+        # (effective mean speed in free flow with Krauss dawdling, measured ~0.8 x desired)
+        mean_speed = 0.8 * (vlim * (1 - share) + min(vlim, 25.0) * share)
         dens = q / 3600.0 / mean_speed  # veh/m over the carriageway
         if ramp:
             m0, m1 = _merge_x(p)
-            segs_eb = [("eb_up", 0.0, m0, 0, eb_route), ("eb_merge", m0, m1, 1, eb_route[1:]),
-                       ("eb", m1, L, 0, ["eb"])]
+            segs_eb = [
+                ("eb_up", 0.0, m0, 0, eb_route),
+                ("eb_merge", m0, m1, 1, eb_route[1:]),
+                ("eb", m1, L, 0, ["eb"]),
+            ]
         else:
             segs_eb = [("eb", 0.0, L, 0, ["eb"])]
         for name, segs in (("eb", segs_eb), ("wb", [("wb", 0.0, L, 0, ["wb"])])):
@@ -209,7 +292,7 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
             k = 0
             for x, vt, lane in cand:
                 # keep a safe time gap to the vehicle placed behind on the same lane
-                if placed[lane] and x - placed[lane][-1] < 45.0:
+                if placed[lane] and x - placed[lane][-1] < 35.0:
                     continue
                 seg = next((s for s in segs if s[1] + 15.0 <= x <= s[2] - 15.0), None)
                 if seg is None:
@@ -217,8 +300,11 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
                 placed[lane].append(x)
                 edge, x0, _x1, shift, route = seg
                 pos = x - x0
-                items.append(dm.Vehicle(0.0, f"{name}.init{k}", vt, route, str(lane + shift),
-                                        f"{pos:.2f}", "max"))
+                items.append(
+                    dm.Vehicle(
+                        0.0, f"{name}.init{k}", vt, route, str(lane + shift), f"{pos:.2f}", "max"
+                    )
+                )
                 k += 1
     header = f"highway demand: {q:g} veh/h per direction, truck share {share:g}"
     return Demand(dm.vtypes_file(vtypes), dm.routes_file(items, header))

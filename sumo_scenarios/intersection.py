@@ -18,31 +18,89 @@ from ._types import Demand, NetSource, ParamSpec, ScenarioFamily
 
 ARM_DIRS = {"W": (-1.0, 0.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "S": (0.0, -1.0)}
 MAIN = ("W", "E")
+#: vehicle classes allowed on road lanes (bicycles too where there is no bike lane)
+ROAD_CLASSES = (
+    "private passenger taxi evehicle delivery truck trailer bus coach motorcycle moped "
+    "emergency authority"
+)
 
 PARAMS = (
-    ParamSpec("arms", int, 4, "number of arms (3 = T-junction without the south arm)",
-              choices=(3, 4)),
-    ParamSpec("control", str, "priority", "junction control: main-road priority or traffic light",
-              choices=("priority", "signal")),
+    ParamSpec(
+        "arms", int, 4, "number of arms (3 = T-junction without the south arm)", choices=(3, 4)
+    ),
+    ParamSpec(
+        "control",
+        str,
+        "priority",
+        "junction control: main-road priority or traffic light",
+        choices=("priority", "signal"),
+    ),
     ParamSpec("lanes", int, 1, "road lanes per direction on each arm", choices=(1, 2)),
-    ParamSpec("arm_length", float, 120.0, "length of each arm from the junction centre (m)",
-              minimum=50.0, maximum=500.0),
-    ParamSpec("speed_limit", float, 13.89, "speed limit (m/s); 13.89 = 50 km/h", minimum=5.0,
-              maximum=25.0),
-    ParamSpec("bike_lanes", bool, True, "add a bike lane on every arm (else bicycles use the road)"),
-    ParamSpec("demand", float, 400.0, "motor-vehicle inflow per arm (veh/h)", minimum=0.0,
-              maximum=1500.0, affects_network=False),
-    ParamSpec("heavy_share", float, 0.08, "share of trucks and buses among motor vehicles "
-              "(fraction, 0..1)", minimum=0.0, maximum=1.0, affects_network=False),
-    ParamSpec("bike_demand", float, 60.0, "bicycle inflow per arm (bicycles/h)", minimum=0.0,
-              maximum=1000.0, affects_network=False),
-    ParamSpec("ped_demand", float, 120.0, "pedestrians starting per arm (persons/h)",
-              minimum=0.0, maximum=2000.0, affects_network=False),
+    ParamSpec(
+        "arm_length",
+        float,
+        120.0,
+        "length of each arm from the junction centre (m)",
+        minimum=50.0,
+        maximum=500.0,
+    ),
+    ParamSpec(
+        "speed_limit", float, 13.89, "speed limit (m/s); 13.89 = 50 km/h", minimum=5.0, maximum=25.0
+    ),
+    ParamSpec(
+        "bike_lanes", bool, True, "add a bike lane on every arm (else bicycles use the road)"
+    ),
+    ParamSpec(
+        "demand",
+        float,
+        400.0,
+        "motor-vehicle inflow per main-road arm (W, E) (veh/h)",
+        minimum=0.0,
+        maximum=1500.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "minor_ratio",
+        float,
+        0.5,
+        "minor-road (N, S) inflow as a fraction of demand (fraction, 0..2)",
+        minimum=0.0,
+        maximum=2.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "heavy_share",
+        float,
+        0.08,
+        "share of trucks and buses among motor vehicles (fraction, 0..1)",
+        minimum=0.0,
+        maximum=1.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "bike_demand",
+        float,
+        60.0,
+        "bicycle inflow per arm (bicycles/h)",
+        minimum=0.0,
+        maximum=1000.0,
+        affects_network=False,
+    ),
+    ParamSpec(
+        "ped_demand",
+        float,
+        120.0,
+        "pedestrians starting per arm (persons/h)",
+        minimum=0.0,
+        maximum=2000.0,
+        affects_network=False,
+    ),
 )
 
 
 def _arms(p: Mapping[str, object]) -> list[str]:
-    return ["W", "E", "N", "S"] if int(p["arms"]) == 4 else ["W", "E", "N"]  # type: ignore[arg-type]
+    four = int(p["arms"]) == 4  # type: ignore[arg-type]
+    return ["W", "E", "N", "S"] if four else ["W", "E", "N"]
 
 
 def network(p: Mapping[str, object]) -> NetSource:
@@ -58,8 +116,11 @@ def network(p: Mapping[str, object]) -> NetSource:
         dx, dy = ARM_DIRS[a]
         nodes.append(f'    <node id="{a}" x="{dx * L:.2f}" y="{dy * L:.2f}" type="priority"/>')
         prio = 3 if a in MAIN else 2
-        common = (f'numLanes="{n}" priority="{prio}" speed="{v:.2f}" width="3.25" '
-                  f'sidewalkWidth="2.50"{bike} type="highway.residential"')
+        allow = ROAD_CLASSES if p["bike_lanes"] else ROAD_CLASSES + " bicycle"
+        common = (
+            f'numLanes="{n}" priority="{prio}" speed="{v:.2f}" width="3.25" allow="{allow}" '
+            f'sidewalkWidth="2.50"{bike} type="highway.residential"'
+        )
         edges.append(f'    <edge id="{a}_in" from="{a}" to="C" {common}/>')
         edges.append(f'    <edge id="{a}_out" from="C" to="{a}" {common}/>')
     crossings = [
@@ -68,14 +129,30 @@ def network(p: Mapping[str, object]) -> NetSource:
     ]
     nod = '<?xml version="1.0" encoding="UTF-8"?>\n<nodes>\n' + "\n".join(nodes) + "\n</nodes>\n"
     edg = '<?xml version="1.0" encoding="UTF-8"?>\n<edges>\n' + "\n".join(edges) + "\n</edges>\n"
-    con = ('<?xml version="1.0" encoding="UTF-8"?>\n<connections>\n' + "\n".join(crossings)
-           + "\n</connections>\n")
+    con = (
+        '<?xml version="1.0" encoding="UTF-8"?>\n<connections>\n'
+        + "\n".join(crossings)
+        + "\n</connections>\n"
+    )
     args = [
-        "--node-files", "plain.nod.xml", "--edge-files", "plain.edg.xml",
-        "--connection-files", "plain.con.xml",
-        "--no-turnarounds", "true", "--junctions.corner-detail", "5",
-        "--walkingareas", "true", "--tls.default-type", "static",
-        "--junctions.limit-turn-speed", "5.5",
+        "--node-files",
+        "plain.nod.xml",
+        "--edge-files",
+        "plain.edg.xml",
+        "--connection-files",
+        "plain.con.xml",
+        "--no-turnarounds",
+        "true",
+        "--junctions.corner-detail",
+        "5",
+        "--walkingareas",
+        "true",
+        "--tls.default-type",
+        "static",
+        "--junctions.limit-turn-speed",
+        "5.5",
+        "--default.junctions.radius",
+        "9",
     ]
     files = (("plain.nod.xml", nod), ("plain.edg.xml", edg), ("plain.con.xml", con))
     return NetSource(files, tuple(args))
@@ -94,8 +171,13 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
     L = float(p["arm_length"])  # type: ignore[arg-type]
     vmax = float(p["speed_limit"])  # type: ignore[arg-type]
     truck = dm.truck_type("truck", "normc(1,0.05,0.6,1.3)", min(vmax * 1.3, 25.0), 10.0)
-    vtypes = [dm.car_type("car", "normc(1,0.1,0.6,1.4)"), truck, dm.bus_type("bus"),
-              dm.bicycle_type("bicycle"), dm.pedestrian_type("ped")]
+    vtypes = [
+        dm.car_type("car", "normc(1,0.1,0.6,1.4)"),
+        truck,
+        dm.bus_type("bus"),
+        dm.bicycle_type("bicycle"),
+        dm.pedestrian_type("ped"),
+    ]
 
     def destinations(a: str) -> tuple[list[str], list[float]]:
         others = [b for b in arms if b != a]
@@ -107,16 +189,33 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
     items: list[dm.Vehicle | dm.Person] = []
     for a in arms:
         dests, w = destinations(a)
-        for k, t in enumerate(dm.poisson_times(rng, q, duration)):
+        qa = q if a in MAIN else q * float(p["minor_ratio"])  # type: ignore[arg-type]
+        for k, t in enumerate(dm.poisson_times(rng, qa, duration)):
             u = rng.random()
             vt = "car" if u >= heavy else ("truck" if rng.random() < 0.6 else "bus")
             b = dm.choose(rng, dests, w)
-            items.append(dm.Vehicle(float(t), f"veh.{a}.{k}", vt, [f"{a}_in", f"{b}_out"],
-                                    "best", "base", "desired"))
+            items.append(
+                dm.Vehicle(
+                    float(t), f"veh.{a}.{k}", vt, [f"{a}_in", f"{b}_out"], "best", "base", "desired"
+                )
+            )
+        # bicycles on bike lanes do not turn left across the traffic (in SUMO that
+        # locks the junction); they ride straight or turn right
+        bdests = [b for b in dests if not (p["bike_lanes"] and _is_left(a, b))] or dests
+        bw = [w[dests.index(b)] for b in bdests]
         for k, t in enumerate(dm.poisson_times(rng, qb, duration)):
-            b = dm.choose(rng, dests, w)
-            items.append(dm.Vehicle(float(t), f"bike.{a}.{k}", "bicycle",
-                                    [f"{a}_in", f"{b}_out"], "best", "base", "desired"))
+            b = dm.choose(rng, bdests, bw)
+            items.append(
+                dm.Vehicle(
+                    float(t),
+                    f"bike.{a}.{k}",
+                    "bicycle",
+                    [f"{a}_in", f"{b}_out"],
+                    "best",
+                    "base",
+                    "desired",
+                )
+            )
         for k, t in enumerate(dm.poisson_times(rng, qp, duration, first_within=1.0)):
             # start on either sidewalk of this arm, anywhere along it, end on another arm
             # (or the far side of the same arm: that walk just crosses this arm)
@@ -130,11 +229,21 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
                 end = f"{b}_out" if rng.random() < 0.5 else f"{b}_in"
             epos = float(rng.uniform(5.0, L * 0.8))
             apos = epos if end.endswith("_out") else L - epos
-            items.append(dm.Person(float(t), f"ped.{a}.{k}", "ped", start, end,
-                                   _clamp(dpos, L), _clamp(apos, L)))
-    header = (f"intersection demand per arm: {q:g} veh/h, {qb:g} bicycles/h, "
-              f"{qp:g} pedestrians/h")
+            items.append(
+                dm.Person(
+                    float(t), f"ped.{a}.{k}", "ped", start, end, _clamp(dpos, L), _clamp(apos, L)
+                )
+            )
+    header = f"intersection demand per arm: {q:g} veh/h, {qb:g} bicycles/h, {qp:g} pedestrians/h"
     return Demand(dm.vtypes_file(vtypes), dm.routes_file(items, header))
+
+
+def _is_left(a: str, b: str) -> bool:
+    """True if going from arm ``a`` to arm ``b`` is a left turn (right-hand traffic)."""
+    ax, ay = ARM_DIRS[a]
+    bx, by = ARM_DIRS[b]
+    # heading in: -(ax, ay); heading out: (bx, by); left turn <=> cross product > 0
+    return (-ax) * by - (-ay) * bx > 0.5
 
 
 def _clamp(pos: float, L: float) -> float:

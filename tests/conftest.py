@@ -6,6 +6,7 @@ from risknet.frame import AgentKind, Frame
 
 def make_frame(agents, step=0, time=0.0):
     """agents: list of dicts with id, kind, x, y, heading, speed and optional extras."""
+
     def col(key, default):
         return [a.get(key, default) for a in agents]
 
@@ -28,3 +29,18 @@ def make_frame(agents, step=0, time=0.0):
 @pytest.fixture
 def frame_factory():
     return make_frame
+
+
+@pytest.fixture(scope="session", autouse=True)
+def isolated_net_cache(tmp_path_factory):
+    """One network cache for the whole test session, apart from the user's."""
+    import os
+
+    cache = tmp_path_factory.mktemp("net-cache")
+    old = os.environ.get("RISKNET_CACHE")
+    os.environ["RISKNET_CACHE"] = str(cache)
+    yield cache
+    if old is None:
+        os.environ.pop("RISKNET_CACHE", None)
+    else:
+        os.environ["RISKNET_CACHE"] = old

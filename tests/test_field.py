@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
+from risknet.config import EngineConfig
+from risknet.engine import score_frame
 from risknet.field import FieldParams, interaction_field
 from risknet.frame import AgentKind, PairIndex
-from risknet.engine import score_frame
-from risknet.config import EngineConfig
 
 
 def both_orders():
@@ -21,10 +21,12 @@ def both_orders():
 
 
 def test_following_car_ahead_weighs_more_than_behind(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
-        dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
+            dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     # E = 0.5 * 750 * (30 - 20)^2 = 37500 J for both orders.
     assert out["energy"] == pytest.approx([37500.0, 37500.0])
@@ -39,20 +41,24 @@ def test_following_car_ahead_weighs_more_than_behind(frame_factory):
 
 
 def test_velocity_angle_convention_ignores_who_is_ahead(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
-        dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
+            dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
+        ]
+    )
     out = interaction_field(frame, both_orders(), FieldParams(angle="velocity"))
     # theta = 0 for both orders: (100 + 30)/(100 - 20) and (100 + 20)/(100 - 30).
     assert out["alpha_lon"] == pytest.approx([1.625, 120.0 / 70.0])
 
 
 def test_head_on(frame_factory):
-    frame = frame_factory([
-        dict(id="a", x=0.0, y=0.0, heading=0.0, speed=20.0),
-        dict(id="b", x=50.0, y=0.0, heading=math.pi, speed=20.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="a", x=0.0, y=0.0, heading=0.0, speed=20.0),
+            dict(id="b", x=50.0, y=0.0, heading=math.pi, speed=20.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     # |dv| = 40 m/s, E = 0.5 * 750 * 1600 = 600000 J; each sees the other
     # dead ahead: alpha_lon = 120 / 80 = 1.5; F = 1.5 * 600000 / 50 = 18000 N.
@@ -61,10 +67,12 @@ def test_head_on(frame_factory):
 
 
 def test_lateral_neighbour_is_attenuated(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0),
-        dict(id="left", x=0.0, y=3.5, heading=0.0, speed=15.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0),
+            dict(id="left", x=0.0, y=3.5, heading=0.0, speed=15.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     # bearing +-90 deg: cos = 0 so alpha_lon = 1, alpha_lat = exp(-1);
     # E = 0.5 * 750 * 25 = 9375 J; F = exp(-1) * 9375 / 3.5 = 985.391 N.
@@ -74,10 +82,12 @@ def test_lateral_neighbour_is_attenuated(frame_factory):
 
 
 def test_truck_mass_and_kind_weight(frame_factory):
-    frame = frame_factory([
-        dict(id="car", x=0.0, y=0.0, heading=0.0, speed=25.0),
-        dict(id="truck", kind=AgentKind.TRUCK, x=30.0, y=0.0, heading=0.0, speed=20.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="car", x=0.0, y=0.0, heading=0.0, speed=25.0),
+            dict(id="truck", kind=AgentKind.TRUCK, x=30.0, y=0.0, heading=0.0, speed=20.0),
+        ]
+    )
     params = FieldParams(k_by_kind={"truck": 0.5})
     out = interaction_field(frame, both_orders(), params)
     # reduced mass 1500 * 15000 / 16500 = 1363.64 kg; |dv|^2 = 25;
@@ -88,20 +98,24 @@ def test_truck_mass_and_kind_weight(frame_factory):
 
 
 def test_equal_velocities_give_zero_however_close(frame_factory):
-    frame = frame_factory([
-        dict(id="a", x=0.0, y=0.0, heading=0.0, speed=30.0),
-        dict(id="b", x=5.0, y=0.0, heading=0.0, speed=30.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="a", x=0.0, y=0.0, heading=0.0, speed=30.0),
+            dict(id="b", x=5.0, y=0.0, heading=0.0, speed=30.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     assert np.all(out["energy"] == 0.0)
     assert np.all(out["field"] == 0.0)
 
 
 def test_overlapping_agents_stay_finite(frame_factory):
-    frame = frame_factory([
-        dict(id="a", x=0.0, y=0.0, heading=0.0, speed=10.0),
-        dict(id="b", x=0.0, y=0.0, heading=0.0, speed=0.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="a", x=0.0, y=0.0, heading=0.0, speed=10.0),
+            dict(id="b", x=0.0, y=0.0, heading=0.0, speed=0.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     # r = 0 -> divisor min_distance_m = 1 m; theta = atan2(0, 0) - 0 = 0;
     # a -> b: alpha_lon = (100 + 10)/(100 - 0) = 1.1, E = 37500, F = 41250 N.
@@ -113,10 +127,12 @@ def test_overlapping_agents_stay_finite(frame_factory):
 
 
 def test_speeding_raises_environment_factor(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0, speed_limit=15.0),
-        dict(id="fast", x=-20.0, y=0.0, heading=0.0, speed=30.0, speed_limit=15.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0, speed_limit=15.0),
+            dict(id="fast", x=-20.0, y=0.0, heading=0.0, speed=30.0, speed_limit=15.0),
+        ]
+    )
     out = interaction_field(frame, both_orders())
     # C for ego -> fast: 1 + (30/15 - 1) = 2; for fast -> ego: ego is under its limit, C = 1.
     # E = C * 0.5 * 750 * 400.
@@ -124,10 +140,12 @@ def test_speeding_raises_environment_factor(frame_factory):
 
 
 def test_faster_than_wave_speed_gives_zero_weight(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0),
-        dict(id="rocket", x=30.0, y=0.0, heading=0.0, speed=60.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=10.0),
+            dict(id="rocket", x=30.0, y=0.0, heading=0.0, speed=60.0),
+        ]
+    )
     out = interaction_field(frame, both_orders(), FieldParams(wave_speed_mps=50.0))
     # denominator 50 - 60 < 0: the max(0, .) of eq. (8) gives 0, not a negative weight.
     assert out["alpha_lon"][0] == 0.0
@@ -135,11 +153,13 @@ def test_faster_than_wave_speed_gives_zero_weight(frame_factory):
 
 
 def test_ego_totals_sum_over_others(frame_factory):
-    frame = frame_factory([
-        dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
-        dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
-        dict(id="left", x=0.0, y=3.5, heading=0.0, speed=35.0),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="ego", x=0.0, y=0.0, heading=0.0, speed=30.0),
+            dict(id="lead", x=20.0, y=0.0, heading=0.0, speed=20.0),
+            dict(id="left", x=0.0, y=3.5, heading=0.0, speed=35.0),
+        ]
+    )
     scores = score_frame(frame, EngineConfig())
     totals = scores.ego_totals()
     mask = scores.pairs.i == 0
@@ -151,8 +171,14 @@ def test_ego_totals_sum_over_others(frame_factory):
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(beta=-1.0), dict(angle="sideways"), dict(k_by_kind={"tank": 1.0}),
-     dict(k_by_kind={"car": 2.0}), dict(wave_speed_mps=0.0), dict(min_distance_m=0.0)],
+    [
+        dict(beta=-1.0),
+        dict(angle="sideways"),
+        dict(k_by_kind={"tank": 1.0}),
+        dict(k_by_kind={"car": 2.0}),
+        dict(wave_speed_mps=0.0),
+        dict(min_distance_m=0.0),
+    ],
 )
 def test_bad_field_params_are_refused(kwargs):
     with pytest.raises(ValueError):

@@ -8,10 +8,16 @@ from risknet.neighbors import NeighborParams, interacting_pairs
 def random_frame(rng, n, size=600.0):
     kind = rng.integers(0, len(AgentKind), n).astype(np.int8)
     return Frame.from_kinematics(
-        step=0, time=0.0, agent_id=[f"a{k}" for k in range(n)], kind=kind,
-        x=rng.uniform(0, size, n), y=rng.uniform(0, size / 4, n),
-        heading=rng.uniform(-np.pi, np.pi, n), speed=rng.uniform(0, 35, n),
-        length=np.full(n, 4.5), width=np.full(n, 1.8),
+        step=0,
+        time=0.0,
+        agent_id=[f"a{k}" for k in range(n)],
+        kind=kind,
+        x=rng.uniform(0, size, n),
+        y=rng.uniform(0, size / 4, n),
+        heading=rng.uniform(-np.pi, np.pi, n),
+        speed=rng.uniform(0, 35, n),
+        length=np.full(n, 4.5),
+        width=np.full(n, 1.8),
     )
 
 
@@ -50,11 +56,13 @@ def test_equals_brute_force(seed, cutoff):
 
 
 def test_oncoming_carriageway_is_excluded_but_adjacent_oncoming_lane_kept(frame_factory):
-    frame = frame_factory([
-        dict(id="east", x=0.0, y=0.0, heading=0.0, speed=30.0),
-        dict(id="west_far", x=40.0, y=8.0, heading=np.pi, speed=30.0),  # behind a median
-        dict(id="west_near", x=40.0, y=3.2, heading=np.pi, speed=15.0),  # undivided road
-    ])
+    frame = frame_factory(
+        [
+            dict(id="east", x=0.0, y=0.0, heading=0.0, speed=30.0),
+            dict(id="west_far", x=40.0, y=8.0, heading=np.pi, speed=30.0),  # behind a median
+            dict(id="west_near", x=40.0, y=3.2, heading=np.pi, speed=15.0),  # undivided road
+        ]
+    )
     pairs = interacting_pairs(frame)
     got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
     assert (0, 1) not in got and (1, 0) not in got
@@ -68,10 +76,12 @@ def test_oncoming_carriageway_excluded_while_ego_changes_lanes(frame_factory):
     # 0.033 rad) and a westbound car 88 m ahead behind a 3 m median (lane
     # centres 7.1 m apart). Measured across the ego's tilted heading the offset
     # is only 4.2 m; across the common axis it is 5.6 m, above the 4 m cutoff.
-    frame = frame_factory([
-        dict(id="eb", x=176.6, y=-3.86, heading=0.033, speed=30.2),
-        dict(id="wb", x=264.6, y=3.25, heading=np.pi, speed=33.5),
-    ])
+    frame = frame_factory(
+        [
+            dict(id="eb", x=176.6, y=-3.86, heading=0.033, speed=30.2),
+            dict(id="wb", x=264.6, y=3.25, heading=np.pi, speed=33.5),
+        ]
+    )
     assert interacting_pairs(frame).size == 0
 
 

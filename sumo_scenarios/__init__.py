@@ -1,0 +1,21 @@
+"""Parametric SUMO scenario families (highD/inD/rounD-like) built with netconvert.
+
+Networks are generated as plain XML, converted by the eclipse-sumo wheel's
+``netconvert`` and cached by content hash; demand is generated from a numpy seed.
+"""
+
+from ._types import ParamSpec, ScenarioError, ScenarioFamily
+from .core import FAMILIES, BuiltScenario, build, default_cache_dir, resolve_params
+from .netbuild import SCHEMA_VERSION
+
+__all__ = [
+    "FAMILIES",
+    "SCHEMA_VERSION",
+    "BuiltScenario",
+    "ParamSpec",
+    "ScenarioError",
+    "ScenarioFamily",
+    "build",
+    "default_cache_dir",
+    "resolve_params",
+]

@@ -1,0 +1,124 @@
+"""Public API: families registry, parameter resolution and build()."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import highway, intersection, roundabout
+from ._types import ParamSpec, ScenarioError, ScenarioFamily
+from .netbuild import ensure_net
+
+FAMILIES: dict[str, ScenarioFamily] = {
+    f.name: f for f in (highway.FAMILY, intersection.FAMILY, roundabout.FAMILY)
+}
+
+ROUTES_NAME = "routes.rou.xml"
+VTYPES_NAME = "vtypes.add.xml"
+
+
+def get_family(family: str) -> ScenarioFamily:
+    try:
+        return FAMILIES[family]
+    except (KeyError, TypeError):
+        raise ScenarioError(
+            f"unknown scenario family {family!r}; allowed: {', '.join(sorted(FAMILIES))}"
+        ) from None
+
+
+def resolve_params(family: str, overrides: Mapping[str, object] | None) -> dict[str, object]:
+    """Defaults merged with overrides; strings like "3", "true", "0.2" are parsed to the
+    declared kind. Raises ScenarioError for unknown family, unknown parameter, bad type,
+    out of range."""
+    fam = get_family(family)
+    specs: dict[str, ParamSpec] = {p.name: p for p in fam.params}
+    out: dict[str, object] = {p.name: p.default for p in fam.params}
+    for key, value in (overrides or {}).items():
+        if key not in specs:
+            raise ScenarioError(f"{family}: unknown parameter {key!r}; allowed: {', '.join(specs)}")
+        out[key] = specs[key].coerce(family, value)
+    fam.check(out)
+    return out
+
+
+@dataclass(frozen=True)
+class BuiltScenario:
+    family: str
+    params: dict
+    seed: int
+    net_file: str  # path to the .net.xml (in the cache)
+    route_files: tuple[str, ...]  # generated demand (written in out_dir)
+    additional_files: tuple[str, ...]  # vTypes
+    sumo_options: tuple[str, ...]  # family-specific SUMO options
+    record_area: tuple[float, float, float, float] | None  # (xmin, xmax, ymin, ymax)
+    net_hash: str
+
+    def sumo_args(self) -> list[str]:
+        """Convenience: ``-n/-r/-a`` plus the family options (without the binary)."""
+        args = ["-n", self.net_file, "-r", ",".join(self.route_files)]
+        if self.additional_files:
+            args += ["-a", ",".join(self.additional_files)]
+        return args + list(self.sumo_options)
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("RISKNET_CACHE")
+    if env:
+        return Path(env).expanduser()
+    return Path.home() / ".cache" / "risknet"
+
+
+def build(
+    family: str,
+    params: Mapping[str, object] | None,
+    seed: int,
+    duration: float,
+    out_dir: str | os.PathLike,
+    cache_dir: str | os.PathLike | None = None,
+) -> BuiltScenario:
+    """Resolve params, build (or reuse) the cached network, write the seeded demand into
+    out_dir."""
+    fam = get_family(family)
+    p = resolve_params(family, params)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ScenarioError(f"bad seed {seed!r}; expected a non-negative integer")
+    try:
+        duration = float(duration)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"bad duration {duration!r}; expected seconds > 0") from None
+    if not duration > 0 or duration == float("inf"):
+        raise ScenarioError(f"bad duration {duration!r}; expected seconds > 0")
+    net_params = {s.name: p[s.name] for s in fam.params if s.affects_network}
+    src = fam.network(p)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    net, h, _ = ensure_net(family, net_params, src, cache)
+
+    rng = np.random.default_rng(int(seed))
+    dem = fam.demand(p, rng, duration)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    routes = out / ROUTES_NAME
+    vtypes = out / VTYPES_NAME
+    _write_atomic(vtypes, dem.vtypes_xml)
+    _write_atomic(routes, dem.routes_xml)
+    return BuiltScenario(
+        family=family,
+        params=dict(p),
+        seed=int(seed),
+        net_file=str(net.resolve()),
+        route_files=(str(routes.resolve()),),
+        additional_files=(str(vtypes.resolve()),),
+        sumo_options=tuple(fam.sumo_options(p)),
+        record_area=fam.record_area(p),
+        net_hash=h,
+    )
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)

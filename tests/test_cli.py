@@ -1,0 +1,86 @@
+"""Bad input: one line on stderr, exit code 2, nothing written."""
+
+import pytest
+from helpers import risknet
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "motorway"], "unknown scenario"),
+        (["run", "highway", "--param", "lane=2"], "unknown parameter"),
+        (["run", "highway", "--param", "lanes=7"], "lanes"),
+        (["run", "highway", "--param", "lanes"], "KEY=VALUE"),
+        (["run", "highway", "--duration", "-5"], "duration"),
+        (["run", "highway", "--duration", "nan"], "duration"),
+        (["run", "highway", "--step-length", "0"], "step length"),
+        (["run", "highway", "--seed", "x"], "--seed"),
+        (["run"], "scenario"),
+        (["bogus"], "invalid choice"),
+    ],
+)
+def test_bad_input(tmp_path, args, message):
+    out = tmp_path / "out"
+    proc = (
+        risknet(*args, "--out", out, check=False)
+        if args[0] == "run" and len(args) > 1
+        else risknet(*args, check=False)
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert message in lines[0] and lines[0].startswith("risknet: error:")
+    assert not out.exists()
+
+
+def test_unwritable_out(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    proc = risknet("run", "highway", "--out", blocker / "sub", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "not a folder" in proc.stderr
+    proc = risknet("run", "highway", "--out", "/proc/risknet-out", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "cannot write" in proc.stderr
+
+
+def test_bad_engine_config(tmp_path):
+    cfg = tmp_path / "engine.toml"
+    cfg.write_text("[field]\nbeta = -3\n")
+    proc = risknet("run", "highway", "--config", cfg, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "beta" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    cfg.write_text("[field\n")
+    proc = risknet("run", "highway", "--config", cfg, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "TOML" in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.sumo
+def test_option_sumo_rejects(tmp_path):
+    out = tmp_path / "out"
+    proc = risknet(
+        "run",
+        "highway",
+        "--out",
+        out,
+        "--no-progress",
+        "--sumo-args",
+        "--no-such-option 1",
+        check=False,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no-such-option" in lines[0], proc.stderr
+    assert not out.exists()
+
+
+def test_scenarios_lists_families_with_defaults():
+    proc = risknet("scenarios")
+    for family in ("highway", "intersection", "roundabout"):
+        assert family in proc.stdout
+    import json
+
+    listing = json.loads(risknet("scenarios", "--json").stdout)
+    assert listing["highway"]["params"]["lanes"]["default"] in (2, 3)
+    assert "radius" in listing["roundabout"]["params"]

@@ -1,0 +1,184 @@
+"""Real SUMO runs through the whole pipeline: scenario -> libsumo -> field -> Parquet."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import duckdb
+import numpy as np
+import pandas as pd
+import polars as pl
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+from helpers import read_table, risknet
+
+pytestmark = pytest.mark.sumo
+
+EXPECTED_KINDS = {
+    "highway": {"car", "truck"},
+    "intersection": {"car", "pedestrian", "bicycle"},
+    "roundabout": {"car"},
+}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """One 30 s run of each family into one dataset root."""
+    root = tmp_path_factory.mktemp("dataset")
+    for family in EXPECTED_KINDS:
+        risknet("run", family, "--duration", 30, "--seed", 3, "--out", root, "--no-progress")
+    return root
+
+
+@pytest.mark.parametrize("family", sorted(EXPECTED_KINDS))
+def test_each_family_produces_scored_agents(dataset, family):
+    agents = read_table(dataset, "agents").filter(pc.field("scenario") == family)
+    pairs = read_table(dataset, "pairs").filter(pc.field("scenario") == family)
+    kinds = set(agents.column("kind").to_pylist())
+    assert EXPECTED_KINDS[family] <= kinds, kinds
+    assert agents.num_rows > 0 and pairs.num_rows > 0
+    field = pairs.column("field").to_numpy()
+    assert np.all(np.isfinite(field)) and field.max() > 0
+    assert pairs.column("time").to_numpy().max() == pytest.approx(30.0)
+    # Pairs reference agents present at the same step.
+    steps = agents.column("step").to_numpy()
+    assert set(pairs.column("step").to_numpy()) <= set(steps)
+    # Agents sit on the network, with real sizes and headings.
+    assert np.all(agents.column("length").to_numpy() > 0)
+    heading = agents.column("heading").to_numpy()
+    assert np.all(np.abs(heading) <= np.pi + 1e-9)
+
+
+def test_runs_table_matches_the_data(dataset):
+    runs = pq.read_table(dataset / "runs.parquet").to_pylist()
+    assert sorted(r["scenario"] for r in runs) == sorted(EXPECTED_KINDS)
+    agents = read_table(dataset, "agents")
+    pairs = read_table(dataset, "pairs")
+    for run in runs:
+        assert run["status"] == "completed" and run["error"] is None
+        assert run["steps"] == 300 and run["sim_time_s"] == pytest.approx(30.0)
+        mine = pc.field("run") == run["run_id"]
+        assert agents.filter(mine).num_rows == run["agent_steps"]
+        assert pairs.filter(mine).num_rows == run["pairs_scored"]
+        assert json.loads(run["params"])  # resolved scenario parameters are recorded
+        kinds = json.loads(run["agents_by_kind"])
+        assert EXPECTED_KINDS[run["scenario"]] <= set(kinds)
+
+
+def test_other_readers_agree(dataset):
+    """DuckDB and polars read the same dataset with hive partitioning."""
+    arrow_rows = read_table(dataset, "pairs").num_rows
+    glob = str(dataset / "pairs" / "**" / "*.parquet")
+    n_duck = duckdb.connect().execute(
+        f"select count(*) from read_parquet('{glob}', hive_partitioning=true)"
+    )
+    assert n_duck.fetchone()[0] == arrow_rows
+    n_polars = pl.scan_parquet(glob, hive_partitioning=True).select(pl.len()).collect().item()
+    assert n_polars == arrow_rows
+
+
+def _sorted_pairs(root):
+    frame = read_table(root, "pairs").drop_columns(["run"]).to_pandas()
+    for col in ("scenario", "ego_id", "other_id", "ego_kind", "other_kind"):
+        frame[col] = frame[col].astype(str)
+    return frame.sort_values(["step", "ego_id", "other_id"]).reset_index(drop=True)
+
+
+def test_same_seed_same_pairs(tmp_path):
+    for name in ("a", "b"):
+        risknet(
+            "run",
+            "intersection",
+            "--duration",
+            20,
+            "--seed",
+            7,
+            "--out",
+            tmp_path / name,
+            "--no-progress",
+        )
+    a, b = _sorted_pairs(tmp_path / "a"), _sorted_pairs(tmp_path / "b")
+    assert len(a) > 1000
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+    risknet(
+        "run",
+        "intersection",
+        "--duration",
+        20,
+        "--seed",
+        8,
+        "--out",
+        tmp_path / "c",
+        "--no-progress",
+    )
+    c = _sorted_pairs(tmp_path / "c")
+    assert not (len(c) == len(a) and c.equals(a))
+
+
+def test_sigkill_leaves_a_readable_dataset(tmp_path):
+    root = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bridge.cli",
+            "run",
+            "highway",
+            "--duration",
+            "600",
+            "--out",
+            str(root),
+            "--no-progress",
+            "--flush-steps",
+            "10",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        parts_dir = root / "pairs" / "scenario=highway"
+        while time.monotonic() < deadline:
+            if len(list(parts_dir.glob("run=*/part-*.parquet"))) >= 2:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.2)
+        else:
+            pytest.fail("no finished part files within 120 s")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    for table in ("agents", "pairs"):
+        data = read_table(root, table)
+        assert data.num_rows > 0
+        glob = str(root / table / "**" / "*.parquet")
+        assert (
+            duckdb.connect().execute(f"select count(*) from read_parquet('{glob}')").fetchone()[0]
+            == data.num_rows
+        )
+    runs = pq.read_table(root / "runs.parquet").to_pylist()
+    assert [r["status"] for r in runs] == ["running"]  # the row says it did not complete
+    assert runs[0]["finished_at"] is None
+
+
+def test_sumo_args_reach_sumo(tmp_path):
+    fcd = tmp_path / "fcd.xml"
+    risknet(
+        "run",
+        "roundabout",
+        "--duration",
+        5,
+        "--out",
+        tmp_path / "d",
+        "--no-progress",
+        "--sumo-args",
+        f"--fcd-output {fcd}",
+    )
+    assert fcd.exists() and "<timestep" in fcd.read_text()
