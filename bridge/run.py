@@ -109,10 +109,20 @@ class _TopPairs:
         values = scores.measures["field"]
         if values.size == 0:
             return
-        k = min(values.size, 2 * self.keep)
-        top = np.argpartition(-values, k - 1)[:k]
+        # Only pairs above the current k-th best can enter: usually none, so
+        # the per-pair bookkeeping below runs on a handful of rows at most.
+        if len(self.best) >= self.keep:
+            floor = sorted(t.field for t in self.best.values())[-self.keep]
+            candidates = np.flatnonzero(values > floor)
+        else:
+            candidates = np.arange(values.size)
+        if candidates.size == 0:
+            return
+        if candidates.size > 2 * self.keep:
+            top = np.argpartition(-values[candidates], 2 * self.keep - 1)[: 2 * self.keep]
+            candidates = candidates[top]
         frame, pairs = scores.frame, scores.pairs
-        for idx in top[np.argsort(-values[top])]:
+        for idx in candidates[np.argsort(-values[candidates])]:
             i, j = int(pairs.i[idx]), int(pairs.j[idx])
             ego, other = str(frame.agent_id[i]), str(frame.agent_id[j])
             key = (min(ego, other), max(ego, other))

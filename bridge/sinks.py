@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -27,10 +28,11 @@ from bridge.stepper import StepState
 from bridge.tables import (
     AGENTS_SCHEMA,
     COLLISIONS_SCHEMA,
-    agents_table,
-    collisions_table,
+    agents_columns,
+    build_table,
+    collisions_columns,
+    pairs_columns,
     pairs_schema,
-    pairs_table,
 )
 from risknet.frame import PairScores
 from risknet.measures import COLUMNS
@@ -64,7 +66,7 @@ class PartWriter:
         self.flush_rows = flush_rows
         self.flush_steps = flush_steps
         self.row_groups_per_part = row_groups_per_part
-        self._buffer: list[pa.Table] = []
+        self._buffer: list[dict[str, np.ndarray]] = []
         self._buffered_rows = 0
         self._writer: pq.ParquetWriter | None = None
         self._part = 0
@@ -76,16 +78,17 @@ class PartWriter:
         name = f"part-{self._part:05d}.parquet"
         return self.folder / f".{name}.tmp", self.folder / name
 
-    def append(self, table: pa.Table) -> None:
-        self._buffer.append(table)
-        self._buffered_rows += table.num_rows
+    def append(self, columns: dict[str, np.ndarray]) -> None:
+        """Buffer one step's columns (numpy); Arrow conversion happens per flush."""
+        self._buffer.append(columns)
+        self._buffered_rows += len(columns["step"])
         if self._buffered_rows >= self.flush_rows or len(self._buffer) >= self.flush_steps:
             self.flush()
 
     def flush(self) -> None:
         if not self._buffer:
             return
-        table = pa.concat_tables(self._buffer)
+        table = build_table(self._buffer, self.schema)
         self._buffer, self._buffered_rows = [], 0
         if table.num_rows == 0:
             return
@@ -145,10 +148,10 @@ class ParquetSink:
         self._closed = False
 
     def write(self, state: StepState, scores: PairScores) -> None:
-        self.writers["agents"].append(agents_table(scores))
-        self.writers["pairs"].append(pairs_table(scores))
+        self.writers["agents"].append(agents_columns(scores))
+        self.writers["pairs"].append(pairs_columns(scores))
         if state.collisions:
-            self.writers["collisions"].append(collisions_table(state.collisions))
+            self.writers["collisions"].append(collisions_columns(state.collisions))
 
     def close(self, status: str = "completed") -> None:
         if self._closed:

@@ -6,7 +6,7 @@ Columns (``scenario`` and ``run`` are hive partition keys, not columns):
   columns, lane, lane_pos, speed_limit, and ``field_total``, the ego's sum of
   the field over its pairs (eq. 11).
 - ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
-  float64 column per registered measure column (``field``, ``energy``,
+  float32 column per registered measure column (``field``, ``energy``,
   ``alpha_lon``, ``alpha_lat``, ``distance``, ``theta``, ...), in registry order.
 - ``collisions``: SUMO's collisions, on the step each one starts.
 
@@ -24,7 +24,6 @@ import pyarrow as pa
 from risknet.frame import KIND_LABELS, PairScores
 
 _DICT = pa.dictionary(pa.int32(), pa.string())
-_KIND_DICTIONARY = pa.array(KIND_LABELS, type=pa.string())
 
 AGENT_FLOAT_COLUMNS = (
     "x", "y", "vx", "vy", "heading", "speed", "accel", "length", "width", "mass",
@@ -70,61 +69,96 @@ def pairs_schema(measure_columns: Iterable[str]) -> pa.Schema:
             ("other_id", _DICT),
             ("ego_kind", _DICT),
             ("other_kind", _DICT),
-            *[(name, pa.float64()) for name in measure_columns],
+            # float32: 7 significant digits are plenty for risk values and halve
+            # the size of the largest table.
+            *[(name, pa.float32()) for name in measure_columns],
         ]
     )
 
 
-def _strings(values: np.ndarray) -> pa.Array:
-    return pa.array(values.tolist(), type=pa.string())
+def _is_dictionary(field: pa.Field) -> bool:
+    return pa.types.is_dictionary(field.type)
 
 
-def _dict_from_indices(indices: np.ndarray, dictionary: pa.Array) -> pa.DictionaryArray:
-    return pa.DictionaryArray.from_arrays(pa.array(indices, type=pa.int32()), dictionary)
+def build_table(chunks: list[dict[str, np.ndarray]], schema: pa.Schema) -> pa.Table:
+    """Concatenate per-step column chunks (numpy) into one Arrow table of ``schema``.
+
+    Sinks keep plain numpy chunks per step and convert once per flush: the
+    Arrow conversion and the dictionary encoding of ids cost far more per call
+    than per row, so doing them once for hundreds of steps is what keeps the
+    sink cheap next to SUMO.
+    """
+    columns = []
+    for field in schema:
+        values = np.concatenate([chunk[field.name] for chunk in chunks]) if chunks else []
+        if _is_dictionary(field):
+            array = pa.array(values, type=pa.string()).dictionary_encode()
+            if array.type != field.type:
+                array = array.cast(field.type)
+        else:
+            array = pa.array(values, type=field.type)
+        columns.append(array)
+    return pa.Table.from_arrays(columns, schema=schema)
 
 
-def _encode(values: np.ndarray) -> pa.DictionaryArray:
-    return pa.array(values.tolist(), type=pa.string()).dictionary_encode()
+_KIND_NAMES = np.array(KIND_LABELS, dtype=object)
 
 
-def agents_table(scores: PairScores) -> pa.Table:
+def agents_columns(scores: PairScores) -> dict[str, np.ndarray]:
+    """The step's agents as numpy columns of AGENTS_SCHEMA (cheap: no Arrow yet)."""
     frame = scores.frame
     n = frame.n
     columns = {
-        "step": pa.array(np.full(n, frame.step, dtype=np.int32)),
-        "time": pa.array(np.full(n, frame.time, dtype=np.float64)),
-        "agent_id": _dict_from_indices(np.arange(n, dtype=np.int32), _strings(frame.agent_id)),
-        "kind": _dict_from_indices(frame.kind.astype(np.int32), _KIND_DICTIONARY),
+        "step": np.full(n, frame.step, dtype=np.int32),
+        "time": np.full(n, frame.time, dtype=np.float64),
+        "agent_id": frame.agent_id,
+        "kind": _KIND_NAMES[frame.kind],
     }
     for name in AGENT_FLOAT_COLUMNS:
-        columns[name] = pa.array(getattr(frame, name))
-    columns["lane"] = _encode(frame.lane)
-    columns["lane_pos"] = pa.array(frame.lane_pos)
-    columns["speed_limit"] = pa.array(frame.speed_limit)
-    columns["field_total"] = pa.array(scores.ego_totals("field"))
-    return pa.Table.from_pydict(columns, schema=AGENTS_SCHEMA)
+        columns[name] = getattr(frame, name)
+    columns["lane"] = frame.lane
+    columns["lane_pos"] = frame.lane_pos
+    columns["speed_limit"] = frame.speed_limit
+    columns["field_total"] = scores.ego_totals("field")
+    return columns
+
+
+def pairs_columns(scores: PairScores) -> dict[str, np.ndarray]:
+    """The step's scored pairs as numpy columns of ``pairs_schema(...)``."""
+    frame, pairs = scores.frame, scores.pairs
+    p = pairs.size
+    kinds = _KIND_NAMES[frame.kind]
+    columns = {
+        "step": np.full(p, frame.step, dtype=np.int32),
+        "time": np.full(p, frame.time, dtype=np.float64),
+        "ego_id": frame.agent_id[pairs.i],
+        "other_id": frame.agent_id[pairs.j],
+        "ego_kind": kinds[pairs.i],
+        "other_kind": kinds[pairs.j],
+    }
+    for name, values in scores.measures.items():
+        columns[name] = values.astype(np.float32)
+    return columns
+
+
+def collisions_columns(collisions) -> dict[str, np.ndarray]:
+    names = COLLISIONS_SCHEMA.names
+    return {
+        name: np.array(
+            [getattr(c, name) for c in collisions],
+            dtype=object if COLLISIONS_SCHEMA.field(name).type == pa.string() else None,
+        )
+        for name in names
+    }
+
+
+def agents_table(scores: PairScores) -> pa.Table:
+    return build_table([agents_columns(scores)], AGENTS_SCHEMA)
 
 
 def pairs_table(scores: PairScores) -> pa.Table:
-    frame, pairs = scores.frame, scores.pairs
-    p = pairs.size
-    ids = _strings(frame.agent_id)
-    kind = frame.kind.astype(np.int32)
-    columns = {
-        "step": pa.array(np.full(p, frame.step, dtype=np.int32)),
-        "time": pa.array(np.full(p, frame.time, dtype=np.float64)),
-        "ego_id": _dict_from_indices(pairs.i, ids),
-        "other_id": _dict_from_indices(pairs.j, ids),
-        "ego_kind": _dict_from_indices(kind[pairs.i], _KIND_DICTIONARY),
-        "other_kind": _dict_from_indices(kind[pairs.j], _KIND_DICTIONARY),
-    }
-    for name, values in scores.measures.items():
-        columns[name] = pa.array(values, type=pa.float64())
-    return pa.Table.from_pydict(columns, schema=pairs_schema(scores.measures))
+    return build_table([pairs_columns(scores)], pairs_schema(scores.measures))
 
 
 def collisions_table(collisions) -> pa.Table:
-    names = COLLISIONS_SCHEMA.names
-    return pa.Table.from_pylist(
-        [{k: getattr(c, k) for k in names} for c in collisions], schema=COLLISIONS_SCHEMA
-    )
+    return build_table([collisions_columns(collisions)], COLLISIONS_SCHEMA)
