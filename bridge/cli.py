@@ -116,7 +116,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 # -- run ---------------------------------------------------------------------
 def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
     import sumo_scenarios
-    from bridge.run import RunSpec
+    from bridge.run import RunSpec, new_run_id
     from risknet.config import ConfigError, EngineConfig, load_config
 
     try:
@@ -141,7 +141,7 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
             out=out,
             sumo_args=sumo_args,
             engine=engine,
-            run_id=getattr(args, "run_id", None),
+            run_id=getattr(args, "run_id", None) or new_run_id(scenario, args.seed),
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None

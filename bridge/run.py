@@ -25,16 +25,12 @@ import numpy as np
 import sumo_scenarios
 from bridge.runs import RunRecord, upsert_run
 from bridge.sinks import ParquetSink, Sink
-from bridge.stepper import SumoError, SumoSession, build_sumo_command
+from bridge.stepper import StepState, SumoError, SumoSession, build_sumo_command
 from risknet.config import EngineConfig
 from risknet.engine import score_frame
-from risknet.frame import AgentKind
+from risknet.frame import AgentKind, PairScores
 
 INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs skip it
-
-
-class StepHook(Protocol):
-    def before_step(self, session: SumoSession, step: int) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -56,6 +52,31 @@ class RunSpec:
             raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+class StepHook(Protocol):
+    """Work between steps (event injectors, later external commands and forecasts)."""
+
+    def before_step(self, session: SumoSession, step: int) -> None: ...
+
+    def after_step(self, state: StepState, scores: PairScores) -> None: ...
+
+    def close(self, status: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a sink or hook factory gets to know about the run it serves."""
+
+    run_id: str
+    spec: RunSpec
+    params: dict  # resolved scenario parameters
+    built: sumo_scenarios.BuiltScenario
+    root: Path
+
+
+SinkFactory = Callable[[RunContext], Sink]
+HookFactory = Callable[[RunContext], StepHook]
 
 
 @dataclass
@@ -156,13 +177,15 @@ def _version(package: str) -> str:
 def execute_run(
     spec: RunSpec,
     *,
-    hooks: Sequence[StepHook] = (),
-    extra_sinks: Sequence[Sink] = (),
+    hooks: Sequence[HookFactory] = (),
+    sinks: Sequence[SinkFactory] = (),
     on_step: Callable[[float, int, int], None] | None = None,
     writer_options: dict | None = None,
 ) -> RunSummary:
     """Run one simulation to ``spec.duration`` and return its summary.
 
+    ``hooks`` and ``sinks`` are factories called with the :class:`RunContext`
+    once the scenario is built; the Parquet sink is always first.
     ``on_step(sim_time, agents, pairs)`` is called after each step (progress).
     The run's row in ``runs.parquet`` is kept up to date whatever happens.
     """
@@ -209,11 +232,16 @@ def execute_run(
             with contextlib.suppress(OSError):
                 folder.rmdir()
         raise
-    sinks: list[Sink] = []
+    context = RunContext(run_id=run_id, spec=spec, params=params, built=built, root=root)
+    active_sinks: list[Sink] = []
+    active_hooks: list[StepHook] = []
     try:
-        sinks.append(ParquetSink(root, spec.scenario, run_id, **(writer_options or {})))
-        sinks.extend(extra_sinks)
+        active_sinks.append(ParquetSink(root, spec.scenario, run_id, **(writer_options or {})))
+        active_sinks.extend(factory(context) for factory in sinks)
+        active_hooks.extend(factory(context) for factory in hooks)
     except BaseException:
+        for sink in active_sinks:
+            sink.close("failed")
         session.close()
         raise
     upsert_run(root, record)
@@ -226,14 +254,16 @@ def execute_run(
     try:
         step = 0
         while session.time + 0.5 * session.step_length < spec.duration:
-            for hook in hooks:
+            for hook in active_hooks:
                 hook.before_step(session, step)
             state = session.step()
             step += 1
             t0 = wallclock.perf_counter()
             scores = score_frame(state.frame, spec.engine)
             t1 = wallclock.perf_counter()
-            for sink in sinks:
+            for hook in active_hooks:
+                hook.after_step(state, scores)
+            for sink in active_sinks:
                 sink.write(state, scores)
             sink_time += wallclock.perf_counter() - t1
             engine_time += t1 - t0
@@ -258,7 +288,9 @@ def execute_run(
         sim_time = session.last_time
         session.close()
         t1 = wallclock.perf_counter()
-        for sink in sinks:
+        for hook in active_hooks:
+            hook.close(status)
+        for sink in active_sinks:
             sink.close(status)
         sink_time += wallclock.perf_counter() - t1
         wall = wallclock.perf_counter() - started
@@ -301,4 +333,14 @@ def execute_run(
     )
 
 
-__all__ = ["RunSpec", "RunSummary", "StepHook", "TopPair", "execute_run", "new_run_id"]
+__all__ = [
+    "HookFactory",
+    "RunContext",
+    "RunSpec",
+    "RunSummary",
+    "SinkFactory",
+    "StepHook",
+    "TopPair",
+    "execute_run",
+    "new_run_id",
+]
