@@ -9,16 +9,25 @@ A TOML file has one table per model; every key is optional::
     beta = 1.5
     angle = "velocity"
     k_by_kind = { pedestrian = 1.0, bicycle = 0.8 }
+
+    [rss]
+    response_time_s = 0.5
+
+    [drf]
+    t_la_s = 3.0
 """
 
 from __future__ import annotations
 
 import dataclasses
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from dataclasses import field as default
 from pathlib import Path
 from typing import Any
 
+from risknet.baselines.drf import DRFParams
+from risknet.baselines.rss import RSSParams
 from risknet.field import FieldParams
 from risknet.neighbors import NeighborParams
 
@@ -29,14 +38,16 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class EngineConfig:
-    neighbors: NeighborParams = field(default_factory=NeighborParams)
-    field: FieldParams = field(default_factory=FieldParams)
+    neighbors: NeighborParams = default(default_factory=NeighborParams)
+    field: FieldParams = default(default_factory=FieldParams)
+    rss: RSSParams = default(default_factory=RSSParams)
+    drf: DRFParams = default(default_factory=DRFParams)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-_CLASSES = {"neighbors": NeighborParams, "field": FieldParams}
+_CLASSES = {"neighbors": NeighborParams, "field": FieldParams, "rss": RSSParams, "drf": DRFParams}
 
 
 def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConfig:

@@ -12,8 +12,13 @@ Conventions (the same in simulation, replay and client-supplied frames):
 - ``vx, vy`` [m/s] is the velocity vector, ``speed`` = its norm [m/s];
 - ``length`` along the heading and ``width`` across it [m];
 - ``lane`` is a lane identifier (SUMO lane id in simulation), ``""`` where
-  the agent is on no lane; ``lane_pos`` [m] is the distance along that lane
-  (NaN where unknown);
+  the agent is on no lane; ``lane_pos`` [m] is the distance of the front
+  bumper along that lane, SUMO's convention (NaN where unknown);
+- ``leader_id`` is the agent directly ahead in the same lane or the lane
+  sequence ahead (SUMO's leader in simulation, highD's precedingId in
+  replay), ``""`` for none or unknown; ``leader_gap`` [m] is the bumper-to-bumper
+  gap to it (NaN without a leader). A frame without leader information gets
+  same-lane leaders derived from ``lane``/``lane_pos`` (``risknet.leaders``);
 - ``speed_limit`` [m/s] is the legal limit where the agent is, NaN if none.
 """
 
@@ -107,6 +112,8 @@ class Frame:
     lane: np.ndarray  # str, "" = on no lane
     lane_pos: np.ndarray  # [m] along the lane, NaN = unknown
     speed_limit: np.ndarray  # [m/s], NaN = none
+    leader_id: np.ndarray  # str, "" = no leader known
+    leader_gap: np.ndarray  # [m] bumper to bumper, NaN = no leader
 
     @property
     def n(self) -> int:
@@ -136,12 +143,14 @@ class Frame:
         speed_limit=None,
         vx=None,
         vy=None,
+        leader_id=None,
+        leader_gap=None,
     ) -> Frame:
         """Build a frame from positions, heading and speed; fills what can be derived.
 
         The velocity vector defaults to ``speed`` along ``heading``; mass
         defaults to the kind's typical mass; accel to 0; lane to "" and the
-        lane position and speed limit to NaN (unknown).
+        lane position and speed limit to NaN (unknown); leader to none.
         """
         agent_id = np.asarray(agent_id, dtype=object)
         n = agent_id.shape[0]
@@ -172,6 +181,10 @@ class Frame:
             lane=np.full(n, "", dtype=object) if lane is None else np.asarray(lane, dtype=object),
             lane_pos=floats(lane_pos, np.nan),
             speed_limit=floats(speed_limit, np.nan),
+            leader_id=np.full(n, "", dtype=object)
+            if leader_id is None
+            else np.asarray(leader_id, dtype=object),
+            leader_gap=floats(leader_gap, np.nan),
         )
 
     def validate(self) -> None:
@@ -201,7 +214,7 @@ class Frame:
                 raise ValueError(
                     f"Frame.{name} is not finite for agent {self.agent_id[first]!r}: {arr[first]}"
                 )
-        for name in ("lane_pos", "speed_limit"):
+        for name in ("lane_pos", "speed_limit", "leader_gap"):
             if getattr(self, name).dtype != np.float64:
                 raise ValueError(f"Frame.{name} must be float64")
         if (self.speed < 0).any():

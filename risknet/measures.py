@@ -66,3 +66,7 @@ register(
         compute=lambda frame, pairs, config: interaction_field(frame, pairs, config.field),
     )
 )
+
+# The baselines register themselves on import; importing them here makes the
+# registry complete for anyone who imports it.
+import risknet.baselines  # noqa: E402, F401

@@ -182,3 +182,40 @@ def test_sumo_args_reach_sumo(tmp_path):
         f"--fcd-output {fcd}",
     )
     assert fcd.exists() and "<timestep" in fcd.read_text()
+
+
+def test_pairs_table_has_every_registered_measure(dataset):
+    from risknet.measures import COLUMNS
+
+    names = set(read_table(dataset, "pairs").schema.names)
+    assert set(COLUMNS) <= names
+
+
+def test_lane_ttc_agrees_with_2d_ttc_on_a_straight_lane(dataset):
+    """For followers and leaders driving straight in one lane, 1-D and 2-D TTC agree."""
+    pairs = read_table(dataset, "pairs").filter(pc.field("scenario") == "highway").to_pandas()
+    agents = read_table(dataset, "agents").filter(pc.field("scenario") == "highway")
+    agents = agents.select(["step", "agent_id", "lane", "heading"]).to_pandas()
+    for frame in (pairs, agents):
+        for col in frame.columns:
+            if str(frame[col].dtype) == "category":
+                frame[col] = frame[col].astype(str)
+    merged = pairs.merge(
+        agents.rename(columns={"agent_id": "ego_id", "lane": "ego_lane", "heading": "ego_h"}),
+        on=["step", "ego_id"],
+    ).merge(
+        agents.rename(columns={"agent_id": "other_id", "lane": "other_lane", "heading": "other_h"}),
+        on=["step", "other_id"],
+    )
+    # Both on the same lane of the straight motorway, neither changing lanes
+    # (headings equal within 1 mrad), closing within 20 s (beyond that a
+    # 1 mrad heading difference drifts the boxes apart laterally in 2-D).
+    straight = merged[
+        np.isfinite(merged.ttc)
+        & (merged.ttc < 20.0)
+        & (merged.ego_lane == merged.other_lane)
+        & (np.abs(merged.ego_h - merged.other_h) < 1e-3)
+    ]
+    assert len(straight) >= 10
+    relative = np.abs(straight.ttc_2d - straight.ttc) / straight.ttc
+    assert relative.max() < 0.05

@@ -1,0 +1,19 @@
+"""Classic risk measures beside the RiskNet field, each registered in ``risknet.measures``.
+
+- ``lane``: TTC, THW and DRAC for follower/leader pairs, 1-D along the lane,
+  as SUMO's SSM device defines them;
+- ``ttc2d``: 2-D time to collision of the two oriented boxes;
+- ``rss``: RSS safe distances and margins (ad-rss-lib formulas);
+- ``drf``: Kolekar et al.'s driver's risk field, the paper's "NC Field".
+
+The import order below is the column order of the ``pairs`` table.
+"""
+
+# isort: off
+from risknet.baselines import lane, ttc2d, rss, drf
+
+# isort: on
+from risknet.baselines.drf import DRFParams
+from risknet.baselines.rss import RSSParams
+
+__all__ = ["DRFParams", "RSSParams", "drf", "lane", "rss", "ttc2d"]

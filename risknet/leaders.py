@@ -1,0 +1,91 @@
+"""Leader-follower relations of a Frame, and which scored pairs are such relations.
+
+The lane-based measures (TTC like SUMO's SSM device, THW, DRAC) are defined
+only between a follower and its leader. The relation comes from the Frame's
+lane information, not from guessing by angle:
+
+- where the Frame carries ``leader_id``/``leader_gap`` (SUMO's leader across
+  the lane sequence ahead, or a dataset's preceding vehicle), those are used;
+- otherwise the leader is the nearest agent ahead on the same lane, by
+  ``lane_pos`` (front bumper along the lane), and the gap is
+  ``lane_pos[leader] - length[leader] - lane_pos[follower]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from risknet.frame import AgentKind, Frame, PairIndex
+
+
+@dataclass(frozen=True, eq=False)
+class Leaders:
+    """Per agent: index of its leader in the Frame (-1 = none) and the bumper gap [m]."""
+
+    index: np.ndarray  # int64 [N]
+    gap: np.ndarray  # float64 [N], NaN without a leader
+
+
+def _from_ids(frame: Frame) -> Leaders:
+    ids = frame.agent_id.astype(str)
+    wanted = frame.leader_id.astype(str)
+    order = np.argsort(ids, kind="stable")
+    pos = np.searchsorted(ids[order], wanted)
+    pos = np.clip(pos, 0, max(frame.n - 1, 0))
+    index = order[pos] if frame.n else np.empty(0, dtype=np.int64)
+    found = (wanted != "") & (ids[index] == wanted) if frame.n else np.empty(0, dtype=bool)
+    index = np.where(found, index, -1).astype(np.int64)
+    gap = np.where(found, frame.leader_gap, np.nan)
+    return Leaders(index=index, gap=gap)
+
+
+def _same_lane(frame: Frame) -> Leaders:
+    n = frame.n
+    index = np.full(n, -1, dtype=np.int64)
+    gap = np.full(n, np.nan)
+    on_lane = (
+        (frame.lane != "") & np.isfinite(frame.lane_pos) & (frame.kind != AgentKind.PEDESTRIAN)
+    )
+    rows = np.flatnonzero(on_lane)
+    if rows.size < 2:
+        return Leaders(index, gap)
+    lanes = frame.lane[rows].astype(str)
+    order = np.lexsort((frame.lane_pos[rows], lanes))
+    sorted_rows = rows[order]
+    same = lanes[order][1:] == lanes[order][:-1]
+    follower, leader = sorted_rows[:-1][same], sorted_rows[1:][same]
+    index[follower] = leader
+    gap[follower] = frame.lane_pos[leader] - frame.length[leader] - frame.lane_pos[follower]
+    return Leaders(index, gap)
+
+
+def leaders(frame: Frame) -> Leaders:
+    """The leader of every agent (given in the Frame, or derived from lanes)."""
+    if frame.n and (frame.leader_id != "").any():
+        return _from_ids(frame)
+    return _same_lane(frame)
+
+
+@dataclass(frozen=True, eq=False)
+class FollowingPairs:
+    """For each scored pair: is it a follower/leader pair, who follows, the gap."""
+
+    mask: np.ndarray  # bool [P]
+    follower: np.ndarray  # int64 [P] index into the Frame (valid where mask)
+    leader: np.ndarray  # int64 [P]
+    gap: np.ndarray  # float64 [P], NaN where not a following pair
+
+
+def following_pairs(frame: Frame, pairs: PairIndex, lead: Leaders | None = None) -> FollowingPairs:
+    """Mark the pairs (in either order) where one agent is the other's leader."""
+    lead = lead or leaders(frame)
+    i, j = pairs.i.astype(np.int64), pairs.j.astype(np.int64)
+    i_follows = lead.index[i] == j
+    j_follows = lead.index[j] == i
+    mask = i_follows | j_follows
+    follower = np.where(i_follows, i, j)
+    leader = np.where(i_follows, j, i)
+    gap = np.where(mask, lead.gap[follower], np.nan)
+    return FollowingPairs(mask=mask, follower=follower, leader=leader, gap=gap)
