@@ -40,7 +40,10 @@ VEHICLE_VARS = (
     tc.VAR_ACCELERATION,
     tc.VAR_LANE_ID,
     tc.VAR_LANEPOSITION,
+    tc.VAR_LEADER,
 )
+# SUMO's leader search looks this far ahead [m]; beyond it a vehicle has no leader.
+LEADER_LOOKAHEAD_M = 200.0
 PERSON_VARS = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ANGLE, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION)
 
 # SUMO vehicle classes -> our agent kinds. Anything unlisted counts as a car.
@@ -196,8 +199,8 @@ class SumoSession:
         self._open = False
         self._step = 0
         self._dt = float("nan")
-        # Per-agent constants, read once at departure: kind, length, width.
-        self._static: dict[str, tuple[int, float, float]] = {}
+        # Per-agent constants, read once at departure: kind, length, width, minGap.
+        self._static: dict[str, tuple[int, float, float, float]] = {}
         self._lane_limit: dict[str, float] = {}
         self._person_speed: dict[str, float] = {}
         self._colliding: set[tuple[str, str]] = set()
@@ -269,9 +272,16 @@ class SumoSession:
     def _track_departures_and_arrivals(self) -> None:
         lib = self._libsumo
         for vid in lib.simulation.getDepartedIDList():
-            lib.vehicle.subscribe(vid, VEHICLE_VARS)
+            lib.vehicle.subscribe(
+                vid, VEHICLE_VARS, parameters={tc.VAR_LEADER: LEADER_LOOKAHEAD_M}
+            )
             kind = kind_of_vclass(lib.vehicle.getVehicleClass(vid))
-            self._static[vid] = (int(kind), lib.vehicle.getLength(vid), lib.vehicle.getWidth(vid))
+            self._static[vid] = (
+                int(kind),
+                lib.vehicle.getLength(vid),
+                lib.vehicle.getWidth(vid),
+                lib.vehicle.getMinGap(vid),
+            )
             self.departed_by_kind[int(kind)] += 1
         for pid in lib.simulation.getDepartedPersonIDList():
             lib.person.subscribe(pid, PERSON_VARS)
@@ -279,6 +289,7 @@ class SumoSession:
                 int(AgentKind.PEDESTRIAN),
                 lib.person.getLength(pid),
                 lib.person.getWidth(pid),
+                0.0,
             )
             self.departed_by_kind[int(AgentKind.PEDESTRIAN)] += 1
         for vid in lib.simulation.getArrivedIDList():
@@ -308,10 +319,18 @@ class SumoSession:
         angle = np.array([r[tc.VAR_ANGLE] for r in records], dtype=np.float64)
         lanes = [r[tc.VAR_LANE_ID] for r in records]
         lane_pos = np.array([r[tc.VAR_LANEPOSITION] for r in records], dtype=np.float64)
-        static = np.array([self._static[a] for a in ids], dtype=np.float64).reshape(n, 3)
+        static = np.array([self._static[a] for a in ids], dtype=np.float64).reshape(n, 4)
         accel = np.zeros(n, dtype=np.float64)
+        leader_id = np.full(n, "", dtype=object)
+        leader_gap = np.full(n, math.nan, dtype=np.float64)
         if nv:
             accel[:nv] = [r[tc.VAR_ACCELERATION] for r in vehicles.values()]
+            # SUMO measures the leader distance from the front bumper + minGap.
+            leaders = [r[tc.VAR_LEADER] for r in vehicles.values()]
+            leader_id[:nv] = [lead for lead, _ in leaders]
+            dist = np.array([d for _, d in leaders], dtype=np.float64)
+            has = leader_id[:nv] != ""
+            leader_gap[:nv] = np.where(has, dist + static[:nv, 3], math.nan)
         if n > nv:
             # SUMO has no acceleration for persons: difference the speed.
             prev = np.array(
@@ -349,6 +368,8 @@ class SumoSession:
             lane=np.array(lanes, dtype=object),
             lane_pos=lane_pos,
             speed_limit=speed_limit,
+            leader_id=leader_id,
+            leader_gap=leader_gap,
         )
 
     def _collisions(self, time: float) -> tuple[Collision, ...]:

@@ -3,7 +3,7 @@
 Columns (``scenario`` and ``run`` are hive partition keys, not columns):
 
 - ``agents``: step, time, agent_id, kind (name), the Frame's kinematic
-  columns, lane, lane_pos, speed_limit, and ``field_total``, the ego's sum of
+  columns, lane, lane_pos, speed_limit, leader_id, leader_gap, and ``field_total``, the ego's sum of
   the field over its pairs (eq. 11).
 - ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
   float32 column per registered measure column (``field``, ``energy``,
@@ -39,6 +39,8 @@ AGENTS_SCHEMA = pa.schema(
         ("lane", _DICT),
         ("lane_pos", pa.float64()),
         ("speed_limit", pa.float64()),
+        ("leader_id", _DICT),
+        ("leader_gap", pa.float64()),
         ("field_total", pa.float64()),
     ]
 )
@@ -119,6 +121,8 @@ def agents_columns(scores: PairScores) -> dict[str, np.ndarray]:
     columns["lane"] = frame.lane
     columns["lane_pos"] = frame.lane_pos
     columns["speed_limit"] = frame.speed_limit
+    columns["leader_id"] = frame.leader_id
+    columns["leader_gap"] = frame.leader_gap
     columns["field_total"] = scores.ego_totals("field")
     return columns
 
