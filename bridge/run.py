@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 
 import sumo_scenarios
+from bridge.encounters import write_encounters
 from bridge.runs import RunRecord, upsert_run
 from bridge.sinks import ParquetSink, Sink
 from bridge.stepper import StepState, SumoError, SumoSession, build_sumo_command
@@ -292,6 +293,9 @@ def execute_run(
             hook.close(status)
         for sink in active_sinks:
             sink.close(status)
+        if status == "completed":
+            # PET needs whole trajectories: computed once the run's data is on disk.
+            record.encounters = write_encounters(root, spec.scenario, run_id, spec.step_length)
         sink_time += wallclock.perf_counter() - t1
         wall = wallclock.perf_counter() - started
         by_kind = {

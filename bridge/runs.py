@@ -44,6 +44,7 @@ class RunRecord:
     agent_steps: int | None = None
     pairs_scored: int | None = None
     collisions: int | None = None
+    encounters: int | None = None  # rows of the run's encounters table
     teleports: int | None = None
     max_field: float | None = None
     error: str | None = None
@@ -74,6 +75,7 @@ RUNS_SCHEMA = pa.schema(
         ("agent_steps", pa.int64()),
         ("pairs_scored", pa.int64()),
         ("collisions", pa.int64()),
+        ("encounters", pa.int64()),
         ("teleports", pa.int64()),
         ("max_field", pa.float64()),
         ("error", pa.string()),

@@ -74,6 +74,28 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConf
     return EngineConfig(**parts)
 
 
+def with_overrides(config: EngineConfig, items: list[str]) -> EngineConfig:
+    """Apply ``SECTION.KEY=VALUE`` overrides; VALUE is a TOML value (``1.5``, ``"velocity"``)."""
+    data = config.to_dict()
+    for item in items:
+        target, sep, raw = item.partition("=")
+        section, dot, key = target.strip().partition(".")
+        if not sep or not dot or not key:
+            raise ConfigError(f"--set expects SECTION.KEY=VALUE, got {item!r}")
+        if section not in data:
+            raise ConfigError(f"--set {item}: unknown section {section!r}; known: {sorted(data)}")
+        if key not in data[section]:
+            raise ConfigError(
+                f"--set {item}: unknown key {key!r} in [{section}]; known: {sorted(data[section])}"
+            )
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()  # a bare word is taken as a string
+        data[section][key] = value
+    return config_from_dict(data, source="--set")
+
+
 def load_config(path: str | Path) -> EngineConfig:
     path = Path(path)
     try:

@@ -203,3 +203,29 @@ def test_all_measures_on_random_frames_are_finite_or_documented_inf():
         if name in ("ttc", "thw", "drac"):
             continue  # NaN off follower pairs, by definition
         assert not np.isnan(values).any(), name
+
+
+def test_ttc_2d_prefilter_changes_no_result():
+    """The circumscribed-circle shortcut only skips pairs whose full test gives +inf."""
+    from risknet.baselines.ttc2d import _first_hit, box_corners, boxes_overlap, ttc_2d
+
+    rng = np.random.default_rng(11)
+    n = 200
+    frame = Frame.from_kinematics(
+        step=0, time=0.0, agent_id=[f"a{k}" for k in range(n)], kind=np.zeros(n, np.int8),
+        x=rng.uniform(0, 150, n), y=rng.uniform(0, 30, n), heading=rng.uniform(-np.pi, np.pi, n),
+        speed=rng.uniform(0, 30, n), length=rng.uniform(0.3, 15, n), width=rng.uniform(0.3, 2.6, n),
+    )
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    off = i != j
+    pairs = PairIndex(i[off].astype(np.int32), j[off].astype(np.int32))
+    fast = ttc_2d(frame, pairs)["ttc_2d"]
+    bi = box_corners(frame.x[pairs.i], frame.y[pairs.i], frame.heading[pairs.i],
+                     frame.length[pairs.i], frame.width[pairs.i])
+    bj = box_corners(frame.x[pairs.j], frame.y[pairs.j], frame.heading[pairs.j],
+                     frame.length[pairs.j], frame.width[pairs.j])
+    rel = np.stack([frame.vx[pairs.i] - frame.vx[pairs.j], frame.vy[pairs.i] - frame.vy[pairs.j]], -1)
+    full = np.minimum(_first_hit(bi, rel, bj), _first_hit(bj, -rel, bi))
+    full = np.where(boxes_overlap(bi, bj), 0.0, full)
+    assert np.isfinite(full).sum() > 100  # the fixture has real conflicts
+    np.testing.assert_array_equal(fast, full)

@@ -69,6 +69,21 @@ def test_runs_table_matches_the_data(dataset):
         assert EXPECTED_KINDS[run["scenario"]] <= set(kinds)
 
 
+def test_encounters_table(dataset):
+    encounters = read_table(dataset, "encounters").to_pandas()
+    runs = pq.read_table(dataset / "runs.parquet").to_pylist()
+    assert len(encounters) == sum(r["encounters"] for r in runs) > 0
+    assert set(encounters.scenario.astype(str)) == set(EXPECTED_KINDS)
+    assert (encounters.end_time >= encounters.start_time).all()
+    assert (encounters.agent_a.astype(str) < encounters.agent_b.astype(str)).all()
+    pet = encounters.pet.dropna()
+    assert len(pet) > 0 and pet.between(0.0, 10.0).all()
+    # The encounter's extremes come from its pairs rows.
+    assert encounters.max_field.max() == pytest.approx(
+        read_table(dataset, "pairs").column("field").to_numpy().max()
+    )
+
+
 def test_other_readers_agree(dataset):
     """DuckDB and polars read the same dataset with hive partitioning."""
     arrow_rows = read_table(dataset, "pairs").num_rows

@@ -34,10 +34,10 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     overlap = np.ones(a.shape[0], dtype=bool)
     for box in (a, b):
         for k in range(2):  # two edge normals per rectangle
-            edge = box[:, k + 1] - box[:, k]
-            axis = np.stack([-edge[:, 1], edge[:, 0]], axis=-1)
-            pa = np.einsum("pcd,pd->pc", a, axis)
-            pb = np.einsum("pcd,pd->pc", b, axis)
+            nx = -(box[:, k + 1, 1] - box[:, k, 1])[:, None]
+            ny = (box[:, k + 1, 0] - box[:, k, 0])[:, None]
+            pa = a[:, :, 0] * nx + a[:, :, 1] * ny
+            pb = b[:, :, 0] * nx + b[:, :, 1] * ny
             separated = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
             overlap &= ~separated
     return overlap
@@ -69,14 +69,33 @@ def _first_hit(corners: np.ndarray, velocity: np.ndarray, box: np.ndarray) -> np
 
 def ttc_2d(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.ndarray]:
     i, j = pairs.i, pairs.j
+    result = np.full(pairs.size, np.inf)
     if pairs.size == 0:
-        return {"ttc_2d": np.empty(0)}
-    box_i = box_corners(frame.x[i], frame.y[i], frame.heading[i], frame.length[i], frame.width[i])
-    box_j = box_corners(frame.x[j], frame.y[j], frame.heading[j], frame.length[j], frame.width[j])
-    rel = np.stack([frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j]], axis=-1)
+        return {"ttc_2d": result}
+    # Most pairs can never touch: their circumscribed circles stay apart at
+    # constant velocity. Only the rest get the 32 ray/edge tests.
+    reach = 0.5 * (
+        np.hypot(frame.length[i], frame.width[i]) + np.hypot(frame.length[j], frame.width[j])
+    )
+    dx, dy = frame.x[j] - frame.x[i], frame.y[j] - frame.y[i]
+    wx, wy = frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j]
+    w2 = wx * wx + wy * wy
+    t_closest = np.maximum(0.0, (dx * wx + dy * wy) / np.where(w2 > 0, w2, 1.0))
+    miss = np.hypot(dx - wx * t_closest, dy - wy * t_closest)
+    k = np.flatnonzero(miss <= reach)
+    if k.size == 0:
+        return {"ttc_2d": result}
+    ik, jk = i[k], j[k]
+    box_i = box_corners(
+        frame.x[ik], frame.y[ik], frame.heading[ik], frame.length[ik], frame.width[ik]
+    )
+    box_j = box_corners(
+        frame.x[jk], frame.y[jk], frame.heading[jk], frame.length[jk], frame.width[jk]
+    )
+    rel = np.stack([wx[k], wy[k]], axis=-1)
     t = np.minimum(_first_hit(box_i, rel, box_j), _first_hit(box_j, -rel, box_i))
-    t = np.where(boxes_overlap(box_i, box_j), 0.0, t)
-    return {"ttc_2d": t}
+    result[k] = np.where(boxes_overlap(box_i, box_j), 0.0, t)
+    return {"ttc_2d": result}
 
 
 register(
