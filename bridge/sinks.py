@@ -17,6 +17,7 @@ written as one row group per flush (few, large row groups; zstd).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -28,10 +29,12 @@ from bridge.stepper import StepState
 from bridge.tables import (
     AGENTS_SCHEMA,
     COLLISIONS_SCHEMA,
-    agents_columns,
+    KIND_DICTIONARY,
+    Vocabulary,
     build_table,
+    coded_agents_columns,
+    coded_pairs_columns,
     collisions_columns,
-    pairs_columns,
     pairs_schema,
 )
 from risknet.frame import PairScores
@@ -60,8 +63,10 @@ class PartWriter:
         flush_rows: int = 250_000,
         flush_steps: int = 200,
         row_groups_per_part: int = 4,
+        dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
     ) -> None:
         self.folder = folder
+        self.dictionaries = dictionaries or dict
         self.schema = schema
         self.flush_rows = flush_rows
         self.flush_steps = flush_steps
@@ -88,7 +93,7 @@ class PartWriter:
     def flush(self) -> None:
         if not self._buffer:
             return
-        table = build_table(self._buffer, self.schema)
+        table = build_table(self._buffer, self.schema, self.dictionaries())
         self._buffer, self._buffered_rows = [], 0
         if table.num_rows == 0:
             return
@@ -139,17 +144,37 @@ class ParquetSink:
         for table in TABLES:
             if partition_dir(self.root, table, scenario, run_id).exists():
                 raise FileExistsError(f"run {run_id} already has data under {self.root / table}")
+        self._ids, self._lanes = Vocabulary(), Vocabulary()
+        coded = {
+            "agents": lambda: {
+                "agent_id": self._ids.dictionary(),
+                "leader_id": self._ids.dictionary(),
+                "kind": KIND_DICTIONARY,
+                "lane": self._lanes.dictionary(),
+            },
+            "pairs": lambda: {
+                "ego_id": self._ids.dictionary(),
+                "other_id": self._ids.dictionary(),
+                "ego_kind": KIND_DICTIONARY,
+                "other_kind": KIND_DICTIONARY,
+            },
+            "collisions": dict,
+        }
         self.writers = {
             table: PartWriter(
-                partition_dir(self.root, table, scenario, run_id), schema, **writer_options
+                partition_dir(self.root, table, scenario, run_id),
+                schema,
+                dictionaries=coded[table],
+                **writer_options,
             )
             for table, schema in schemas.items()
         }
         self._closed = False
 
     def write(self, state: StepState, scores: PairScores) -> None:
-        self.writers["agents"].append(agents_columns(scores))
-        self.writers["pairs"].append(pairs_columns(scores))
+        agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
+        self.writers["agents"].append(agents)
+        self.writers["pairs"].append(coded_pairs_columns(scores, id_codes))
         if state.collisions:
             self.writers["collisions"].append(collisions_columns(state.collisions))
 

@@ -7,7 +7,7 @@ Columns (``scenario`` and ``run`` are hive partition keys, not columns):
   the field over its pairs (eq. 11).
 - ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
   float32 column per registered measure column (``field``, ``energy``,
-  ``alpha_lon``, ``alpha_lat``, ``distance``, ``theta``, ...), in registry order.
+  ``alpha_lon``, ``alpha_lat``, ``distance``, ``ttc``, ...), in registry order.
 - ``collisions``: SUMO's collisions, on the step each one starts.
 
 Ids, kinds and lanes are dictionary-encoded strings: few distinct values,
@@ -58,6 +58,8 @@ COLLISIONS_SCHEMA = pa.schema(
         ("type", pa.string()),
         ("lane", pa.string()),
         ("pos", pa.float64()),
+        # the injected event that caused it, null if none (bridge.events.injector)
+        ("event_id", pa.string()),
     ]
 )
 
@@ -82,18 +84,52 @@ def _is_dictionary(field: pa.Field) -> bool:
     return pa.types.is_dictionary(field.type)
 
 
-def build_table(chunks: list[dict[str, np.ndarray]], schema: pa.Schema) -> pa.Table:
+class Vocabulary:
+    """Stable int32 codes for the strings one writer sees (agent ids, lanes).
+
+    A sink codes each step's N ids once (one dict lookup per agent) and the
+    pairs' ego/other columns become integer gathers; the Arrow dictionary
+    array is built once per flush from the codes and this vocabulary.
+    """
+
+    def __init__(self) -> None:
+        self._index: dict[str, int] = {}
+
+    def codes(self, values: np.ndarray) -> np.ndarray:
+        index = self._index
+        # setdefault: a new word gets the next code, len() taken before insertion
+        return np.fromiter(
+            (index.setdefault(v, len(index)) for v in values), dtype=np.int32, count=len(values)
+        )
+
+    def dictionary(self) -> pa.Array:
+        return pa.array(list(self._index), type=pa.string())
+
+
+KIND_DICTIONARY = pa.array(KIND_LABELS, type=pa.string())
+
+
+def build_table(
+    chunks: list[dict[str, np.ndarray]],
+    schema: pa.Schema,
+    dictionaries: dict[str, pa.Array] | None = None,
+) -> pa.Table:
     """Concatenate per-step column chunks (numpy) into one Arrow table of ``schema``.
 
     Sinks keep plain numpy chunks per step and convert once per flush: the
-    Arrow conversion and the dictionary encoding of ids cost far more per call
-    than per row, so doing them once for hundreds of steps is what keeps the
-    sink cheap next to SUMO.
+    Arrow conversion costs far more per call than per row, so doing it once
+    for hundreds of steps is what keeps the sink cheap next to SUMO. A
+    dictionary column named in ``dictionaries`` holds int32 codes into that
+    dictionary; any other dictionary column holds strings and is encoded here.
     """
+    dictionaries = dictionaries or {}
     columns = []
     for field in schema:
         values = np.concatenate([chunk[field.name] for chunk in chunks]) if chunks else []
-        if _is_dictionary(field):
+        if field.name in dictionaries:
+            codes = pa.array(np.asarray(values, dtype=np.int32), type=pa.int32())
+            array = pa.DictionaryArray.from_arrays(codes, dictionaries[field.name])
+        elif _is_dictionary(field):
             array = pa.array(values, type=pa.string()).dictionary_encode()
             if array.type != field.type:
                 array = array.cast(field.type)
@@ -106,42 +142,71 @@ def build_table(chunks: list[dict[str, np.ndarray]], schema: pa.Schema) -> pa.Ta
 _KIND_NAMES = np.array(KIND_LABELS, dtype=object)
 
 
-def agents_columns(scores: PairScores) -> dict[str, np.ndarray]:
-    """The step's agents as numpy columns of AGENTS_SCHEMA (cheap: no Arrow yet)."""
+def coded_agents_columns(scores: PairScores, ids: Vocabulary, lanes: Vocabulary):
+    """Agents columns with ids, kinds and lanes as codes; also returns the id codes."""
+    frame = scores.frame
+    columns = agents_columns(scores, strings=False)
+    id_codes = ids.codes(frame.agent_id)
+    columns["agent_id"] = id_codes
+    columns["kind"] = frame.kind.astype(np.int32)
+    columns["lane"] = lanes.codes(frame.lane)
+    columns["leader_id"] = ids.codes(frame.leader_id)
+    return columns, id_codes
+
+
+def coded_pairs_columns(scores: PairScores, id_codes: np.ndarray) -> dict[str, np.ndarray]:
+    """Pairs columns with ids and kinds as codes (integer gathers, no strings)."""
+    frame, pairs = scores.frame, scores.pairs
+    columns = pairs_columns(scores, strings=False)
+    kind = frame.kind.astype(np.int32)
+    columns["ego_id"] = id_codes[pairs.i]
+    columns["other_id"] = id_codes[pairs.j]
+    columns["ego_kind"] = kind[pairs.i]
+    columns["other_kind"] = kind[pairs.j]
+    return columns
+
+
+def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
+    """The step's agents as numpy columns of AGENTS_SCHEMA (cheap: no Arrow yet).
+
+    ``strings=False`` leaves out the string columns (the caller codes them).
+    """
     frame = scores.frame
     n = frame.n
     columns = {
         "step": np.full(n, frame.step, dtype=np.int32),
         "time": np.full(n, frame.time, dtype=np.float64),
-        "agent_id": frame.agent_id,
-        "kind": _KIND_NAMES[frame.kind],
     }
+    if strings:
+        columns["agent_id"] = frame.agent_id
+        columns["kind"] = _KIND_NAMES[frame.kind]
+        columns["lane"] = frame.lane
+        columns["leader_id"] = frame.leader_id
     for name in AGENT_FLOAT_COLUMNS:
         columns[name] = getattr(frame, name)
-    columns["lane"] = frame.lane
     columns["lane_pos"] = frame.lane_pos
     columns["speed_limit"] = frame.speed_limit
-    columns["leader_id"] = frame.leader_id
     columns["leader_gap"] = frame.leader_gap
     columns["field_total"] = scores.ego_totals("field")
     return columns
 
 
-def pairs_columns(scores: PairScores) -> dict[str, np.ndarray]:
+def pairs_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
     """The step's scored pairs as numpy columns of ``pairs_schema(...)``."""
     frame, pairs = scores.frame, scores.pairs
     p = pairs.size
-    kinds = _KIND_NAMES[frame.kind]
     columns = {
         "step": np.full(p, frame.step, dtype=np.int32),
         "time": np.full(p, frame.time, dtype=np.float64),
-        "ego_id": frame.agent_id[pairs.i],
-        "other_id": frame.agent_id[pairs.j],
-        "ego_kind": kinds[pairs.i],
-        "other_kind": kinds[pairs.j],
     }
+    if strings:
+        kinds = _KIND_NAMES[frame.kind]
+        columns["ego_id"] = frame.agent_id[pairs.i]
+        columns["other_id"] = frame.agent_id[pairs.j]
+        columns["ego_kind"] = kinds[pairs.i]
+        columns["other_kind"] = kinds[pairs.j]
     for name, values in scores.measures.items():
-        columns[name] = values.astype(np.float32)
+        columns[name] = values.astype(np.float32, copy=False)
     return columns
 
 

@@ -121,8 +121,8 @@ def interaction_field(
 ) -> dict[str, np.ndarray]:
     """The field and its parts for every pair, each float64 ``[P]``.
 
-    Returns ``field`` [N], ``energy`` [J], ``alpha_lon``, ``alpha_lat`` [-],
-    ``distance`` [m] (centre to centre) and ``theta`` [rad] (the angle used).
+    Returns ``field`` [N], ``energy`` [J], ``alpha_lon``, ``alpha_lat`` [-] and
+    ``distance`` [m] (centre to centre).
     """
     p = params or FieldParams()
     i, j = pairs.i, pairs.j
@@ -156,5 +156,4 @@ def interaction_field(
         "alpha_lon": alpha_lon,
         "alpha_lat": alpha_lat,
         "distance": distance,
-        "theta": np.arctan2(np.sin(theta), np.cos(theta)),
     }

@@ -34,6 +34,16 @@ class Measure:
     name: str
     columns: tuple[Column, ...]
     compute: Callable[[Frame, PairIndex, EngineConfig], dict[str, np.ndarray]]
+    """The reference implementation (numpy, float64): the definition the tests check."""
+    fast: Callable[[Frame, PairIndex, EngineConfig], dict[str, np.ndarray]] | None = None
+    """The compiled fast path (float32 results), equal to ``compute`` within float32."""
+
+
+def _fast():
+    """The compiled kernels, imported on first use (numba compiles or loads its cache then)."""
+    from risknet import fast
+
+    return fast
 
 
 MEASURES: dict[str, Measure] = {}
@@ -61,9 +71,9 @@ register(
             Column("alpha_lon", "1", None, "Doppler longitudinal factor, eq. (8)"),
             Column("alpha_lat", "1", None, "lateral attenuation factor, eq. (9)"),
             Column("distance", "m", False, "centre-to-centre distance r_ij, eq. (4)"),
-            Column("theta", "rad", None, "angle used in eq. (8)-(9), see FieldParams.angle"),
         ),
         compute=lambda frame, pairs, config: interaction_field(frame, pairs, config.field),
+        fast=lambda frame, pairs, config: _fast().field_columns(frame, pairs, config.field),
     )
 )
 

@@ -77,9 +77,23 @@ def _opposing_separated(
     return opposing & road & (lateral > cutoff)
 
 
-def interacting_pairs(frame: Frame, params: NeighborParams | None = None) -> PairIndex:
-    """Ordered pairs (ego i, other j), both orders of every interacting pair, sorted by (i, j)."""
+def interacting_pairs(
+    frame: Frame, params: NeighborParams | None = None, reference: bool = False
+) -> PairIndex:
+    """Ordered pairs (ego i, other j), both orders of every interacting pair, sorted by (i, j).
+
+    The default is the compiled grid search of ``risknet.fast``; ``reference=True``
+    uses the KD-tree version below, which the tests check against brute force.
+    """
     p = params or NeighborParams()
+    if not reference:
+        from risknet.fast import grid_pairs
+
+        return grid_pairs(frame, p)
+    return _reference_pairs(frame, p)
+
+
+def _reference_pairs(frame: Frame, p: NeighborParams) -> PairIndex:
     unordered = _unordered_within_radius(frame, p.radius_m)
     a, b = unordered[:, 0], unordered[:, 1]
     if p.opposing_lateral_cutoff_m is not None and a.size:

@@ -290,6 +290,7 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
                 cand.append((x, vt, lane))
             cand.sort()
             k = 0
+            fill: list[dm.Vehicle] = []
             for x, vt, lane in cand:
                 # keep a safe time gap to the vehicle placed behind on the same lane
                 if placed[lane] and x - placed[lane][-1] < 35.0:
@@ -300,12 +301,16 @@ def demand(p: Mapping[str, object], rng: np.random.Generator, duration: float) -
                 placed[lane].append(x)
                 edge, x0, _x1, shift, route = seg
                 pos = x - x0
-                items.append(
+                fill.append(
                     dm.Vehicle(
                         0.0, f"{name}.init{k}", vt, route, str(lane + shift), f"{pos:.2f}", "max"
                     )
                 )
                 k += 1
+            # Insert front to back: each vehicle then only has a leader, and
+            # "max" speed adapts to it. Back to front, a new vehicle ahead of
+            # one already moving fails the follower's safety check and waits.
+            items.extend(reversed(fill))
     header = f"highway demand: {q:g} veh/h per direction, truck share {share:g}"
     return Demand(dm.vtypes_file(vtypes), dm.routes_file(items, header))
 

@@ -48,11 +48,16 @@ def test_equals_brute_force(seed, cutoff):
     rng = np.random.default_rng(seed)
     frame = random_frame(rng, 400)
     p = NeighborParams(radius_m=60.0, opposing_lateral_cutoff_m=cutoff)
-    pairs = interacting_pairs(frame, p)
-    got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
-    assert len(got) == pairs.size  # no duplicates
-    assert got == brute_force(frame, p)
-    assert pairs.i.dtype == np.int32 and pairs.j.dtype == np.int32
+    expected = brute_force(frame, p)
+    for reference in (True, False):
+        pairs = interacting_pairs(frame, p, reference=reference)
+        got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
+        assert len(got) == pairs.size  # no duplicates
+        assert got == expected
+        assert pairs.i.dtype == np.int32 and pairs.j.dtype == np.int32
+        # sorted by (i, j): the pairs table's row order is deterministic
+        key = pairs.i.astype(np.int64) * frame.n + pairs.j
+        assert np.all(np.diff(key) > 0)
 
 
 def test_oncoming_carriageway_is_excluded_but_adjacent_oncoming_lane_kept(frame_factory):
@@ -87,5 +92,6 @@ def test_oncoming_carriageway_excluded_while_ego_changes_lanes(frame_factory):
 
 def test_small_frames():
     rng = np.random.default_rng(0)
-    assert interacting_pairs(random_frame(rng, 0)).size == 0
-    assert interacting_pairs(random_frame(rng, 1)).size == 0
+    for reference in (True, False):
+        assert interacting_pairs(random_frame(rng, 0), reference=reference).size == 0
+        assert interacting_pairs(random_frame(rng, 1), reference=reference).size == 0

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from risknet.frame import KIND_LABELS, AgentKind, Frame, PairIndex
-from risknet.measures import Column, Measure, register
+from risknet.measures import Column, Measure, _fast, register
 
 _GRID = np.array([-1.0 / 3.0, 0.0, 1.0 / 3.0])  # sample points at the centres of 3 x 3 cells
 
@@ -104,5 +104,6 @@ register(
         name="drf",
         columns=(Column("drf", "m^2", True, "Kolekar's driver's risk field over the other's box"),),
         compute=drf,
+        fast=lambda frame, pairs, config: _fast().drf_columns(frame, pairs, config.drf),
     )
 )

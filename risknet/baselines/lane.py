@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from risknet.frame import Frame, PairIndex
-from risknet.leaders import following_pairs
-from risknet.measures import Column, Measure, register
+from risknet.leaders import following_pairs, leaders
+from risknet.measures import Column, Measure, _fast, register
 
 
 def lane_measures(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.ndarray]:
@@ -54,5 +54,6 @@ register(
             Column("drac", "m/s^2", True, "deceleration rate to avoid the crash: dv^2 / 2 gap"),
         ),
         compute=lane_measures,
+        fast=lambda frame, pairs, config: _fast().lane_columns(frame, pairs, leaders(frame)),
     )
 )

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from risknet.frame import AgentKind, Frame, PairIndex
-from risknet.measures import Column, Measure, register
+from risknet.measures import Column, Measure, _fast, register
 
 
 @dataclass(frozen=True)
@@ -175,5 +175,6 @@ register(
             Column("rss_lat_margin", "m", False, "lateral gap minus rss_lat (< 0: unsafe)"),
         ),
         compute=rss_measures,
+        fast=lambda frame, pairs, config: _fast().rss_columns(frame, pairs, config.rss),
     )
 )

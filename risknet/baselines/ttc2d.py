@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from risknet.frame import Frame, PairIndex
-from risknet.measures import Column, Measure, register
+from risknet.measures import Column, Measure, _fast, register
 
 # Corners in order around the box: front-left, front-right, rear-right, rear-left.
 _CORNER_SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
@@ -105,5 +105,6 @@ register(
             Column("ttc_2d", "s", False, "2-D TTC of the oriented boxes at constant velocity"),
         ),
         compute=ttc_2d,
+        fast=lambda frame, pairs, config: _fast().ttc2d_columns(frame, pairs),
     )
 )

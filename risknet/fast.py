@@ -1,0 +1,475 @@
+"""Compiled per-pair kernels (numba): the engine's fast path.
+
+Each kernel is a single loop over pairs that fuses what the numpy reference
+implementation (``field.py``, ``baselines/*.py``) does with a dozen array
+temporaries and gathers: it reads the agent arrays (small, cache resident)
+by index and writes one float32 value per pair and column. Arithmetic is in
+float64; only the stored results are float32. The reference implementations
+stay the definition: ``tests/test_fast.py`` checks that both agree within
+float32 tolerance on random frames, and ``risknet bench`` measures the gain.
+
+Why numba: plain numpy reached about 4-7 M pairs/s for the field alone on one
+core here (temporaries and gathers dominate); the fused kernels reach the
+targets of the performance issue with one small, widely packaged dependency
+and no C toolchain at install time. Kernels are compiled on first use and
+cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_NAN = math.nan
+_INF = math.inf
+# Contraction and reassociation only: results move by an ulp or so, while NaN
+# and inf keep their meaning (no "nnan"/"ninf", which would break TTC = inf).
+_FASTMATH = {"contract", "reassoc", "arcp", "afn"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def field_kernel(
+    i, j, x, y, vx, vy, cos_h, sin_h, speed, mass, kind, speed_limit, lane_code,
+    k_table, wave_speed, beta, bearing, speeding_gain, lane_factor, min_distance,
+    out_field, out_energy, out_alpha_lon, out_alpha_lat, out_distance,
+):  # fmt: skip
+    # cos/sin of theta come from dot and cross products with the ego's heading
+    # vector (precomputed per agent): no trigonometry per pair.
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        dx = x[b] - x[a]
+        dy = y[b] - y[a]
+        r = math.sqrt(dx * dx + dy * dy)
+        mu = mass[a] * mass[b] / (mass[a] + mass[b])
+        dvx = vx[a] - vx[b]
+        dvy = vy[a] - vy[b]
+        c = 1.0
+        limit = speed_limit[b]
+        if limit > 0.0:
+            ratio = speed[b] / limit
+            if ratio > 1.0:
+                c = 1.0 + speeding_gain * (ratio - 1.0)
+        if lane_factor != 1.0:
+            la = lane_code[a]
+            lb = lane_code[b]
+            if la >= 0 and lb >= 0 and la != lb:
+                c *= lane_factor
+        energy = 0.5 * k_table[kind[b]] * c * mu * (dvx * dvx + dvy * dvy)
+        if bearing:
+            if r > 0.0:
+                ct = (dx * cos_h[a] + dy * sin_h[a]) / r
+                st = (dy * cos_h[a] - dx * sin_h[a]) / r
+            else:  # atan2(0, 0) = 0, so theta = -heading_i, as in the reference
+                ct = cos_h[a]
+                st = -sin_h[a]
+        else:
+            ct = cos_h[b] * cos_h[a] + sin_h[b] * sin_h[a]
+            st = sin_h[b] * cos_h[a] - cos_h[b] * sin_h[a]
+        den = wave_speed - speed[b] * ct
+        alpha_lon = 0.0
+        if den > 0.0:
+            alpha_lon = max(0.0, (wave_speed + speed[a] * ct) / den)
+        alpha_lat = math.exp(-beta * st * st)
+        out_field[p] = alpha_lon * alpha_lat * energy / max(r, min_distance)
+        out_energy[p] = energy
+        out_alpha_lon[p] = alpha_lon
+        out_alpha_lat[p] = alpha_lat
+        out_distance[p] = r
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def lane_kernel(i, j, leader, gap, speed, out_ttc, out_thw, out_drac):
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        if leader[a] == b:
+            f, lead = a, b
+        elif leader[b] == a:
+            f, lead = b, a
+        else:
+            out_ttc[p] = _NAN
+            out_thw[p] = _NAN
+            out_drac[p] = _NAN
+            continue
+        g = max(gap[f], 0.0)
+        v_f = speed[f]
+        closing = v_f - speed[lead]
+        if closing > 0.0:
+            out_ttc[p] = g / closing
+            out_drac[p] = closing * closing / (2.0 * g) if g > 0.0 else _INF
+        else:
+            out_ttc[p] = _INF
+            out_drac[p] = 0.0
+        out_thw[p] = g / v_f if v_f > 0.0 else _INF
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+def _corners(cx, cy, c, s, length, width, out):
+    hl = 0.5 * length
+    hw = 0.5 * width
+    # front-left, front-right, rear-right, rear-left (as in baselines.ttc2d)
+    signs_l = (1.0, 1.0, -1.0, -1.0)
+    signs_w = (1.0, -1.0, -1.0, 1.0)
+    for k in range(4):
+        u = hl * signs_l[k]
+        v = hw * signs_w[k]
+        out[k, 0] = cx + c * u - s * v
+        out[k, 1] = cy + s * u + c * v
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+def _first_hit(corners, wx, wy, box):
+    best = _INF
+    for k in range(4):
+        sx = box[k, 0]
+        sy = box[k, 1]
+        ex = box[(k + 1) % 4, 0] - sx
+        ey = box[(k + 1) % 4, 1] - sy
+        denom = wx * ey - wy * ex
+        if abs(denom) < 1e-12:
+            continue
+        for m in range(4):
+            dx = sx - corners[m, 0]
+            dy = sy - corners[m, 1]
+            t = (dx * ey - dy * ex) / denom
+            s = (dx * wy - dy * wx) / denom
+            if t >= 0.0 and s >= 0.0 and s <= 1.0 and t < best:
+                best = t
+    return best
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+def _overlap(a, b):
+    for box_index in range(2):
+        box = a if box_index == 0 else b
+        for k in range(2):
+            nx = -(box[k + 1, 1] - box[k, 1])
+            ny = box[k + 1, 0] - box[k, 0]
+            amin = _INF
+            amax = -_INF
+            bmin = _INF
+            bmax = -_INF
+            for m in range(4):
+                pa = a[m, 0] * nx + a[m, 1] * ny
+                pb = b[m, 0] * nx + b[m, 1] * ny
+                amin = min(amin, pa)
+                amax = max(amax, pa)
+                bmin = min(bmin, pb)
+                bmax = max(bmax, pb)
+            if amax < bmin or bmax < amin:
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def ttc2d_kernel(i, j, x, y, vx, vy, cos_h, sin_h, length, width, half_diag, out):
+    box_a = np.empty((4, 2))
+    box_b = np.empty((4, 2))
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        reach = half_diag[a] + half_diag[b]
+        dx = x[b] - x[a]
+        dy = y[b] - y[a]
+        wx = vx[a] - vx[b]
+        wy = vy[a] - vy[b]
+        w2 = wx * wx + wy * wy
+        t_closest = max(0.0, (dx * wx + dy * wy) / (w2 if w2 > 0.0 else 1.0))
+        mx = dx - wx * t_closest
+        my = dy - wy * t_closest
+        if math.sqrt(mx * mx + my * my) > reach:
+            out[p] = _INF
+            continue
+        _corners(x[a], y[a], cos_h[a], sin_h[a], length[a], width[a], box_a)
+        _corners(x[b], y[b], cos_h[b], sin_h[b], length[b], width[b], box_b)
+        if _overlap(box_a, box_b):
+            out[p] = 0.0
+            continue
+        out[p] = min(_first_hit(box_a, wx, wy, box_b), _first_hit(box_b, -wx, -wy, box_a))
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+def _stopping(v, rho, a_acc, inv_2b):
+    """Distance covered accelerating for rho, then braking to a stop (inv_2b = 1 / 2b)."""
+    v_resp = v + rho * a_acc
+    return v * rho + 0.5 * a_acc * rho * rho + v_resp * v_resp * inv_2b
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+def _lateral_displacement(u, rho, a_acc, inv_2b):
+    u_resp = u + rho * a_acc
+    return u * rho + 0.5 * a_acc * rho * rho + abs(u_resp) * u_resp * inv_2b
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def rss_kernel(
+    i, j, x, y, vx, vy, cos_h, sin_h, speed, length, width,
+    rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b, mu,
+    out_lon, out_lat, out_lon_margin, out_lat_margin,
+):  # fmt: skip
+    # Per-agent profile arrays (vehicle or pedestrian values, 1/(2b) precomputed)
+    # replace branches and divisions per pair.
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        c = cos_h[a]
+        s = sin_h[a]
+        dx = x[b] - x[a]
+        dy = y[b] - y[a]
+        lon = c * dx + s * dy
+        lat = -s * dx + c * dy
+        v_i = speed[a]
+        v_j_lon = c * vx[b] + s * vy[b]
+        v_j_lat = -s * vx[b] + c * vy[b]
+        if v_j_lon >= 0.0:
+            if lon >= 0.0:
+                d = _stopping(v_i, rho_ego[a], acc[a], inv_2bmin[a])
+                d -= v_j_lon * v_j_lon * inv_2bmax[b]
+            else:
+                d = _stopping(v_j_lon, rho_other[b], acc[b], inv_2bmin[b])
+                d -= v_i * v_i * inv_2bmax[a]
+            rss_lon = max(0.0, d)
+        elif lon > 0.0:
+            rss_lon = _stopping(v_i, rho_ego[a], acc[a], inv_2bmin_correct[a])
+            rss_lon += _stopping(-v_j_lon, rho_other[b], acc[b], inv_2bmin[b])
+        else:
+            rss_lon = 0.0
+        if lat > 0.0:
+            u_j = -v_j_lat
+        elif lat < 0.0:
+            u_j = v_j_lat
+        else:
+            u_j = 0.0
+        disp = _lateral_displacement(0.0, rho_ego[a], lat_acc[a], inv_2lat_b[a])
+        disp += _lateral_displacement(u_j, rho_other[b], lat_acc[b], inv_2lat_b[b])
+        rss_lat = mu + max(0.0, disp)
+        cdh = abs(cos_h[b] * c + sin_h[b] * s)  # |cos| and |sin| of heading_j - heading_i
+        sdh = abs(sin_h[b] * c - cos_h[b] * s)
+        half_lon_j = 0.5 * (cdh * length[b] + sdh * width[b])
+        half_lat_j = 0.5 * (sdh * length[b] + cdh * width[b])
+        out_lon[p] = rss_lon
+        out_lat[p] = rss_lat
+        out_lon_margin[p] = abs(lon) - 0.5 * length[a] - half_lon_j - rss_lon
+        out_lat_margin[p] = abs(lat) - 0.5 * width[a] - half_lat_j - rss_lat
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def drf_kernel(
+    i, j, x, y, cos_h, sin_h, speed, length, width, half_diag, kind, cost_table, p_par, t_la,
+    c_m, m_slope, min_la, out,
+):  # fmt: skip
+    grid = (-1.0 / 3.0, 0.0, 1.0 / 3.0)
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        c = cos_h[a]
+        s = sin_h[a]
+        d_la = max(t_la * speed[a], min_la)
+        # Quick reject: the other's box lies wholly behind the ego, past the
+        # look-ahead, or so far to the side that exp(-y^2 / 2 sigma^2) < 1e-14
+        # everywhere on it (0 in float32, far below any stored value).
+        dx0 = x[b] - x[a]
+        dy0 = y[b] - y[a]
+        along0 = c * dx0 + s * dy0
+        across0 = -s * dx0 + c * dy0
+        reach = half_diag[b]
+        sigma_max = m_slope * d_la + c_m
+        if along0 < -reach or along0 > d_la + reach or abs(across0) > reach + 8.0 * sigma_max:
+            out[p] = 0.0
+            continue
+        cj = cos_h[b]
+        sj = sin_h[b]
+        total = 0.0
+        for gu in grid:
+            u = length[b] * gu
+            for gv in grid:
+                v = width[b] * gv
+                dx = x[b] + cj * u - sj * v - x[a]
+                dy = y[b] + sj * u + cj * v - y[a]
+                along = c * dx + s * dy
+                if along < 0.0 or along > d_la:
+                    continue
+                across = -s * dx + c * dy
+                sigma = m_slope * along + c_m
+                height = p_par * (along - d_la) ** 2
+                total += height * math.exp(-(across * across) / (2.0 * sigma * sigma))
+        out[p] = cost_table[kind[b]] * length[b] * width[b] * total / 9.0
+
+
+# -- glue: Frame + pairs + parameters -> columns ---------------------------------
+
+
+def _out(n: int, count: int) -> list[np.ndarray]:
+    return [np.empty(n, dtype=np.float32) for _ in range(count)]
+
+
+def _idx(pairs):
+    return pairs.i, pairs.j  # int32: half the memory traffic of int64 indices
+
+
+def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
+    i, j = _idx(pairs)
+    if params.lane_boundary_factor != 1.0:
+        lanes = frame.lane.astype(str)
+        _, lane_code = np.unique(lanes, return_inverse=True)
+        lane_code = np.where(lanes == "", -1, lane_code).astype(np.int64)
+    else:
+        lane_code = np.zeros(frame.n, dtype=np.int64)
+    out = _out(pairs.size, 5)
+    field_kernel(
+        i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
+        frame.speed, frame.mass,
+        frame.kind.astype(np.int64), frame.speed_limit, lane_code, params.k_table(),
+        params.wave_speed_mps, params.beta, params.angle == "bearing", params.speeding_gain,
+        params.lane_boundary_factor, params.min_distance_m, *out,
+    )  # fmt: skip
+    names = ("field", "energy", "alpha_lon", "alpha_lat", "distance")
+    return dict(zip(names, out, strict=True))
+
+
+def lane_columns(frame, pairs, lead) -> dict[str, np.ndarray]:
+    i, j = _idx(pairs)
+    out = _out(pairs.size, 3)
+    lane_kernel(i, j, lead.index, lead.gap, frame.speed, *out)
+    return dict(zip(("ttc", "thw", "drac"), out, strict=True))
+
+
+def ttc2d_columns(frame, pairs) -> dict[str, np.ndarray]:
+    i, j = _idx(pairs)
+    (out,) = _out(pairs.size, 1)
+    ttc2d_kernel(i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading),
+                 np.sin(frame.heading), frame.length, frame.width,
+                 0.5 * np.hypot(frame.length, frame.width), out)  # fmt: skip
+    return {"ttc_2d": out}
+
+
+def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
+    from risknet.frame import AgentKind
+
+    i, j = _idx(pairs)
+    ped = frame.kind == AgentKind.PEDESTRIAN
+
+    def pick(ped_value, vehicle_value):
+        return np.where(ped, ped_value, vehicle_value).astype(np.float64)
+
+    bmin = pick(p.ped_brake_min, p.brake_min)
+    out = _out(pairs.size, 4)
+    rss_kernel(
+        i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
+        frame.speed, frame.length, frame.width,
+        pick(p.ped_response_time_s, p.response_time_s),
+        pick(p.ped_response_time_s, p.response_time_other_s),
+        pick(p.ped_accel_max, p.accel_max),
+        0.5 / bmin,
+        0.5 / pick(p.ped_brake_max, p.brake_max),
+        0.5 / pick(p.ped_brake_min, p.brake_min_correct),
+        pick(p.ped_accel_max, p.lat_accel_max),
+        0.5 / pick(p.ped_brake_min, p.lat_brake_min),
+        p.lat_fluctuation_margin, *out,
+    )  # fmt: skip
+    names = ("rss_lon", "rss_lat", "rss_lon_margin", "rss_lat_margin")
+    return dict(zip(names, out, strict=True))
+
+
+def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
+    from risknet.frame import AgentKind
+
+    i, j = _idx(pairs)
+    (out,) = _out(pairs.size, 1)
+    cost = np.array([p.cost_by_kind[k.label] for k in AgentKind], dtype=np.float64)
+    drf_kernel(i, j, frame.x, frame.y, np.cos(frame.heading), np.sin(frame.heading), frame.speed,
+               frame.length, frame.width, 0.5 * np.hypot(frame.length, frame.width),
+               frame.kind.astype(np.int64), cost, p.p, p.t_la_s, p.c_m, p.m, p.min_lookahead_m,
+               out)  # fmt: skip
+    return {"drf": out}
+
+
+# -- neighbours: a uniform grid, pairs emitted already sorted --------------------
+
+
+@njit(cache=True, nogil=True)
+def _grid_pairs(
+    x, y, cos_h, sin_h, is_road, order, cell_of_sorted, cell_x, cell_y, ny, radius, use_cut,
+    cos_opposing, cutoff, count_only, starts, out_j,
+):  # fmt: skip
+    """For every agent a, the agents b != a within ``radius`` (minus opposing separated
+    road vehicles), in increasing b. With ``count_only`` it only counts them."""
+    n = x.shape[0]
+    r2 = radius * radius
+    buf = np.empty(n, dtype=np.int32)
+    total = 0
+    for a in range(n):
+        m = 0
+        for gx in range(cell_x[a] - 1, cell_x[a] + 2):
+            for gy in range(cell_y[a] - 1, cell_y[a] + 2):
+                if gy < 0 or gy >= ny or gx < 0:
+                    continue
+                key = gx * ny + gy
+                lo = np.searchsorted(cell_of_sorted, key, side="left")
+                hi = np.searchsorted(cell_of_sorted, key, side="right")
+                for k in range(lo, hi):
+                    b = order[k]
+                    if b == a:
+                        continue
+                    dx = x[b] - x[a]
+                    dy = y[b] - y[a]
+                    if dx * dx + dy * dy > r2:
+                        continue
+                    if use_cut and is_road[a] and is_road[b]:
+                        if cos_h[a] * cos_h[b] + sin_h[a] * sin_h[b] < cos_opposing:
+                            ux = cos_h[a] - cos_h[b]
+                            uy = sin_h[a] - sin_h[b]
+                            norm = max(math.sqrt(ux * ux + uy * uy), 1e-12)
+                            if abs(ux * dy - uy * dx) / norm > cutoff:
+                                continue
+                    buf[m] = b
+                    m += 1
+        if count_only:
+            starts[a + 1] = starts[a] + m
+        else:
+            # insertion sort: a handful to a few hundred neighbours per agent
+            for u in range(1, m):
+                v = buf[u]
+                w = u - 1
+                while w >= 0 and buf[w] > v:
+                    buf[w + 1] = buf[w]
+                    w -= 1
+                buf[w + 1] = v
+            base = starts[a]
+            for u in range(m):
+                out_j[base + u] = buf[u]
+        total += m
+    return total
+
+
+def grid_pairs(frame, params):
+    """Ordered pairs (i, j) sorted by (i, j); the same set as ``neighbors._reference_pairs``."""
+    from risknet.frame import AgentKind, PairIndex
+
+    n = frame.n
+    if n < 2:
+        return PairIndex.empty()
+    r = float(params.radius_m)
+    cell_x = np.floor((frame.x - frame.x.min()) / r).astype(np.int64)
+    cell_y = np.floor((frame.y - frame.y.min()) / r).astype(np.int64)
+    ny = int(cell_y.max()) + 1
+    keys = cell_x * ny + cell_y
+    order = np.argsort(keys, kind="stable").astype(np.int64)
+    sorted_keys = keys[order]
+    cos_h, sin_h = np.cos(frame.heading), np.sin(frame.heading)
+    is_road = frame.kind != AgentKind.PEDESTRIAN
+    use_cut = params.opposing_lateral_cutoff_m is not None
+    cutoff = float(params.opposing_lateral_cutoff_m) if use_cut else 0.0
+    cos_opposing = float(np.cos(np.deg2rad(params.opposing_angle_deg)))
+    starts = np.zeros(n + 1, dtype=np.int64)
+    dummy = np.empty(0, dtype=np.int32)
+    args = (frame.x, frame.y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, r,
+            use_cut, cos_opposing, cutoff)  # fmt: skip
+    _grid_pairs(*args, True, starts, dummy)
+    out_j = np.empty(starts[-1], dtype=np.int32)
+    _grid_pairs(*args, False, starts, out_j)
+    out_i = np.repeat(np.arange(n, dtype=np.int32), np.diff(starts))
+    return PairIndex(out_i, out_j)
