@@ -11,7 +11,9 @@ to ``part-K.parquet`` only once its footer is written. Readers skip
 dot-prefixed files (pyarrow.dataset) and ``*.tmp`` (DuckDB's and polars'
 ``**/*.parquet`` globs), so a run killed with SIGKILL leaves a dataset that
 reads back, missing at most the part being written. Steps are buffered and
-written as one row group per flush (few, large row groups; zstd).
+written as one row group per flush (few, large row groups; zstd), on a
+background thread (:class:`BackgroundWriter`) so that writing overlaps
+stepping.
 """
 
 from __future__ import annotations
@@ -52,8 +54,64 @@ def partition_dir(root: Path, table: str, scenario: str, run_id: str) -> Path:
     return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"
 
 
+class BackgroundWriter:
+    """One thread that runs a sink's Parquet work (Arrow conversion, compression, renames).
+
+    pyarrow releases the GIL while it converts and compresses, so on a
+    machine with a second core the writing overlaps SUMO's stepping instead of
+    adding to it. Tasks run in submission order; at most ``max_pending`` wait,
+    after which the stepping thread blocks (back-pressure: nothing is dropped).
+    The first error is raised again in the stepping thread at the next submit
+    or at ``drain``.
+    """
+
+    def __init__(self, max_pending: int = 2) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
+        self._pending: list = []
+        self.max_pending = max_pending
+
+    def submit(self, fn, *args) -> None:
+        self._reap(block=len(self._pending) >= self.max_pending)
+        self._pending.append(self._pool.submit(fn, *args))
+
+    def _reap(self, block: bool) -> None:
+        while self._pending and (block or self._pending[0].done()):
+            self._pending.pop(0).result()  # re-raises a failed write here
+            block = False
+
+    def drain(self) -> None:
+        while self._pending:
+            self._pending.pop(0).result()
+
+    def shutdown(self) -> None:
+        try:
+            self.drain()
+        finally:
+            self._pool.shutdown(wait=True)
+
+
+class _Inline:
+    """The same interface, running each task at once (for a writer used on its own)."""
+
+    def submit(self, fn, *args) -> None:
+        fn(*args)
+
+    def drain(self) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
 class PartWriter:
-    """Buffered writer of one table's part files in one partition folder."""
+    """Buffered writer of one table's part files in one partition folder.
+
+    ``append`` only buffers numpy columns; every ``flush_steps`` steps (or
+    ``flush_rows`` rows) the buffer becomes one row group, converted and
+    written by ``executor`` (a :class:`BackgroundWriter`, or inline).
+    """
 
     def __init__(
         self,
@@ -64,13 +122,19 @@ class PartWriter:
         flush_steps: int = 200,
         row_groups_per_part: int = 4,
         dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
+        executor: BackgroundWriter | _Inline | None = None,
     ) -> None:
         self.folder = folder
-        self.dictionaries = dictionaries or dict
         self.schema = schema
+        self.dictionaries = dictionaries or dict
+        self.executor = executor or _Inline()
         self.flush_rows = flush_rows
         self.flush_steps = flush_steps
         self.row_groups_per_part = row_groups_per_part
+        # Parquet's own dictionary encoding only where values repeat (ids,
+        # kinds, lanes): trying it on every float column costs more than the
+        # compression itself and makes the files larger.
+        self._dictionary_columns = [f.name for f in schema if pa.types.is_dictionary(f.type)]
         self._buffer: list[dict[str, np.ndarray]] = []
         self._buffered_rows = 0
         self._writer: pq.ParquetWriter | None = None
@@ -93,14 +157,20 @@ class PartWriter:
     def flush(self) -> None:
         if not self._buffer:
             return
-        table = build_table(self._buffer, self.schema, self.dictionaries())
-        self._buffer, self._buffered_rows = [], 0
+        chunks, self._buffer, self._buffered_rows = self._buffer, [], 0
+        # The dictionaries are snapshotted here: the vocabularies keep growing.
+        self.executor.submit(self._write_group, chunks, self.dictionaries())
+
+    def _write_group(self, chunks, dictionaries) -> None:
+        table = build_table(chunks, self.schema, dictionaries)
         if table.num_rows == 0:
             return
         if self._writer is None:
             self.folder.mkdir(parents=True, exist_ok=True)
             tmp, _ = self._paths()
-            self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd")
+            self._writer = pq.ParquetWriter(
+                tmp, self.schema, compression="zstd", use_dictionary=self._dictionary_columns
+            )
         self._writer.write_table(table, row_group_size=table.num_rows)
         self.rows_written += table.num_rows
         self._groups_in_part += 1
@@ -118,8 +188,7 @@ class PartWriter:
         self._part += 1
         self._groups_in_part = 0
 
-    def close(self) -> None:
-        self.flush()
+    def _close_now(self) -> None:
         self._finish_part()
         if not self.files:
             # An empty part keeps the schema visible to readers of this run.
@@ -128,6 +197,11 @@ class PartWriter:
             pq.write_table(self.schema.empty_table(), tmp, compression="zstd")
             os.replace(tmp, final)
             self.files.append(final)
+
+    def close(self) -> None:
+        self.flush()
+        self.executor.submit(self._close_now)
+        self.executor.drain()
 
 
 class ParquetSink:
@@ -145,6 +219,7 @@ class ParquetSink:
             if partition_dir(self.root, table, scenario, run_id).exists():
                 raise FileExistsError(f"run {run_id} already has data under {self.root / table}")
         self._ids, self._lanes = Vocabulary(), Vocabulary()
+        self._executor = BackgroundWriter()
         coded = {
             "agents": lambda: {
                 "agent_id": self._ids.dictionary(),
@@ -165,6 +240,7 @@ class ParquetSink:
                 partition_dir(self.root, table, scenario, run_id),
                 schema,
                 dictionaries=coded[table],
+                executor=self._executor,
                 **writer_options,
             )
             for table, schema in schemas.items()
@@ -182,5 +258,8 @@ class ParquetSink:
         if self._closed:
             return
         self._closed = True
-        for writer in self.writers.values():
-            writer.close()
+        try:
+            for writer in self.writers.values():
+                writer.close()
+        finally:
+            self._executor.shutdown()

@@ -1,0 +1,143 @@
+"""The whole service against SUMO itself: bare stepping, SUMO's SSM device, and risknet.
+
+Three modes of the same scenario, demand, seed and length, each in a fresh
+process (libsumo holds one simulation per process), alternating, medians:
+
+- ``bare``: the libsumo session alone: the same subscriptions and Frame
+  building as a risknet run, nothing else (the ceiling of any co-simulation);
+- ``ssm``: ``bare`` plus SUMO's SSM device on every vehicle computing TTC,
+  DRAC and PET (what a user would otherwise switch on);
+- ``full``: ``risknet run`` as the command line runs it: neighbours, the field
+  and every baseline, Parquet, and Zenoh publishing (unless ``zenoh=False``).
+
+Each is timed from the scenario build (cached network) to SUMO's close, and
+reports vehicle-steps/s and the process's peak resident memory.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+# ~380 vehicles on a 5 km highD-like motorway (3 lanes per direction).
+HIGHWAY_400 = {"length": 5000, "demand": 5500}
+
+SSM_ARGS = ("--device.ssm.probability", "1", "--device.ssm.measures", "TTC DRAC PET")
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> dict:
+    import sumo_scenarios
+    from bridge.stepper import SumoSession, build_sumo_command
+
+    t0 = time.perf_counter()
+    built = sumo_scenarios.build(family, params, seed, duration, tmp)
+    command = build_sumo_command(
+        net_file=str(built.net_file),
+        route_files=tuple(map(str, built.route_files)),
+        additional_files=tuple(map(str, built.additional_files)),
+        scenario_options=tuple(built.sumo_options),
+        step_length=step_length,
+        seed=seed,
+        duration=duration,
+        extra_args=tuple(extra_args),
+    )
+    session = SumoSession(command, log_path=Path(tmp) / "sumo.log")
+    session.start()
+    agent_steps = steps = 0
+    while session.last_time + 0.5 * step_length < duration:
+        agent_steps += session.step().frame.n
+        steps += 1
+    session.close()
+    return {"wall_s": time.perf_counter() - t0, "agent_steps": agent_steps, "steps": steps}
+
+
+def _full(family, params, seed, duration, step_length, zenoh, tmp) -> dict:
+    import pyarrow.parquet as pq
+
+    import bridge.live  # noqa: F401  (import cost is not run cost)
+    from bridge.cli import main
+
+    argv = ["run", family, "--seed", str(seed), "--duration", f"{duration:g}",
+            "--step-length", f"{step_length:g}", "--out", str(Path(tmp) / "data"),
+            "--no-progress"]  # fmt: skip
+    for key, value in params.items():
+        argv += ["--param", f"{key}={value}"]
+    if not zenoh:
+        argv.append("--no-zenoh")
+    t0 = time.perf_counter()
+    code = main(argv)
+    wall = time.perf_counter() - t0
+    if code != 0:
+        raise RuntimeError(f"risknet run exited {code}")
+    row = pq.read_table(Path(tmp) / "data" / "runs.parquet").to_pylist()[0]
+    return {"wall_s": wall, "agent_steps": row["agent_steps"], "steps": row["steps"],
+            "pairs": row["pairs_scored"]}  # fmt: skip
+
+
+def _child(mode, family, params, seed, duration, step_length, zenoh, queue) -> None:
+    import contextlib
+    import io
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+        if mode == "full":
+            result = _full(family, params, seed, duration, step_length, zenoh, tmp)
+        else:
+            extra = (*SSM_ARGS, "--device.ssm.file", str(Path(tmp) / "ssm.xml"))
+            result = _stepping(family, params, seed, duration, step_length,
+                               extra if mode == "ssm" else (), tmp)  # fmt: skip
+    result["peak_rss_mb"] = _peak_rss_mb()
+    queue.put(result)
+
+
+def measure(mode: str, family: str = "highway", params=None, seed: int = 1,
+            duration: float = 60.0, step_length: float = 0.1, zenoh: bool = True) -> dict:  # fmt: skip
+    """One run of ``mode`` in a fresh spawned process."""
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_child, args=(mode, family, dict(params or {}), seed, duration,
+                                            step_length, zenoh, queue))  # fmt: skip
+    proc.start()
+    try:
+        result = queue.get(timeout=900)
+    finally:
+        proc.join(timeout=60)
+    result["vehicle_steps_per_s"] = result["agent_steps"] / result["wall_s"]
+    return result
+
+
+def compare(family: str = "highway", params=None, seed: int = 1, duration: float = 60.0,
+            step_length: float = 0.1, repeats: int = 2, modes=("bare", "ssm", "full")) -> dict:  # fmt: skip
+    """Alternate the modes ``repeats`` times; medians of vehicle-steps/s and their ratios."""
+    params = HIGHWAY_400 if params is None and family == "highway" else (params or {})
+    runs: dict[str, list[dict]] = {m: [] for m in modes}
+    for _ in range(repeats):
+        for mode in modes:
+            runs[mode].append(measure(mode, family, params, seed, duration, step_length))
+    rate = {m: statistics.median(r["vehicle_steps_per_s"] for r in runs[m]) for m in modes}
+    memory = {m: max(r["peak_rss_mb"] for r in runs[m]) for m in modes}
+    last = runs[modes[0]][-1]
+    out = {
+        "e2e_scenario": family,
+        "e2e_params": params,
+        "e2e_sim_s": duration,
+        "e2e_vehicles_per_step": round(last["agent_steps"] / last["steps"], 1),
+        **{f"{m}_vehicle_steps_per_s": round(rate[m]) for m in modes},
+        **{f"{m}_peak_rss_mb": round(memory[m], 1) for m in modes},
+    }
+    if "full" in modes and "bare" in modes:
+        out["e2e_ratio_vs_bare"] = round(rate["full"] / rate["bare"], 3)
+        out["pairs_per_step"] = round(runs["full"][-1]["pairs"] / runs["full"][-1]["steps"], 1)
+    if "full" in modes and "ssm" in modes:
+        out["ssm_speedup"] = round(rate["full"] / rate["ssm"], 3)
+        out["ssm_over_full_memory"] = round(memory["ssm"] / memory["full"], 2)
+    if "ssm" in modes and "bare" in modes:
+        out["ssm_slowdown_vs_bare"] = round(rate["bare"] / rate["ssm"], 2)
+    return out
