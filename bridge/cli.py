@@ -69,6 +69,7 @@ def check_writable_dir(path: Path) -> None:
 # -- scenarios ---------------------------------------------------------------
 def cmd_scenarios(args: argparse.Namespace) -> int:
     import sumo_scenarios
+    from bridge.events import catalogue
 
     if args.json:
         out = {
@@ -84,6 +85,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
                         "maximum": p.maximum,
                     }
                     for p in fam.params
+                },
+                "events": {
+                    kind: entry for kind, entry in catalogue().items() if name in entry["families"]
                 },
             }
             for name, fam in sumo_scenarios.FAMILIES.items()
@@ -110,14 +114,142 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
             table.add_row(p.name, p.kind.__name__, str(p.default), allowed, p.help)
         console.print(table)
     console.print("Set a parameter with: risknet run FAMILY --param NAME=VALUE")
+    _print_event_kinds(console)
     return 0
+
+
+def _print_event_kinds(console) -> None:
+    from rich.table import Table
+
+    from bridge.events import KINDS
+
+    table = Table(
+        title="[bold]event kinds[/bold] (risknet run FAMILY --event KIND[:P=V,...])",
+        title_justify="left",
+    )
+    for col in ("event", "fits", "parameter", "type", "default", "allowed", "meaning"):
+        table.add_column(col)
+    for kind in KINDS.values():
+        fits = ", ".join(kind.families)
+        if kind.name == "red_light_run":
+            fits += " (control=signal)"
+        for k, p in enumerate(kind.params):
+            if p.choices:
+                allowed = ", ".join(map(str, p.choices))
+            elif p.kind is bool:
+                allowed = "true, false"
+            else:
+                allowed = f"{p.minimum:g}..{p.maximum:g}"
+            first = k == 0
+            table.add_row(
+                kind.name if first else "",
+                fits if first else "",
+                p.name,
+                p.kind.__name__,
+                str(p.default),
+                allowed,
+                p.help,
+            )
+        table.add_section()
+    console.print(table)
+
+
+# -- measures ----------------------------------------------------------------
+def _direction(column) -> str:
+    if column.higher_is_riskier is None:
+        return "part/context"
+    return "higher = riskier" if column.higher_is_riskier else "lower = riskier"
+
+
+def cmd_measures(args: argparse.Namespace) -> int:
+    from risknet.config import EngineConfig
+    from risknet.measures import MEASURES
+
+    engine = EngineConfig().to_dict()
+    if args.json:
+        out = {
+            "columns": {
+                c.name: {
+                    "measure": m.name,
+                    "unit": c.unit,
+                    "higher_is_riskier": c.higher_is_riskier,
+                    "description": c.description,
+                }
+                for m in MEASURES.values()
+                for c in m.columns
+            },
+            "parameters": engine,
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(highlight=False, width=None if sys.stdout.isatty() else 140)
+    table = Table(title="Measures (columns of the pairs table)", title_justify="left")
+    for col in ("column", "measure", "unit", "direction", "meaning"):
+        table.add_column(col)
+    for m in MEASURES.values():
+        for c in m.columns:
+            table.add_row(c.name, m.name, c.unit, _direction(c), c.description)
+    console.print(table)
+    params = Table(
+        title="Engine parameters (--config FILE.toml or --set SECTION.KEY=VALUE)",
+        title_justify="left",
+    )
+    for col in ("section", "key", "default"):
+        params.add_column(col)
+    for section, values in engine.items():
+        for key, value in values.items():
+            params.add_row(section, key, json.dumps(value))
+    console.print(params)
+    return 0
+
+
+# -- bench -------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace) -> int:
+    from bridge import bench
+
+    only = tuple(args.only or ())
+    console = _console()
+    report = bench.run_bench(
+        quick=args.quick,
+        only=only,
+        on_section=None if args.json else lambda name: console.print(f"bench: {name} ..."),
+    )
+    if args.json:
+        print(json.dumps(report, indent=2, default=str))
+        return 0 if not report["errors"] else 1
+    from rich.table import Table
+
+    out = _console(sys.stdout)
+    m = report["machine"]
+    out.print(f"risknet bench ({'quick' if args.quick else 'full'}), {report['date']}, "
+              f"{m['cpu']}, {m['cores']} cores, Python {m['python']}")
+    figures = Table(title="Figures", title_justify="left")
+    figures.add_column("key")
+    figures.add_column("value", justify="right")
+    for key, value in bench._flatten_for_table(report):
+        figures.add_row(key, value)
+    out.print(figures)
+    targets = Table(title="Targets", title_justify="left")
+    for col in ("key", "measured", "target", ""):
+        targets.add_column(col)
+    for key, got, target, verdict in bench.target_rows(report):
+        targets.add_row(key, f"{got:,.3f}" if isinstance(got, float) else str(got), target,
+                        verdict)
+    out.print(targets)
+    for name, error in report["errors"].items():
+        if not name.endswith("_traceback"):
+            out.print(f"[red]section {name} failed: {error}[/red]")
+    return 0 if not report["errors"] else 1
 
 
 # -- run ---------------------------------------------------------------------
 def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
     import sumo_scenarios
     from bridge.run import RunSpec, new_run_id
-    from risknet.config import ConfigError, EngineConfig, load_config
+    from risknet.config import ConfigError, EngineConfig, load_config, with_overrides
 
     try:
         params = sumo_scenarios.resolve_params(scenario, _parse_params(args.param or []))
@@ -125,12 +257,19 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         raise UserError(str(exc)) from None
     try:
         engine = load_config(args.config) if args.config else EngineConfig()
+        engine = with_overrides(engine, args.set or [])
     except ConfigError as exc:
         raise UserError(str(exc)) from None
     try:
         sumo_args = tuple(shlex.split(args.sumo_args or ""))
     except ValueError as exc:
         raise UserError(f"--sumo-args: {exc}") from None
+    from bridge.events import EventError, resolve_events
+
+    try:
+        events = resolve_events(scenario, params, getattr(args, "event", None) or [])
+    except EventError as exc:
+        raise UserError(str(exc)) from None
     try:
         return RunSpec(
             scenario=scenario,
@@ -142,12 +281,13 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
             sumo_args=sumo_args,
             engine=engine,
             run_id=getattr(args, "run_id", None) or new_run_id(scenario, args.seed),
+            events=events,
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None
 
 
-def _run_with_progress(spec, console, show_progress: bool, flush_steps: int):
+def _run_with_progress(spec, console, show_progress: bool, flush_steps: int, sinks=()):
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from bridge.run import execute_run
@@ -167,7 +307,9 @@ def _run_with_progress(spec, console, show_progress: bool, flush_steps: int):
             bar.update(task, completed=sim_time, agents=agents, pairs=pairs)
 
         try:
-            return execute_run(spec, on_step=on_step, writer_options={"flush_steps": flush_steps})
+            return execute_run(
+                spec, on_step=on_step, writer_options={"flush_steps": flush_steps}, sinks=sinks
+            )
         except SumoError as exc:
             raise UserError(str(exc)) from None
 
@@ -236,18 +378,85 @@ def _print_summary(console, summaries) -> None:
     )
 
 
+def _open_live(args: argparse.Namespace):
+    """Check the Zenoh options and open the session before anything is written.
+
+    Returns ``(bus, options, sinks)``: bus is None with --no-zenoh; ``sinks``
+    collects the ZenohSinks made by the factory, for their figures.
+    """
+    from bridge import live
+
+    try:
+        options = live.live_options_from_args(args)
+        bus = live.open_bus(options)
+    except (live.ZenohConfigError, live.ZenohUnavailable) as exc:
+        raise UserError(str(exc)) from None
+    if bus is not None:
+        for warning in bus.warnings:
+            print(f"risknet: warning: {warning}", file=sys.stderr)
+    return bus, options, []
+
+
+def _live_sink_factories(bus, options, created) -> tuple:
+    from bridge import live
+
+    return () if bus is None else (live.zenoh_sink_factory(bus, options, created),)
+
+
+def _print_live_start(console, bus, run_ids) -> None:
+    if bus is None:
+        return
+    for note in bus.notes:
+        console.print(note)
+    keys = ", ".join(f"risknet/{run_id}/**" for run_id in run_ids)
+    console.print(f"zenoh: publishing {keys} ({bus.where()}); watch it: {bus.subscribe_hint()}")
+
+
+def _print_live_end(console, sinks) -> None:
+    for sink in sinks:
+        s = sink.stats()
+        sent = ", ".join(f"{k} {v:,}" for k, v in sorted(s["published"].items())) or "nothing"
+        console.print(
+            f"zenoh: {sink.run_id}: sent {sent}; {s['dropped_steps']} steps dropped at hand-off; "
+            f"{s['write_cpu_us_per_step']:.0f} us/step on the stepping thread"
+        )
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     spec = _spec_from_args(args, args.scenario, out)
     check_writable_dir(out)
-    console = _console()
-    _console(sys.stdout).print(
-        f"run {args.scenario}: seed {spec.seed}, {spec.duration:g} s at "
-        f"{spec.step_length:g} s steps -> {out}"
-    )
-    summary = _run_with_progress(spec, console, not args.no_progress, args.flush_steps)
-    _print_summary(_console(sys.stdout), [summary])
+    bus, live_options, live_sinks = _open_live(args)
+    try:
+        console = _console()
+        stdout = _console(sys.stdout)
+        stdout.print(
+            f"run {args.scenario} {spec.run_id}: seed {spec.seed}, {spec.duration:g} s at "
+            f"{spec.step_length:g} s steps -> {out}"
+        )
+        _print_live_start(stdout, bus, [spec.run_id])
+        summary = _run_with_progress(
+            spec,
+            console,
+            not args.no_progress,
+            args.flush_steps,
+            sinks=_live_sink_factories(bus, live_options, live_sinks),
+        )
+        _print_summary(stdout, [summary])
+        _print_live_end(stdout, live_sinks)
+    finally:
+        if bus is not None:
+            bus.close()
     return 0
+
+
+def cmd_subscribe(args: argparse.Namespace) -> int:
+    from bridge import live, subscribe
+
+    try:
+        return subscribe.main(args)
+    except live.ZenohConfigError as exc:
+        raise UserError(str(exc)) from None
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -256,15 +465,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
         _spec_from_args(args, family, out) for family in ("highway", "intersection", "roundabout")
     ]
     check_writable_dir(out)
-    console = _console()
-    _console(sys.stdout).print(
-        f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
-        f"scored every {args.step_length:g} s step -> {out}"
-    )
-    summaries = [
-        _run_with_progress(spec, console, not args.no_progress, args.flush_steps) for spec in specs
-    ]
-    _print_summary(_console(sys.stdout), summaries)
+    bus, live_options, live_sinks = _open_live(args)
+    try:
+        console = _console()
+        stdout = _console(sys.stdout)
+        stdout.print(
+            f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
+            f"scored every {args.step_length:g} s step -> {out}"
+        )
+        _print_live_start(stdout, bus, [spec.run_id for spec in specs])
+        factories = _live_sink_factories(bus, live_options, live_sinks)
+        summaries = [
+            _run_with_progress(
+                spec, console, not args.no_progress, args.flush_steps, sinks=factories
+            )
+            for spec in specs
+        ]
+        _print_summary(stdout, summaries)
+        _print_live_end(stdout, live_sinks)
+    finally:
+        if bus is not None:
+            bus.close()
     return 0
 
 
@@ -295,6 +516,13 @@ def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
     )
     p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
     p.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override one engine parameter, e.g. rss.response_time_s=0.5 "
+        "(see 'risknet measures'); repeatable",
+    )
+    p.add_argument(
         "--sumo-args",
         metavar="'ARGS'",
         default="",
@@ -308,6 +536,9 @@ def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         "holds 4 row groups, so a killed run loses at most 4x this many steps",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from bridge.live_options import add_publish_options
+
+    add_publish_options(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -318,15 +549,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_scenarios)
 
+    p = sub.add_parser("bench", help="performance figures, as ratios measured in one run")
+    p.add_argument("--quick", action="store_true", help="short version, under a minute")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--only", action="append", choices=("engine", "scaling", "sumo", "zenoh",
+                                                        "campaign", "predict"),
+                   help="run only this section (repeatable)")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("measures", help="list the risk measures and the engine parameters")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_measures)
+
     p = sub.add_parser("run", help="one headless simulation, scored every step, into Parquet")
     p.add_argument("scenario", help="scenario family: highway, intersection or roundabout")
     _add_run_options(p, duration=60.0)
     p.add_argument("--run-id", help="run id (default: scenario, seed, time stamp)")
+    p.add_argument(
+        "--event",
+        action="append",
+        metavar="KIND[:P=V,...]",
+        help="inject a long-tail event, e.g. cut_in:gap=4 (see 'risknet scenarios'); repeatable",
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
     _add_run_options(p, duration=120.0)
     p.set_defaults(func=cmd_demo, out="risknet-demo")
+
+    from bridge.live_options import add_subscribe_arguments
+
+    p = sub.add_parser("subscribe", help="live view of the runs publishing over Zenoh")
+    add_subscribe_arguments(p)
+    p.set_defaults(func=cmd_subscribe)
+
+    from bridge.campaign import add_campaign_arguments, cmd_campaign
+
+    p = sub.add_parser("campaign", help="many headless runs from a TOML matrix, resumable")
+    add_campaign_arguments(p)
+    p.set_defaults(func=cmd_campaign)
+
+    from risknet.predict.cli import add_evaluate_arguments, add_train_arguments
+
+    add_train_arguments(sub.add_parser("train", help="train the trajectory predictor"))
+    add_evaluate_arguments(sub.add_parser("evaluate", help="evaluate a predictor checkpoint"))
     return parser
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 import sumo_scenarios
 from bridge.encounters import write_encounters
+from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
 from bridge.runs import RunRecord, upsert_run
 from bridge.sinks import ParquetSink, Sink
 from bridge.stepper import StepState, SumoError, SumoSession, build_sumo_command
@@ -45,6 +46,9 @@ class RunSpec:
     sumo_args: tuple[str, ...] = ()
     engine: EngineConfig = field(default_factory=EngineConfig)
     run_id: str | None = None
+    # injected long-tail events (bridge.events: EventSpec or "KIND:p=v" strings)
+    events: tuple = ()
+    campaign: str | None = None  # the campaign this run belongs to (bridge.campaign)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration) and self.duration > 0):
@@ -191,6 +195,11 @@ def execute_run(
     The run's row in ``runs.parquet`` is kept up to date whatever happens.
     """
     params = sumo_scenarios.resolve_params(spec.scenario, spec.params)
+    events = resolve_events(spec.scenario, params, spec.events)  # EventError before any write
+    if not any(isinstance(h, EventHookFactory) for h in hooks):
+        hooks = [*hooks, event_hook(events)]  # writes the events table, empty without events
+    elif events:
+        raise ValueError("events given twice: in RunSpec.events and as an event hook")
     run_id = spec.run_id or new_run_id(spec.scenario, spec.seed)
     root = Path(spec.out)
     inputs = root / INPUTS_DIR / run_id
@@ -212,7 +221,7 @@ def execute_run(
         scenario=spec.scenario,
         params=json.dumps(params, sort_keys=True),
         seed=spec.seed,
-        events="[]",
+        events=events_json(events),
         duration_s=spec.duration,
         step_length_s=spec.step_length,
         status="running",
@@ -222,6 +231,7 @@ def execute_run(
         net_hash=built.net_hash,
         sumo_version=_version("eclipse-sumo"),
         risknet_version=_version("risknet"),
+        campaign=spec.campaign,
     )
     session = SumoSession(command, log_path=inputs / "sumo.log")
     try:
@@ -263,7 +273,8 @@ def execute_run(
             scores = score_frame(state.frame, spec.engine)
             t1 = wallclock.perf_counter()
             for hook in active_hooks:
-                hook.after_step(state, scores)
+                # a hook may hand back the state with its collisions annotated (events)
+                state = hook.after_step(state, scores) or state
             for sink in active_sinks:
                 sink.write(state, scores)
             sink_time += wallclock.perf_counter() - t1

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import fcntl
 import os
+import socket
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import pyarrow as pa
@@ -53,6 +54,8 @@ class RunRecord:
     net_hash: str = ""
     sumo_version: str = ""
     risknet_version: str = ""
+    campaign: str | None = None  # name of the campaign the run belongs to (bridge.campaign)
+    worker: str = field(default_factory=lambda: this_worker())  # "host:pid" of the run's process
 
 
 RUNS_SCHEMA = pa.schema(
@@ -84,9 +87,16 @@ RUNS_SCHEMA = pa.schema(
         ("net_hash", pa.string()),
         ("sumo_version", pa.string()),
         ("risknet_version", pa.string()),
+        ("campaign", pa.string()),
+        ("worker", pa.string()),
     ]
 )
 assert RUNS_SCHEMA.names == [f.name for f in fields(RunRecord)]
+
+
+def this_worker() -> str:
+    """``host:pid`` of this process: which worker of a campaign or a cluster ran a run."""
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 @contextmanager

@@ -93,6 +93,7 @@ class Collision:
     type: str
     lane: str
     pos: float
+    event_id: str | None = None  # the injected event that caused it (set by bridge.events)
 
 
 @dataclass(frozen=True)
@@ -239,6 +240,14 @@ class SumoSession:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def sumo(self):
+        """The libsumo module of this open session, for hooks that act on the simulation
+        (events). Starting, stepping and closing stay with the session."""
+        if not self._open:
+            raise SumoError("the SUMO session is not running")
+        return self._libsumo
 
     @property
     def step_length(self) -> float:

@@ -294,8 +294,11 @@ def drf_kernel(
                     continue
                 across = -s * dx + c * dy
                 sigma = m_slope * along + c_m
+                q = (across * across) / (2.0 * sigma * sigma)
+                if q > 32.0:  # exp(-32) ~ 1e-14: nothing a float32 result can hold
+                    continue
                 height = p_par * (along - d_la) ** 2
-                total += height * math.exp(-(across * across) / (2.0 * sigma * sigma))
+                total += height * math.exp(-q)
         out[p] = cost_table[kind[b]] * length[b] * width[b] * total / 9.0
 
 

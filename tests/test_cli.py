@@ -84,3 +84,28 @@ def test_scenarios_lists_families_with_defaults():
     listing = json.loads(risknet("scenarios", "--json").stdout)
     assert listing["highway"]["params"]["lanes"]["default"] in (2, 3)
     assert "radius" in listing["roundabout"]["params"]
+
+
+def test_measures_lists_units_directions_and_parameters():
+    import json
+
+    listing = json.loads(risknet("measures", "--json").stdout)
+    columns = listing["columns"]
+    for name in ("field", "ttc", "ttc_2d", "thw", "drac", "rss_lon_margin", "drf"):
+        assert columns[name]["unit"]
+    assert columns["ttc"]["higher_is_riskier"] is False
+    assert columns["field"]["higher_is_riskier"] is True
+    assert listing["parameters"]["rss"]["response_time_s"] == 1.0
+    assert "ttc_2d" in risknet("measures").stdout
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [("rss.bogus=1", "unknown key"), ("nope.x=1", "unknown section"), ("beta=1", "SECTION.KEY"),
+     ("field.angle=sideways", "angle"), ("drf.t_la_s=-1", "t_la_s")],
+)
+def test_bad_set_override(tmp_path, override, message):
+    proc = risknet("run", "highway", "--set", override, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and message in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,17 @@
+"""Multi-modal trajectory prediction (paper section 4.2.2, eq. 12-25): an MTP-GO-style
+graph GRU encoder, an attention decoder driving a double-integrator motion model,
+an EKF time update for the covariances, L modes with probabilities.
+
+- ``dataset``: samples from an ``agents`` Parquet dataset (5 Hz, local graphs, masks);
+- ``model``: the network; ``ekf``: motion model and covariance propagation;
+- ``losses``, ``metrics``: mixture NLL (eq. 25), MTP-GO's metrics;
+- ``train``, ``evaluate``: training split by seed, held-out tables vs CV/CA;
+- ``api``: ``TrajectoryPredictor.load().predict(frames)``; ``checkpoint``: files.
+
+Imports torch and pyarrow, never SUMO, Zenoh or ``bridge``.
+"""
+
+from risknet.predict.api import Forecast, TrajectoryPredictor
+from risknet.predict.checkpoint import CheckpointError
+
+__all__ = ["CheckpointError", "Forecast", "TrajectoryPredictor"]

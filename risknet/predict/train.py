@@ -1,0 +1,201 @@
+"""Training the predictor on a dataset folder, split by seed (never by sample).
+
+Loss: eq. (25), the mixture NLL summed over the horizon, after a
+winner-takes-all warm-up (the first ``warmup`` share of training) that keeps the
+modes apart. Adam with a cosine learning-rate decay over the training progress
+(batches done / planned, or time spent / ``max_minutes`` when that is larger, so a
+time-capped run still ends at a low rate), gradient clipping at 1.0. Model
+selection uses the validation seeds only (best validation ANLL), never the test
+seeds. Single-threaded by default (the machine is shared) and deterministic for a
+given seed: the same data, seed and thread count give the same checkpoint.
+
+Augmentation: the lane-offset feature is hidden (flag 0) on a random 25 % of
+nodes, so the model also works where no lane geometry is known (the Python API
+on raw Frames).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from risknet.predict import checkpoint, metrics
+from risknet.predict.dataset import R_LKNOWN, R_LOFF, SceneSet, describe, load_scenes
+from risknet.predict.evaluate import fit_baseline_covariance, iter_batches, predict_scenes, tables
+from risknet.predict.losses import mixture_nll, winner_takes_all
+from risknet.predict.model import ModelConfig, Predictor, batch_tensors
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 6
+    warmup: float = 0.15  # share of training (by progress) with winner-takes-all first
+    batch_targets: int = 192
+    lr: float = 2e-3
+    weight_decay: float = 0.0
+    seed: int = 0
+    threads: int = 1
+    max_minutes: float | None = None  # stop early (after the running batch) past this
+    lane_dropout: float = 0.25
+    max_val_targets: int = 6000
+    train_seeds: str = "1-12"
+    val_seeds: str = "13-14"
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+
+@dataclass
+class EpochReport:
+    epoch: int
+    train_loss: float
+    val: dict
+    seconds: float
+    phase: str
+
+
+def _hide_lane(raw: np.ndarray, rng: np.random.Generator, share: float) -> np.ndarray:
+    if share <= 0:
+        return raw
+    hide = rng.random(raw.shape[0]) < share
+    raw = raw.copy()
+    raw[hide, :, R_LOFF] = 0.0
+    raw[hide, :, R_LKNOWN] = 0.0
+    return raw
+
+
+def validate(model: Predictor, scenes: SceneSet, baseline_cov: torch.Tensor) -> dict:
+    pred = predict_scenes(model, scenes)
+    res = tables(pred, baseline_cov)["overall"]
+    keep = ("ade", "fde", "anll", "fnll", "min_fde", "in_1sigma", "in_2sigma")
+    out = {k: res["model"][k] for k in keep}
+    out["cv_fde"] = res["constant_velocity"]["fde"]
+    return out
+
+
+def train(
+    data_dir,
+    out_path,
+    cfg: TrainConfig | None = None,
+    on_batch: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[EpochReport], None] | None = None,
+    on_load: Callable[[int, int, str], None] | None = None,
+) -> dict:
+    """Train, keep the best epoch by validation ANLL, write the checkpoint; returns the card."""
+    cfg = cfg or TrainConfig()
+    from risknet.predict.dataset import parse_seeds
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t_start = time.perf_counter()
+    train_seeds, val_seeds = parse_seeds(cfg.train_seeds), parse_seeds(cfg.val_seeds)
+    if train_seeds and val_seeds and train_seeds & val_seeds:
+        raise ValueError("train and validation seeds overlap")
+    train_set, train_runs = load_scenes(data_dir, train_seeds, event_stride=None, progress=on_load)
+    val_set, val_runs = load_scenes(data_dir, val_seeds, event_stride=None, progress=on_load)
+    if train_set.n_targets == 0:
+        raise ValueError(f"{data_dir}: no training samples for seeds {cfg.train_seeds}")
+    if val_set.n_targets > cfg.max_val_targets:  # a fixed, seeded subset of whole scenes
+        keep = rng.permutation(val_set.n_scenes)
+        counts = np.bincount(val_set.target_scene, minlength=val_set.n_scenes)
+        keep = np.sort(keep[: int(np.searchsorted(np.cumsum(counts[keep]), cfg.max_val_targets))])
+        val_set = val_set.subset_scenes(keep)
+    load_s = time.perf_counter() - t_start
+    baseline_cov = fit_baseline_covariance(train_set)
+
+    model = Predictor(cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    batches_per_epoch = sum(1 for _ in iter_batches(train_set, cfg.batch_targets))
+    total = batches_per_epoch * cfg.epochs
+    step = 0
+    t_train = time.perf_counter()
+
+    def progress() -> float:
+        done = step / max(total, 1)
+        if deadline is not None:
+            done = max(done, (time.perf_counter() - t_train) / max(deadline - t_train, 1.0))
+        return min(done, 1.0)
+
+    best = (math.inf, None, -1)
+    history = []
+    deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
+    stopped_early = False
+    for epoch in range(cfg.epochs):
+        model.train()
+        t_epoch = time.perf_counter()
+        losses = []
+        order = rng.permutation(train_set.n_scenes)
+        for group in iter_batches(train_set, cfg.batch_targets, order):
+            batch = train_set.subset_scenes(group)
+            batch.raw = _hide_lane(batch.raw, rng, cfg.lane_dropout)
+            bt = batch_tensors(batch)
+            pos, cov, logits = model(bt["raw"], bt["kind"], bt["nb"], bt["bandwidth"], bt["target"])
+            frac = progress()
+            wta = frac < cfg.warmup
+            if wta:
+                loss = winner_takes_all(pos, cov, logits, bt["future"])
+            else:
+                loss = mixture_nll(pos, cov, logits, bt["future"])
+            lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * frac))
+            for g in opt.param_groups:
+                g["lr"] = max(lr, cfg.lr * 0.02)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            losses.append(float(loss.detach()))
+            step += 1
+            if on_batch is not None:
+                on_batch(step, total, losses[-1])
+            if deadline is not None and time.perf_counter() > deadline:
+                stopped_early = True
+                break
+        val = validate(model, val_set, baseline_cov)
+        phase = "wta" if wta else "nll"
+        report = EpochReport(
+            epoch + 1, float(np.mean(losses)), val, time.perf_counter() - t_epoch, phase
+        )
+        history.append(asdict(report))
+        if on_epoch is not None:
+            on_epoch(report)
+        # select on the mixture NLL only once the NLL phase has started
+        score = val["anll"] if phase == "nll" or epoch == cfg.epochs - 1 else math.inf
+        if score < best[0] or best[1] is None:
+            best = (
+                score,
+                {k: v.detach().clone() for k, v in model.state_dict().items()},
+                epoch + 1,
+            )
+        if stopped_early:
+            break
+    model.load_state_dict(best[1])
+    wall = time.perf_counter() - t_start
+    card = {
+        "model": "MTP-GO-style graph GRU encoder, attention decoder, double-integrator EKF",
+        "config": cfg.model.to_dict(),
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "training": {
+            **{k: v for k, v in asdict(cfg).items() if k != "model"},
+            "epochs_run": len(history),
+            "best_epoch": best[2],
+            "stopped_early": stopped_early,
+            "wall_time_s": round(wall, 1),
+            "data_load_s": round(load_s, 1),
+            "torch": torch.__version__,
+        },
+        "data": {
+            "root": str(data_dir),
+            "train_runs": [r["run_id"] for r in train_runs],
+            "val_runs": [r["run_id"] for r in val_runs],
+            "train": describe(train_set),
+            "validation": describe(val_set),
+        },
+        "history": history,
+        "nominal_calibration": [metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA],
+    }
+    checkpoint.save(out_path, model, baseline_cov, card)
+    return card
