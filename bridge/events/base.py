@@ -80,6 +80,7 @@ class View:
             "vy": float(f.vy[i]),
             "heading": float(f.heading[i]),
             "speed": float(f.speed[i]),
+            "accel": float(f.accel[i]),
             "length": float(f.length[i]),
             "width": float(f.width[i]),
             "lane": str(f.lane[i]),

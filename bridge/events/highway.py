@@ -154,6 +154,12 @@ class _PositionedLaneChange(_HighwayEvent):
 class CutIn(_PositionedLaneChange):
     kind = "cut_in"
 
+    def setup(self, lib, view, t):
+        verdict = super().setup(lib, view, t)
+        if verdict == "start" and view.get(self.target)["accel"] < -1.0:
+            return None  # wait until the ego is not braking anyway
+        return verdict
+
     def select(self, lib, view, t):
         cands = self._candidates(lib, view)
         by_lane: dict[str, list[dict]] = {}
@@ -163,6 +169,8 @@ class CutIn(_PositionedLaneChange):
         pairs = []
         for ego in cands:
             edge, k = _split(ego["lane"])
+            if ego["speed"] < 20.0 or ego["accel"] < -1.0:
+                continue  # free flow: not in a braking wave
             if self._leader_gap(lib, ego["id"]) < gap + 25.0:
                 continue  # the spot in front of the ego must be free
             for side in (k - 1, k + 1):
@@ -189,8 +197,12 @@ class CutIn(_PositionedLaneChange):
         lib.vehicle.setSpeed(self.actor, self.speed)
 
     def control(self, lib, view, t):
+        # slower than the ego by speed_diff until the actor is in the lane, then hold
+        done = self._in_lane(lib, view, self.actor, self.lane_index)
+        if not done:
+            self.speed = max(0.0, view.get(self.target)["speed"] - float(self.p["speed_diff"]))
         lib.vehicle.setSpeed(self.actor, self.speed)
-        return self._in_lane(lib, view, self.actor, self.lane_index)
+        return done
 
 
 class SideMerge(_PositionedLaneChange):
