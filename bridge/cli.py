@@ -224,8 +224,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     out = _console(sys.stdout)
     m = report["machine"]
-    out.print(f"risknet bench ({'quick' if args.quick else 'full'}), {report['date']}, "
-              f"{m['cpu']}, {m['cores']} cores, Python {m['python']}")
+    out.print(
+        f"risknet bench ({'quick' if args.quick else 'full'}), {report['date']}, "
+        f"{m['cpu']}, {m['cores']} cores, Python {m['python']}"
+    )
     figures = Table(title="Figures", title_justify="left")
     figures.add_column("key")
     figures.add_column("value", justify="right")
@@ -236,8 +238,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for col in ("key", "measured", "target", ""):
         targets.add_column(col)
     for key, got, target, verdict in bench.target_rows(report):
-        targets.add_row(key, f"{got:,.3f}" if isinstance(got, float) else str(got), target,
-                        verdict)
+        targets.add_row(key, f"{got:,.3f}" if isinstance(got, float) else str(got), target, verdict)
     out.print(targets)
     for name, error in report["errors"].items():
         if not name.endswith("_traceback"):
@@ -552,9 +553,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="performance figures, as ratios measured in one run")
     p.add_argument("--quick", action="store_true", help="short version, under a minute")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    p.add_argument("--only", action="append", choices=("engine", "scaling", "sumo", "zenoh",
-                                                        "campaign", "predict"),
-                   help="run only this section (repeatable)")
+    p.add_argument(
+        "--only",
+        action="append",
+        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict"),
+        help="run only this section (repeatable)",
+    )
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("measures", help="list the risk measures and the engine parameters")

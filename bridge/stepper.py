@@ -281,9 +281,7 @@ class SumoSession:
     def _track_departures_and_arrivals(self) -> None:
         lib = self._libsumo
         for vid in lib.simulation.getDepartedIDList():
-            lib.vehicle.subscribe(
-                vid, VEHICLE_VARS, parameters={tc.VAR_LEADER: LEADER_LOOKAHEAD_M}
-            )
+            lib.vehicle.subscribe(vid, VEHICLE_VARS, parameters={tc.VAR_LEADER: LEADER_LOOKAHEAD_M})
             kind = kind_of_vclass(lib.vehicle.getVehicleClass(vid))
             self._static[vid] = (
                 int(kind),

@@ -101,8 +101,13 @@ def test_measures_lists_units_directions_and_parameters():
 
 @pytest.mark.parametrize(
     "override, message",
-    [("rss.bogus=1", "unknown key"), ("nope.x=1", "unknown section"), ("beta=1", "SECTION.KEY"),
-     ("field.angle=sideways", "angle"), ("drf.t_la_s=-1", "t_la_s")],
+    [
+        ("rss.bogus=1", "unknown key"),
+        ("nope.x=1", "unknown section"),
+        ("beta=1", "SECTION.KEY"),
+        ("field.angle=sideways", "angle"),
+        ("drf.t_la_s=-1", "t_la_s"),
+    ],
 )
 def test_bad_set_override(tmp_path, override, message):
     proc = risknet("run", "highway", "--set", override, "--out", tmp_path / "o", check=False)

@@ -28,10 +28,23 @@ def pairs_for(windows, ids=("A", "B")):
     for start, end in windows:
         for k in range(int(round(start * 10)), int(round(end * 10)) + 1):
             for ego, other in (ids, ids[::-1]):
-                rows.append(dict(step=k, time=k / 10, ego_id=ego, other_id=other,
-                                 ego_kind="car", other_kind="bicycle" if ego == "A" else "car",
-                                 distance=10.0, ttc=np.nan, ttc_2d=4.0 - k / 100, field=k * 1.0,
-                                 drac=np.nan, rss_lon_margin=1.0, rss_lat_margin=-k / 10))
+                rows.append(
+                    dict(
+                        step=k,
+                        time=k / 10,
+                        ego_id=ego,
+                        other_id=other,
+                        ego_kind="car",
+                        other_kind="bicycle" if ego == "A" else "car",
+                        distance=10.0,
+                        ttc=np.nan,
+                        ttc_2d=4.0 - k / 100,
+                        field=k * 1.0,
+                        drac=np.nan,
+                        rss_lon_margin=1.0,
+                        rss_lat_margin=-k / 10,
+                    )
+                )
     return pa.Table.from_pylist(rows)
 
 

@@ -97,8 +97,15 @@ def _child(mode, family, params, seed, duration, step_length, zenoh, queue) -> N
     queue.put(result)
 
 
-def measure(mode: str, family: str = "highway", params=None, seed: int = 1,
-            duration: float = 60.0, step_length: float = 0.1, zenoh: bool = True) -> dict:  # fmt: skip
+def measure(
+    mode: str,
+    family: str = "highway",
+    params=None,
+    seed: int = 1,
+    duration: float = 60.0,
+    step_length: float = 0.1,
+    zenoh: bool = True,
+) -> dict:
     """One run of ``mode`` in a fresh spawned process."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
@@ -113,8 +120,15 @@ def measure(mode: str, family: str = "highway", params=None, seed: int = 1,
     return result
 
 
-def compare(family: str = "highway", params=None, seed: int = 1, duration: float = 60.0,
-            step_length: float = 0.1, repeats: int = 2, modes=("bare", "ssm", "full")) -> dict:  # fmt: skip
+def compare(
+    family: str = "highway",
+    params=None,
+    seed: int = 1,
+    duration: float = 60.0,
+    step_length: float = 0.1,
+    repeats: int = 2,
+    modes=("bare", "ssm", "full"),
+) -> dict:
     """Alternate the modes ``repeats`` times; medians of vehicle-steps/s and their ratios."""
     params = HIGHWAY_400 if params is None and family == "highway" else (params or {})
     runs: dict[str, list[dict]] = {m: [] for m in modes}
