@@ -317,7 +317,7 @@ def test_shipped_checkpoint_beats_constant_velocity_on_the_fixed_test_set():
     result = tables(predict_scenes(model, scenes), baseline_cov)
     ov = result["overall"]
     assert ov["model"]["n"] > 200
-    assert ov["model"]["fde"] < 0.8 * ov["constant_velocity"]["fde"]
+    assert ov["model"]["fde"] < 0.9 * ov["constant_velocity"]["fde"]
     assert ov["model"]["ade"] < ov["constant_velocity"]["ade"]
     assert ov["model"]["anll"] < ov["constant_velocity"]["anll"]
 

@@ -5,7 +5,7 @@
 1. the data: ``risknet campaign tools/predictor-campaign.toml`` (skipped when the
    dataset root already holds the campaign's runs; ``--no-campaign`` never runs it);
 2. training: ``risknet.predict.train`` with the configuration below (seeds 1-12,
-   validation 13-14, one thread, seed 0, capped at ``--max-minutes``);
+   validation 13-14, one thread, seed 0, 8 epochs; about 15 min on 2 shared cores);
 3. the held-out evaluation on seeds 15-17 (never seen in training or selection);
 4. writes ``risknet/predict/checkpoints/predictor.pt`` and ``predictor.json``
    (the card: campaign, seeds, epochs, wall time, test metrics).
@@ -36,7 +36,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="/tmp/risknet-predictor-data")
     ap.add_argument("--out", default=str(OUT_DIR / "predictor.pt"))
-    ap.add_argument("--max-minutes", type=float, default=24.0)
+    # A cap makes the learning-rate schedule time-aware (train.py), hence not bit-for-bit
+    # reproducible; without one the same data and seed give the same checkpoint.
+    ap.add_argument("--max-minutes", type=float, default=None)
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--no-campaign", action="store_true")
     args = ap.parse_args()

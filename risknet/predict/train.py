@@ -7,7 +7,8 @@ modes apart. Adam with a cosine learning-rate decay over the training progress
 time-capped run still ends at a low rate), gradient clipping at 1.0. Model
 selection uses the validation seeds only (best validation ANLL), never the test
 seeds. Single-threaded by default (the machine is shared) and deterministic for a
-given seed: the same data, seed and thread count give the same checkpoint.
+given seed: the same data, seed and thread count give the same checkpoint, as long
+as no ``max_minutes`` cap is set (a cap makes the schedule follow the wall clock).
 
 Augmentation: the lane-offset feature is hidden (flag 0) on a random 25 % of
 nodes, so the model also works where no lane geometry is known (the Python API
