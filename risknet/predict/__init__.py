@@ -11,7 +11,17 @@ an EKF time update for the covariances, L modes with probabilities.
 Imports torch and pyarrow, never SUMO, Zenoh or ``bridge``.
 """
 
-from risknet.predict.api import Forecast, TrajectoryPredictor
-from risknet.predict.checkpoint import CheckpointError
-
 __all__ = ["CheckpointError", "Forecast", "TrajectoryPredictor"]
+
+
+def __getattr__(name: str):
+    # Lazy: importing a torch-free submodule (config, dataset, cli) must not import torch.
+    if name in ("Forecast", "TrajectoryPredictor"):
+        from risknet.predict import api
+
+        return getattr(api, name)
+    if name == "CheckpointError":
+        from risknet.predict.checkpoint import CheckpointError
+
+        return CheckpointError
+    raise AttributeError(f"module 'risknet.predict' has no attribute {name!r}")

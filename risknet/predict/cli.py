@@ -27,7 +27,7 @@ def _stderr_console():
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    from risknet.predict.train import TrainConfig
+    from risknet.predict.config import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--data", required=True, help="dataset root (as written by 'risknet run')")

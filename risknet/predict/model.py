@@ -24,12 +24,12 @@ neighbourhood context.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 
 from risknet.predict import ekf
+from risknet.predict.config import ModelConfig
 from risknet.predict.dataset import (
     HORIZON,
     MAX_HISTORY,
@@ -51,24 +51,6 @@ VEL_SCALE = 10.0  # [m/s]
 ACC_SCALE = 3.0  # [m/s^2]
 LANE_SCALE = 2.0  # [m]
 N_EDGE_FEATURES = 2 + 2 + 2 + 2 + 2 + N_KINDS + 1
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    hidden: int = 64  # encoder GRU state
-    decoder_hidden: int = 32
-    attention: int = 32  # attention key size (graph and temporal)
-    modes: int = 6  # L
-    horizon: int = HORIZON
-    max_accel: float = 10.0  # [m/s^2] bound of the control input
-    control_every: int = 2  # decoder steps emit a control held over this many 0.2 s steps
-    # Lambda_0, the uncertainty of the observed state at t (EKF initial covariance)
-    initial_pos_std: float = 0.01  # [m] SUMO positions are exact to ~1 cm
-    initial_vel_std: float = 0.02  # [m/s]
-    dt: float = ekf.DT
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _softmax(x: torch.Tensor) -> torch.Tensor:

@@ -20,33 +20,17 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from risknet.predict import checkpoint, metrics
+from risknet.predict.config import TrainConfig
 from risknet.predict.dataset import R_LKNOWN, R_LOFF, SceneSet, describe, load_scenes
 from risknet.predict.evaluate import fit_baseline_covariance, iter_batches, predict_scenes, tables
 from risknet.predict.losses import mixture_nll, winner_takes_all
-from risknet.predict.model import ModelConfig, Predictor, batch_tensors
-
-
-@dataclass
-class TrainConfig:
-    epochs: int = 6
-    warmup: float = 0.15  # share of training (by progress) with winner-takes-all first
-    batch_targets: int = 192
-    lr: float = 2e-3
-    weight_decay: float = 0.0
-    seed: int = 0
-    threads: int = 1
-    max_minutes: float | None = None  # stop early (after the running batch) past this
-    lane_dropout: float = 0.25
-    max_val_targets: int = 6000
-    train_seeds: str = "1-12"
-    val_seeds: str = "13-14"
-    model: ModelConfig = field(default_factory=ModelConfig)
+from risknet.predict.model import Predictor, batch_tensors
 
 
 @dataclass
