@@ -77,13 +77,18 @@ def _zenoh(quick: bool) -> dict:
     from bridge.benchmarks import zenoh
 
     lat = zenoh.latency(messages=40 if quick else 200)
+    thr = zenoh.throughput(seconds=1.5 if quick else 3.0, small_seconds=1.0 if quick else 2.0)
     slow = zenoh.slow_subscriber(duration=10.0 if quick else 60.0, repeats=1 if quick else 3)
     slow.pop("runs", None)  # per-run details: too long for the report
     return {
         "zenoh_p50_ms": lat["handoff_to_decoded_ms"]["p50"],
         "zenoh_p99_ms": lat["handoff_to_decoded_ms"]["p99"],
         "slow_subscriber_ratio": slow["ratio_slow_over_none"],
+        "slow_subscriber_cpu_ratio": slow["cpu_ratio_slow_over_none"],
+        "zenoh_10k_pair_steps_per_s": thr["decoded_steps_per_s"],
+        "zenoh_small_messages_per_s": thr.get("small_received_per_s"),
         "zenoh_latency": lat,
+        "zenoh_throughput": thr,
         "zenoh_slow_subscriber": slow,
     }
 

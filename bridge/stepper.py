@@ -347,7 +347,9 @@ class SumoSession:
             self._person_speed.update(zip(persons, speed[nv:].tolist(), strict=True))
 
         kind = static[:, 0].astype(np.int8)
-        length, width = static[:, 1], static[:, 2]
+        # Contiguous copies: column views of `static` would make numba compile its
+        # kernels a second time for strided arrays.
+        length, width = np.ascontiguousarray(static[:, 1]), np.ascontiguousarray(static[:, 2])
         heading = np.deg2rad(90.0 - angle)
         heading = np.arctan2(np.sin(heading), np.cos(heading))
         cos_h, sin_h = np.cos(heading), np.sin(heading)

@@ -30,6 +30,15 @@ SSM_ARGS = ("--device.ssm.probability", "1", "--device.ssm.measures", "TTC DRAC 
 
 
 def _peak_rss_mb() -> float:
+    """This process's peak resident memory. Not ru_maxrss: Linux carries that over
+    exec, so a spawned child would report its parent's peak."""
+    try:
+        with open("/proc/self/status", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
