@@ -1146,21 +1146,15 @@ def event_stats(root: Path, campaign: Campaign, rows: Mapping[str, dict]) -> dic
 
 
 # -- the command --------------------------------------------------------------------------
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
+    from bridge.cli import positive_int
+
     p.add_argument("file", metavar="FILE.toml", help="the campaign file (see README, Campaigns)")
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="runs at once (default: the file's workers, else the CPU count; "
         "with --address: the cluster's CPUs)",

@@ -75,17 +75,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         out = {
             name: {
                 "description": fam.description,
-                "params": {
-                    p.name: {
-                        "type": p.kind.__name__,
-                        "default": p.default,
-                        "help": p.help,
-                        "choices": list(p.choices) if p.choices else None,
-                        "minimum": p.minimum,
-                        "maximum": p.maximum,
-                    }
-                    for p in fam.params
-                },
+                "params": {p.name: p.to_dict() for p in fam.params},
                 "events": {
                     kind: entry for kind, entry in catalogue().items() if name in entry["families"]
                 },
@@ -490,7 +480,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0 (also used by the campaign command)."""
     try:
         value = int(text)
     except ValueError:
@@ -531,7 +522,7 @@ def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
     )
     p.add_argument(
         "--flush-steps",
-        type=_positive_int,
+        type=positive_int,
         default=200,
         help="steps buffered per Parquet row group (default 200); a part file "
         "holds 4 row groups, so a killed run loses at most 4x this many steps",

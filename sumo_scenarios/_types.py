@@ -31,6 +31,17 @@ class ParamSpec:
     maximum: float | None = None
     affects_network: bool = True  # False: pure demand/metadata parameter (not in the net cache key)
 
+    def to_dict(self) -> dict:
+        """JSON-able description (for ``risknet scenarios --json``)."""
+        return {
+            "type": self.kind.__name__,
+            "default": self.default,
+            "help": self.help,
+            "choices": list(self.choices) if self.choices else None,
+            "minimum": self.minimum,
+            "maximum": self.maximum,
+        }
+
     def allowed(self) -> str:
         """Human-readable description of the allowed values."""
         if self.choices is not None:

@@ -498,17 +498,7 @@ def catalogue() -> dict[str, dict]:
             "description": k.description,
             "families": list(k.families),
             "roles": k.roles,
-            "params": {
-                p.name: {
-                    "type": p.kind.__name__,
-                    "default": p.default,
-                    "help": p.help,
-                    "choices": list(p.choices) if p.choices else None,
-                    "minimum": p.minimum,
-                    "maximum": p.maximum,
-                }
-                for p in k.params
-            },
+            "params": {p.name: p.to_dict() for p in k.params},
             "requires": "control=signal" if k.name == "red_light_run" else None,
         }
         for k in KINDS.values()
