@@ -413,57 +413,14 @@ def _print_live_end(console, sinks) -> None:
         )
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    spec = _spec_from_args(args, args.scenario, out)
-    check_writable_dir(out)
+def _run_all(args: argparse.Namespace, specs, header: str) -> int:
+    """Run the specs one after the other with one Zenoh session, then print the summary."""
+    check_writable_dir(Path(args.out))
     bus, live_options, live_sinks = _open_live(args)
     try:
         console = _console()
         stdout = _console(sys.stdout)
-        stdout.print(
-            f"run {args.scenario} {spec.run_id}: seed {spec.seed}, {spec.duration:g} s at "
-            f"{spec.step_length:g} s steps -> {out}"
-        )
-        _print_live_start(stdout, bus, [spec.run_id])
-        summary = _run_with_progress(
-            spec,
-            console,
-            not args.no_progress,
-            args.flush_steps,
-            sinks=_live_sink_factories(bus, live_options, live_sinks),
-        )
-        _print_summary(stdout, [summary])
-        _print_live_end(stdout, live_sinks)
-    finally:
-        if bus is not None:
-            bus.close()
-    return 0
-
-
-def cmd_subscribe(args: argparse.Namespace) -> int:
-    from bridge import live, subscribe
-
-    try:
-        return subscribe.main(args)
-    except live.ZenohConfigError as exc:
-        raise UserError(str(exc)) from None
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    specs = [
-        _spec_from_args(args, family, out) for family in ("highway", "intersection", "roundabout")
-    ]
-    check_writable_dir(out)
-    bus, live_options, live_sinks = _open_live(args)
-    try:
-        console = _console()
-        stdout = _console(sys.stdout)
-        stdout.print(
-            f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
-            f"scored every {args.step_length:g} s step -> {out}"
-        )
+        stdout.print(header)
         _print_live_start(stdout, bus, [spec.run_id for spec in specs])
         factories = _live_sink_factories(bus, live_options, live_sinks)
         summaries = [
@@ -478,6 +435,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if bus is not None:
             bus.close()
     return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    spec = _spec_from_args(args, args.scenario, out)
+    header = (
+        f"run {args.scenario} {spec.run_id}: seed {spec.seed}, {spec.duration:g} s at "
+        f"{spec.step_length:g} s steps -> {out}"
+    )
+    return _run_all(args, [spec], header)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    specs = [
+        _spec_from_args(args, family, out) for family in ("highway", "intersection", "roundabout")
+    ]
+    header = (
+        f"risknet demo: 3 scenario families, {args.duration:g} simulated s each, "
+        f"scored every {args.step_length:g} s step -> {out}"
+    )
+    return _run_all(args, specs, header)
+
+
+def cmd_subscribe(args: argparse.Namespace) -> int:
+    from bridge import live, subscribe
+
+    try:
+        return subscribe.main(args)
+    except live.ZenohConfigError as exc:
+        raise UserError(str(exc)) from None
 
 
 def positive_int(text: str) -> int:
