@@ -61,3 +61,14 @@ def test_fast_equals_reference(seed, overrides):
     # 2-D conflicts and DRF hits.
     assert np.isfinite(ref["ttc"]).any() and np.isfinite(ref["ttc_2d"]).any()
     assert (ref["drf"] > 0).any()
+
+
+def test_single_measure_kernels_equal_reference():
+    """Measures computed one by one (not fused) take the per-measure kernels."""
+    frame = random_frame(4, with_leaders=True)
+    for name in ("field", "lane", "ttc_2d", "rss", "drf"):
+        fast = score_frame(frame, measures=[name])
+        ref = score_frame(frame, measures=[name], reference=True)
+        assert fast.measures.keys() == ref.measures.keys()
+        for column in ref.measures:
+            assert_close(fast[column], ref[column], column)
