@@ -20,8 +20,11 @@ STATS_ENV = "RISKNET_ZENOH_STATS"  # a folder: each ZenohSink writes its stats()
 # The publisher thread's CPU (encoding and putting tables) may use this share
 # of the run's wall time; steps beyond it are not published (Parquet has them).
 # It shares the GIL with the stepping thread, so this bounds what live
-# publishing costs the simulation, whatever the subscribers do.
-DEFAULT_BUDGET = 0.025
+# publishing costs the simulation, whatever the subscribers do. The bucket sees
+# only the publisher thread; Zenoh's own transmit threads cost several times
+# more. Measured (highway, 2 cores, slow subscriber vs none, alternating):
+# 0.025 cost the run 12-15 %, 0.005 cost it 1.5 %, hence 0.005.
+DEFAULT_BUDGET = 0.005
 
 # Default alert levels, used for the columns that are registered. The field:
 # about 1.5x the 99.9th percentile of the demo's pairs; TTC < 1.5 s is the

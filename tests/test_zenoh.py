@@ -200,8 +200,9 @@ def test_run_and_subscriber_in_two_processes(tmp_path):
     port = int(sub_ep.rsplit(":", 1)[1])
     wait_for(lambda: _port_open(port), 30, "the subscriber to listen")
     run = subprocess.Popen(
+        # --zenoh-budget 1: this test is about content, so publish every step.
         _cli("run", "highway", "--duration", 30, "--out", out, "--run-id", run_id,
-             "--no-progress", "--connect", sub_ep, "--listen", run_ep),
+             "--no-progress", "--connect", sub_ep, "--listen", run_ep, "--zenoh-budget", 1),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     # Connect once the run listens (the session opens before the scenario is built).
@@ -237,7 +238,7 @@ def test_run_and_subscriber_in_two_processes(tmp_path):
         assert len(line["data"]) == line["rows"]  # every pairs message was decoded
         assert line["step"] not in seen
         seen[line["step"]] = line["rows"]
-    assert len(seen) >= 20  # the default CPU budget may skip steps; never most of them
+    assert len(seen) >= 20  # DROP may lose some under load; never most of them
     steps = np.array(parquet.column("step").to_numpy())
     counts = dict(zip(*np.unique(steps, return_counts=True), strict=True))
     assert all(seen[s] == counts.get(s, 0) for s in seen)
