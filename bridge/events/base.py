@@ -136,6 +136,13 @@ class Event:
         self._lib = None
 
     # -- helpers for subclasses ----------------------------------------------
+
+    def _pick(self, candidates: list):
+        """One candidate chosen by the event's own seeded generator (None if there are none)."""
+        if not candidates:
+            return None
+        return candidates[int(self.rng.integers(len(candidates)))]
+
     def involved(self) -> set[str]:
         return {a for a in (self.actor, self.target, *self.others) if a}
 

@@ -76,11 +76,6 @@ class _HighwayEvent(Event):
             out.append(a)
         return out
 
-    def _pick(self, pairs: list):
-        if not pairs:
-            return None
-        return pairs[int(self.rng.integers(len(pairs)))]
-
     def _lane_index(self, a: dict) -> int:
         return _split(a["lane"])[1]
 
@@ -147,6 +142,17 @@ class _PositionedLaneChange(_HighwayEvent):
             self.save(lib, vid)
             lib.vehicle.setLaneChangeMode(vid, 0)
 
+    def _engage(self, lib, pairs: list, lane_shift: int = 0) -> bool:
+        """Pick one (ego, actor) pair, take both over, aim at the ego's lane plus ``lane_shift``."""
+        choice = self._pick(pairs)
+        if choice is None:
+            return False
+        ego, actor = choice
+        self.target, self.actor = ego["id"], actor["id"]
+        self.lane_index = self._lane_index(ego) + lane_shift
+        self._prepare(lib)
+        return True
+
     def _change(self, lib, lane_index: int, vid: str | None = None) -> None:
         force_lane_change(lib, vid or self.actor, lane_index, float(self.p["lateral_speed"]))
 
@@ -180,14 +186,7 @@ class CutIn(_PositionedLaneChange):
                     err = self._error(ego, actor)
                     if abs(err) <= 40.0 and self._leader_gap(lib, actor["id"]) >= err + 15.0:
                         pairs.append((ego, actor))
-        choice = self._pick(pairs)
-        if choice is None:
-            return False
-        ego, actor = choice
-        self.target, self.actor = ego["id"], actor["id"]
-        self.lane_index = self._lane_index(ego)
-        self._prepare(lib)
-        return True
+        return self._engage(lib, pairs)
 
     def begin(self, lib, view, t):
         ego = view.get(self.target)
@@ -242,13 +241,8 @@ class SideMerge(_PositionedLaneChange):
                     if ego["length"] + 10.0 <= err <= 100.0:
                         pairs.append((ego, actor))
             self.truck_moves = bool(pairs)
-        choice = self._pick(pairs)
-        if choice is None:
+        if not self._engage(lib, pairs, lane_shift=1 if self.truck_moves else 0):
             return False
-        ego, actor = choice
-        self.target, self.actor = ego["id"], actor["id"]
-        self.lane_index = self._lane_index(ego) + (1 if self.truck_moves else 0)
-        self._prepare(lib)
         if self.truck_moves:
             force_lane_change(lib, self.target, self.lane_index, 0.6)
         return True
@@ -309,14 +303,7 @@ class RearCutIn(_PositionedLaneChange):
                 need = self._error(ego, actor) + 20.0  # the actor's way past the ego
                 if 5.0 <= behind <= 60.0 and self._leader_gap(lib, actor["id"]) >= need:
                     pairs.append((ego, actor))
-        choice = self._pick(pairs)
-        if choice is None:
-            return False
-        ego, actor = choice
-        self.target, self.actor = ego["id"], actor["id"]
-        self.lane_index = self._lane_index(ego)
-        self._prepare(lib)
-        return True
+        return self._engage(lib, pairs)
 
     def setup(self, lib, view, t):
         ego, actor = view.get(self.target), view.get(self.actor)

@@ -131,11 +131,6 @@ class _JunctionEvent(Event):
             out.append(a)
         return out
 
-    def _pick(self, pairs):
-        if not pairs:
-            return None
-        return pairs[int(self.rng.integers(len(pairs)))]
-
     # The actor's distance to the conflict point and its speed command.
     def _actor_distance(self, view: View) -> float:
         a = view.get(self.actor)
@@ -196,6 +191,15 @@ class _JunctionEvent(Event):
             v = max(v, float(self.p.get("entry_speed", 0.0)))
         lib.vehicle.setSpeed(self.actor, v)
         return False
+
+    def _can_meet(self, sh, actor: dict, foe: dict, point) -> bool:
+        """Can the actor reach the conflict point as a moving foe does (see _feasible)?"""
+        if foe["speed"] < 4.0:
+            return False
+        stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
+        d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
+        d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
+        return self._feasible(d_a, d_f, foe["speed"])
 
     def _feasible(self, d_a: float, d_f: float, v_f: float) -> bool:
         t_f = d_f / max(v_f, 1.0)
@@ -268,10 +272,7 @@ class FailedYield(_JunctionEvent):
                 point = _cross(*line, *sh.end_line(foe["lane"]))
                 if point is None:
                     continue
-                stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
-                d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
-                d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
-                if foe["speed"] >= 4.0 and self._feasible(d_a, d_f, foe["speed"]):
+                if self._can_meet(sh, actor, foe, point):
                     pairs.append((actor, foe, point))
         choice = self._pick(pairs)
         if choice is None:
@@ -374,10 +375,7 @@ class RedLightRun(_JunctionEvent):
                 point = _cross(*sh.end_line(actor["lane"]), *sh.end_line(foe["lane"]))
                 if point is None:
                     continue
-                stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
-                d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
-                d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
-                if foe["speed"] >= 4.0 and self._feasible(d_a, d_f, foe["speed"]):
+                if self._can_meet(sh, actor, foe, point):
                     pairs.append((actor, foe, point))
         choice = self._pick(pairs)
         if choice is None:
