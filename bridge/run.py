@@ -23,7 +23,6 @@ from typing import Protocol
 import numpy as np
 
 import sumo_scenarios
-from bridge.encounters import write_encounters
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
 from bridge.runs import RunRecord, upsert_run
 from bridge.sinks import ParquetSink, Sink
@@ -247,7 +246,9 @@ def execute_run(
     active_sinks: list[Sink] = []
     active_hooks: list[StepHook] = []
     try:
-        active_sinks.append(ParquetSink(root, spec.scenario, run_id, **(writer_options or {})))
+        options = writer_options or {}
+        parquet = ParquetSink(root, spec.scenario, run_id, spec.step_length, **options)
+        active_sinks.append(parquet)
         active_sinks.extend(factory(context) for factory in sinks)
         active_hooks.extend(factory(context) for factory in hooks)
     except BaseException:
@@ -305,8 +306,8 @@ def execute_run(
         for sink in active_sinks:
             sink.close(status)
         if status == "completed":
-            # PET needs whole trajectories: computed once the run's data is on disk.
-            record.encounters = write_encounters(root, spec.scenario, run_id, spec.step_length)
+            # PET needs whole trajectories: computed once the run's agents are on disk.
+            record.encounters = parquet.write_encounters()
         sink_time += wallclock.perf_counter() - t1
         wall = wallclock.perf_counter() - started
         by_kind = {

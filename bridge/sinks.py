@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bridge.encounters import EncounterTracker, write_tracked_encounters
 from bridge.stepper import StepState
 from bridge.tables import (
     AGENTS_SCHEMA,
@@ -38,6 +39,7 @@ from bridge.tables import (
     coded_pairs_columns,
     collisions_columns,
     pairs_schema,
+    partition_dir,
 )
 from risknet.frame import PairScores
 from risknet.measures import COLUMNS
@@ -48,10 +50,6 @@ TABLES = ("agents", "pairs", "collisions")
 class Sink(Protocol):
     def write(self, state: StepState, scores: PairScores) -> None: ...
     def close(self, status: str) -> None: ...
-
-
-def partition_dir(root: Path, table: str, scenario: str, run_id: str) -> Path:
-    return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"
 
 
 class BackgroundWriter:
@@ -207,8 +205,18 @@ class PartWriter:
 class ParquetSink:
     """Writes agents, pairs and collisions of one run into the dataset root."""
 
-    def __init__(self, root: str | Path, scenario: str, run_id: str, **writer_options) -> None:
+    def __init__(
+        self,
+        root: str | Path,
+        scenario: str,
+        run_id: str,
+        step_length: float = 0.1,
+        **writer_options,
+    ) -> None:
         self.root = Path(root)
+        self.scenario, self.run_id = scenario, run_id
+        # the encounters are grouped as the pairs go by (no read-back of pairs/)
+        self.encounters = EncounterTracker(step_length)
         measure_columns = list(COLUMNS)
         schemas = {
             "agents": AGENTS_SCHEMA,
@@ -250,9 +258,18 @@ class ParquetSink:
     def write(self, state: StepState, scores: PairScores) -> None:
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
         self.writers["agents"].append(agents)
-        self.writers["pairs"].append(coded_pairs_columns(scores, id_codes))
+        pairs = coded_pairs_columns(scores, id_codes)
+        self.writers["pairs"].append(pairs)
+        self.encounters.update(scores.frame.time, pairs["ego_id"], pairs["other_id"],
+                               pairs["ego_kind"], pairs["other_kind"], scores.measures)  # fmt: skip
         if state.collisions:
             self.writers["collisions"].append(collisions_columns(state.collisions))
+
+    def write_encounters(self) -> int:
+        """After ``close``: the run's encounters table (PET from the agents on disk)."""
+        return write_tracked_encounters(
+            self.root, self.scenario, self.run_id, self.encounters, self._ids.words()
+        )
 
     def close(self, status: str = "completed") -> None:
         if self._closed:

@@ -17,6 +17,7 @@ many rows.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -64,6 +65,11 @@ COLLISIONS_SCHEMA = pa.schema(
 )
 
 
+def partition_dir(root: Path, table: str, scenario: str, run_id: str) -> Path:
+    """The hive partition of one run in one table: ROOT/TABLE/scenario=S/run=R."""
+    return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"
+
+
 def pairs_schema(measure_columns: Iterable[str]) -> pa.Schema:
     return pa.schema(
         [
@@ -104,6 +110,10 @@ class Vocabulary:
 
     def dictionary(self) -> pa.Array:
         return pa.array(list(self._index), type=pa.string())
+
+    def words(self) -> np.ndarray:
+        """Every word seen, at the index of its code."""
+        return np.array(list(self._index), dtype=object)
 
 
 KIND_DICTIONARY = pa.array(KIND_LABELS, type=pa.string())

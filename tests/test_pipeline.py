@@ -84,6 +84,26 @@ def test_encounters_table(dataset):
     )
 
 
+def test_encounters_equal_the_reference_recomputation(dataset, tmp_path):
+    """The run-time path (grouping while stepping, compiled PET) writes the table the
+    reference path (grouping the stored pairs, KD-tree PET) computes afterwards."""
+    import shutil
+
+    from bridge.encounters import write_encounters
+
+    runs = pq.read_table(dataset / "runs.parquet").to_pylist()
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    for run in runs:
+        shutil.rmtree(copy / "encounters" / f"scenario={run['scenario']}" / f"run={run['run_id']}")
+        write_encounters(copy, run["scenario"], run["run_id"], run["step_length_s"])
+    columns = ["scenario", "run", "encounter_id"]
+    live = read_table(dataset, "encounters").to_pandas().sort_values(columns)
+    again = read_table(copy, "encounters").to_pandas().sort_values(columns)
+    assert len(live) > 100 and live["pet"].notna().sum() > 10
+    pd.testing.assert_frame_equal(live.reset_index(drop=True), again.reset_index(drop=True))
+
+
 def test_other_readers_agree(dataset):
     """DuckDB and polars read the same dataset with hive partitioning."""
     arrow_rows = read_table(dataset, "pairs").num_rows

@@ -1,6 +1,6 @@
 """Reproduce the shipped predictor checkpoint and its card.
 
-    nice -n 10 python tools/train_checkpoint.py [--data /tmp/risknet-predictor-data]
+    nice -n 10 python tools/train_checkpoint.py [--data risknet-predictor-data]
 
 1. the data: ``risknet campaign tools/predictor-campaign.toml`` (skipped when the
    dataset root already holds the campaign's runs; ``--no-campaign`` never runs it);
@@ -34,7 +34,7 @@ TEST_SEEDS = "15-17"
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="/tmp/risknet-predictor-data")
+    ap.add_argument("--data", default="risknet-predictor-data")  # the campaign's own out
     ap.add_argument("--out", default=str(OUT_DIR / "predictor.pt"))
     # A cap makes the learning-rate schedule time-aware (train.py), hence not bit-for-bit
     # reproducible; without one the same data and seed give the same checkpoint.

@@ -21,9 +21,21 @@ class ModelConfig:
     horizon: int = HORIZON
     max_accel: float = 10.0  # [m/s^2] bound of the control input
     control_every: int = 2  # decoder steps emit a control held over this many 0.2 s steps
-    # Lambda_0, the uncertainty of the observed state at t (EKF initial covariance)
-    initial_pos_std: float = 0.01  # [m] SUMO positions are exact to ~1 cm
-    initial_vel_std: float = 0.02  # [m/s]
+    # Lambda_0, the uncertainty of the observed state at t (EKF initial covariance).
+    # It is a floor under every predicted covariance: the first checkpoint's 0.02 m/s
+    # alone gave 0.1 m at 5 s, wider than the errors of most SUMO cars (median 5 cm),
+    # so 61 % of true positions fell inside the 1-sigma ellipse (nominal 39 %).
+    initial_pos_std: float = 0.005  # [m] SUMO's positions are exact
+    initial_vel_std: float = 0.002  # [m/s]
+    # floor of the process noise's Cholesky diagonal [m/s^2]: SUMO's car following
+    # is smooth enough that many 5 s futures are known to a few cm, and a floor of
+    # 0.01 held those covariances wider than the model wanted (NLL improved by
+    # shrinking them post hoc); 0.001 lets the core of the error distribution tighten
+    min_noise_std: float = 1e-3
+    # calibration: every output covariance is multiplied by this; fitted on the
+    # validation seeds after training so that the most probable mode's 1- and
+    # 2-sigma ellipses hold their nominal shares (train.fit_cov_scale)
+    cov_scale: float = 1.0
     dt: float = DT
 
     def to_dict(self) -> dict:
@@ -42,6 +54,10 @@ class TrainConfig:
     max_minutes: float | None = None  # stop early (after the running batch) past this
     lane_dropout: float = 0.25
     max_val_targets: int = 6000
+    # event windows (the actor of a fired event, trigger to end) are rare: 0.5 % of
+    # the regular samples. Training takes every 0.2 s time step inside them (not only
+    # the 1 s grid) and weighs each of those targets this many times in the loss
+    event_weight: float = 4.0
     train_seeds: str = "1-12"
     val_seeds: str = "13-14"
     model: ModelConfig = field(default_factory=ModelConfig)

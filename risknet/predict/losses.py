@@ -33,12 +33,18 @@ def mixture_nll_per_step(pos, cov, logits, future) -> torch.Tensor:
     return -torch.logsumexp(log_pi + logp, dim=1)
 
 
-def mixture_nll(pos, cov, logits, future) -> torch.Tensor:
-    """Eq. (25): summed over the horizon, averaged over targets."""
-    return mixture_nll_per_step(pos, cov, logits, future).sum(-1).mean()
+def _mean(per_target: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    if weight is None:
+        return per_target.mean()
+    return (per_target * weight).sum() / weight.sum()
 
 
-def winner_takes_all(pos, cov, logits, future) -> torch.Tensor:
+def mixture_nll(pos, cov, logits, future, weight=None) -> torch.Tensor:
+    """Eq. (25): summed over the horizon, averaged over targets (``weight [B]`` per target)."""
+    return _mean(mixture_nll_per_step(pos, cov, logits, future).sum(-1), weight)
+
+
+def winner_takes_all(pos, cov, logits, future, weight=None) -> torch.Tensor:
     """Warm-up loss: the Gaussian NLL of the mode closest to the truth (by ADE) plus the
     cross-entropy that makes that mode the most probable one. Only the winner gets the
     regression gradient, so the modes spread out instead of collapsing onto the mean."""
@@ -47,5 +53,6 @@ def winner_takes_all(pos, cov, logits, future) -> torch.Tensor:
     idx = best[:, None, None, None]
     p = pos.gather(1, idx.expand(-1, 1, *pos.shape[2:])).squeeze(1)
     c = cov.gather(1, idx[..., None].expand(-1, 1, *cov.shape[2:])).squeeze(1)
-    nll = -gaussian_log_prob(future, p, c).sum(-1).mean()
-    return nll + torch.nn.functional.cross_entropy(logits, best)
+    nll = -gaussian_log_prob(future, p, c).sum(-1)
+    ce = torch.nn.functional.cross_entropy(logits, best, reduction="none")
+    return _mean(nll + ce, weight)

@@ -282,11 +282,13 @@ class Predictor(nn.Module):
         pos_t = torch.stack(out_pos, 1).reshape(b, lm, c.horizon, 2)
         # (23): the EKF time update of the covariance; the model is linear, so the
         # recursion is unrolled into one matmul over the horizon (ekf.py)
-        q11, q12, q22 = ekf.q_from_cholesky(torch.stack(out_noise, 1))  # [B*L, H] each
+        q11, q12, q22 = ekf.q_from_cholesky(torch.stack(out_noise, 1), c.min_noise_std)  # [B*L, H]
         cov_t = ekf.position_covariance_closed_form(
             q11, q12, q22, c.initial_pos_std, c.initial_vel_std, dt=c.dt
         )
         cov_t = cov_t.reshape(b, lm, c.horizon, 2, 2)
+        if c.cov_scale != 1.0:
+            cov_t = cov_t * c.cov_scale
         return pos_t, cov_t, logits
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from risknet.predict import checkpoint, metrics
 from risknet.predict.config import TrainConfig
 from risknet.predict.dataset import R_LKNOWN, R_LOFF, SceneSet, describe, load_scenes
 from risknet.predict.evaluate import fit_baseline_covariance, iter_batches, predict_scenes, tables
-from risknet.predict.losses import mixture_nll, winner_takes_all
+from risknet.predict.losses import mahalanobis_sq, mixture_nll, winner_takes_all
 from risknet.predict.model import Predictor, batch_tensors
 
 
@@ -61,6 +61,24 @@ def validate(model: Predictor, scenes: SceneSet, baseline_cov: torch.Tensor) -> 
     return out
 
 
+def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
+    """The factor on every output covariance that brings the most probable mode's
+    1- and 2-sigma shares on ``scenes`` (the validation seeds) closest to nominal
+    (smallest worse-of-the-two deviation), searched on a log grid from 1/10 to 10."""
+    model.cfg = replace(model.cfg, cov_scale=1.0)
+    pred = predict_scenes(model, scenes)
+    p, c = metrics.most_probable(pred["pos"], pred["probs"], pred["cov"])
+    m2 = mahalanobis_sq(pred["future"], p, c)[pred["regular"]].flatten()
+    best = (math.inf, 1.0)
+    for s in np.exp(np.linspace(math.log(0.1), math.log(10.0), 241)):
+        c1 = float((m2 <= s).float().mean())  # (x/sqrt(s))^2 <= 1 <=> x^2 <= s
+        c2 = float((m2 <= 4.0 * s).float().mean())
+        dev = max(abs(c1 - metrics.NOMINAL_1SIGMA), abs(c2 - metrics.NOMINAL_2SIGMA))
+        if dev < best[0]:
+            best = (dev, float(s))
+    return round(best[1], 4)
+
+
 def train(
     data_dir,
     out_path,
@@ -80,7 +98,7 @@ def train(
     train_seeds, val_seeds = parse_seeds(cfg.train_seeds), parse_seeds(cfg.val_seeds)
     if train_seeds and val_seeds and train_seeds & val_seeds:
         raise ValueError("train and validation seeds overlap")
-    train_set, train_runs = load_scenes(data_dir, train_seeds, event_stride=None, progress=on_load)
+    train_set, train_runs = load_scenes(data_dir, train_seeds, event_stride=1, progress=on_load)
     val_set, val_runs = load_scenes(data_dir, val_seeds, event_stride=None, progress=on_load)
     if train_set.n_targets == 0:
         raise ValueError(f"{data_dir}: no training samples for seeds {cfg.train_seeds}")
@@ -119,12 +137,13 @@ def train(
             batch.raw = _hide_lane(batch.raw, rng, cfg.lane_dropout)
             bt = batch_tensors(batch)
             pos, cov, logits = model(bt["raw"], bt["kind"], bt["nb"], bt["bandwidth"], bt["target"])
+            weight = torch.from_numpy(np.where(batch.event, cfg.event_weight, 1.0)).float()
             frac = progress()
             wta = frac < cfg.warmup
             if wta:
-                loss = winner_takes_all(pos, cov, logits, bt["future"])
+                loss = winner_takes_all(pos, cov, logits, bt["future"], weight)
             else:
-                loss = mixture_nll(pos, cov, logits, bt["future"])
+                loss = mixture_nll(pos, cov, logits, bt["future"], weight)
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * frac))
             for g in opt.param_groups:
                 g["lr"] = max(lr, cfg.lr * 0.02)
@@ -158,6 +177,8 @@ def train(
         if stopped_early:
             break
     model.load_state_dict(best[1])
+    model.cfg = replace(model.cfg, cov_scale=fit_cov_scale(model, val_set))
+    calibrated = validate(model, val_set, baseline_cov)
     wall = time.perf_counter() - t_start
     card = {
         "model": "MTP-GO-style graph GRU encoder, attention decoder, double-integrator EKF",
@@ -180,6 +201,7 @@ def train(
             "validation": describe(val_set),
         },
         "history": history,
+        "calibration": {"cov_scale": model.cfg.cov_scale, "val_after": calibrated},
         "nominal_calibration": [metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA],
     }
     checkpoint.save(out_path, model, baseline_cov, card)
