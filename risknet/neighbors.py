@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from risknet.frame import AgentKind, Frame, PairIndex
 
@@ -47,6 +46,8 @@ class NeighborParams:
 
 def _unordered_within_radius(frame: Frame, radius_m: float) -> np.ndarray:
     """Unordered pairs (a < b) with centre distance <= radius, sorted, shape [P, 2]."""
+    from scipy.spatial import cKDTree  # the reference path only: scipy costs ~0.3 s to import
+
     if frame.n < 2:
         return np.empty((0, 2), dtype=np.int64)
     tree = cKDTree(np.column_stack([frame.x, frame.y]))

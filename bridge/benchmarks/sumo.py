@@ -71,8 +71,14 @@ def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> d
 def _full(family, params, seed, duration, step_length, zenoh, tmp) -> dict:
     import pyarrow.parquet as pq
 
-    import bridge.live  # noqa: F401  (import cost is not run cost)
-    from bridge.cli import main
+    # Imports are not run cost: ``bare`` imports libsumo and the stepper before its
+    # clock starts, so ``full`` imports what a run needs (numba, pandas, pyarrow,
+    # Zenoh; ~0.8 s) before its own. Compiling/loading the kernels stays inside.
+    import bridge.live  # noqa: F401
+    import bridge.run  # noqa: F401
+    from bridge.cli import build_parser, main
+
+    build_parser()  # imports the modules the command line needs
 
     argv = ["run", family, "--seed", str(seed), "--duration", f"{duration:g}",
             "--step-length", f"{step_length:g}", "--out", str(Path(tmp) / "data"),
