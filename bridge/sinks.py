@@ -109,6 +109,8 @@ class PartWriter:
     ``append`` only buffers numpy columns; every ``flush_steps`` steps (or
     ``flush_rows`` rows) the buffer becomes one row group, converted and
     written by ``executor`` (a :class:`BackgroundWriter`, or inline).
+    ``on_group(chunks)``, if given, sees each group's per-step chunks first, on
+    the same thread (in step order).
     """
 
     def __init__(
@@ -121,8 +123,10 @@ class PartWriter:
         row_groups_per_part: int = 4,
         dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
         executor: BackgroundWriter | _Inline | None = None,
+        on_group: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
     ) -> None:
         self.folder = folder
+        self.on_group = on_group
         self.schema = schema
         self.dictionaries = dictionaries or dict
         self.executor = executor or _Inline()
@@ -160,6 +164,8 @@ class PartWriter:
         self.executor.submit(self._write_group, chunks, self.dictionaries())
 
     def _write_group(self, chunks, dictionaries) -> None:
+        if self.on_group is not None:
+            self.on_group(chunks)
         table = build_table(chunks, self.schema, dictionaries)
         if table.num_rows == 0:
             return
@@ -215,7 +221,8 @@ class ParquetSink:
     ) -> None:
         self.root = Path(root)
         self.scenario, self.run_id = scenario, run_id
-        # the encounters are grouped as the pairs go by (no read-back of pairs/)
+        # The encounters are grouped as the pairs go by (no read-back of pairs/), on
+        # the writer's thread, from the same per-step chunks the pairs table gets.
         self.encounters = EncounterTracker(step_length)
         measure_columns = list(COLUMNS)
         schemas = {
@@ -249,6 +256,7 @@ class ParquetSink:
                 schema,
                 dictionaries=coded[table],
                 executor=self._executor,
+                on_group=self._track if table == "pairs" else None,
                 **writer_options,
             )
             for table, schema in schemas.items()
@@ -258,12 +266,16 @@ class ParquetSink:
     def write(self, state: StepState, scores: PairScores) -> None:
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
         self.writers["agents"].append(agents)
-        pairs = coded_pairs_columns(scores, id_codes)
-        self.writers["pairs"].append(pairs)
-        self.encounters.update(scores.frame.time, pairs["ego_id"], pairs["other_id"],
-                               pairs["ego_kind"], pairs["other_kind"], scores.measures)  # fmt: skip
+        self.writers["pairs"].append(coded_pairs_columns(scores, id_codes))
         if state.collisions:
             self.writers["collisions"].append(collisions_columns(state.collisions))
+
+    def _track(self, chunks: list[dict[str, np.ndarray]]) -> None:
+        for c in chunks:
+            if len(c["time"]):
+                self.encounters.update(
+                    c["time"][0], c["ego_id"], c["other_id"], c["ego_kind"], c["other_kind"], c
+                )
 
     def write_encounters(self) -> int:
         """After ``close``: the run's encounters table (PET from the agents on disk)."""

@@ -103,10 +103,13 @@ class Vocabulary:
 
     def codes(self, values: np.ndarray) -> np.ndarray:
         index = self._index
-        # setdefault: a new word gets the next code, len() taken before insertion
-        return np.fromiter(
-            (index.setdefault(v, len(index)) for v in values), dtype=np.int32, count=len(values)
-        )
+        try:  # the usual step: every word known (about 2x faster than the loop below)
+            return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
+        except KeyError:
+            # setdefault: a new word gets the next code, len() taken before insertion
+            return np.fromiter(
+                (index.setdefault(v, len(index)) for v in values), dtype=np.int32, count=len(values)
+            )
 
     def dictionary(self) -> pa.Array:
         return pa.array(list(self._index), type=pa.string())
