@@ -31,12 +31,14 @@ _FASTMATH = {"contract", "reassoc", "arcp", "afn"}
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def field_kernel(
-    i, j, x, y, vx, vy, cos_h, sin_h, speed, mass, kind, speed_limit, lane_code,
-    k_table, wave_speed, beta, bearing, speeding_gain, lane_factor, min_distance,
+    i, j, x, y, vx, vy, cos_h, sin_h, speed, mass, other_gain, lane_code,
+    wave_speed, beta, bearing, lane_factor, min_distance,
     out_field, out_energy, out_alpha_lon, out_alpha_lat, out_distance,
 ):  # fmt: skip
     # cos/sin of theta come from dot and cross products with the ego's heading
-    # vector (precomputed per agent): no trigonometry per pair.
+    # vector (precomputed per agent): no trigonometry per pair. ``other_gain`` is
+    # k_j times the speeding factor of C_j, per agent: it depends on the other
+    # agent alone, and computing it per pair cost a data-dependent branch.
     for p in range(i.shape[0]):
         a = i[p]
         b = j[p]
@@ -46,22 +48,18 @@ def field_kernel(
         mu = mass[a] * mass[b] / (mass[a] + mass[b])
         dvx = vx[a] - vx[b]
         dvy = vy[a] - vy[b]
-        c = 1.0
-        limit = speed_limit[b]
-        if limit > 0.0:
-            ratio = speed[b] / limit
-            if ratio > 1.0:
-                c = 1.0 + speeding_gain * (ratio - 1.0)
+        c = other_gain[b]
         if lane_factor != 1.0:
             la = lane_code[a]
             lb = lane_code[b]
             if la >= 0 and lb >= 0 and la != lb:
                 c *= lane_factor
-        energy = 0.5 * k_table[kind[b]] * c * mu * (dvx * dvx + dvy * dvy)
+        energy = 0.5 * c * mu * (dvx * dvx + dvy * dvy)
         if bearing:
             if r > 0.0:
-                ct = (dx * cos_h[a] + dy * sin_h[a]) / r
-                st = (dy * cos_h[a] - dx * sin_h[a]) / r
+                inv_r = 1.0 / r
+                ct = (dx * cos_h[a] + dy * sin_h[a]) * inv_r
+                st = (dy * cos_h[a] - dx * sin_h[a]) * inv_r
             else:  # atan2(0, 0) = 0, so theta = -heading_i, as in the reference
                 ct = cos_h[a]
                 st = -sin_h[a]
@@ -180,7 +178,7 @@ def ttc2d_kernel(i, j, x, y, vx, vy, cos_h, sin_h, length, width, half_diag, out
         t_closest = max(0.0, (dx * wx + dy * wy) / (w2 if w2 > 0.0 else 1.0))
         mx = dx - wx * t_closest
         my = dy - wy * t_closest
-        if math.sqrt(mx * mx + my * my) > reach:
+        if mx * mx + my * my > reach * reach:
             out[p] = _INF
             continue
         _corners(x[a], y[a], cos_h[a], sin_h[a], length[a], width[a], box_a)
@@ -191,27 +189,17 @@ def ttc2d_kernel(i, j, x, y, vx, vy, cos_h, sin_h, length, width, half_diag, out
         out[p] = min(_first_hit(box_a, wx, wy, box_b), _first_hit(box_b, -wx, -wy, box_a))
 
 
-@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
-def _stopping(v, rho, a_acc, inv_2b):
-    """Distance covered accelerating for rho, then braking to a stop (inv_2b = 1 / 2b)."""
-    v_resp = v + rho * a_acc
-    return v * rho + 0.5 * a_acc * rho * rho + v_resp * v_resp * inv_2b
-
-
-@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
-def _lateral_displacement(u, rho, a_acc, inv_2b):
-    u_resp = u + rho * a_acc
-    return u * rho + 0.5 * a_acc * rho * rho + abs(u_resp) * u_resp * inv_2b
-
-
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def rss_kernel(
     i, j, x, y, vx, vy, cos_h, sin_h, speed, length, width,
-    rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b, mu,
-    out_lon, out_lat, out_lon_margin, out_lat_margin,
+    rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b,
+    ego_lat_disp, mu, out_lon, out_lat, out_lon_margin, out_lat_margin,
 ):  # fmt: skip
     # Per-agent profile arrays (vehicle or pedestrian values, 1/(2b) precomputed)
-    # replace branches and divisions per pair.
+    # replace branches and divisions per pair. The cases of the longitudinal
+    # distance (same or opposite direction, who is in front) share their stopping
+    # distances and are chosen by selects, not branches: on mixed traffic the
+    # branches were unpredictable and cost more than the arithmetic.
     for p in range(i.shape[0]):
         a = i[p]
         b = j[p]
@@ -224,28 +212,29 @@ def rss_kernel(
         v_i = speed[a]
         v_j_lon = c * vx[b] + s * vy[b]
         v_j_lat = -s * vx[b] + c * vy[b]
-        if v_j_lon >= 0.0:
-            if lon >= 0.0:
-                d = _stopping(v_i, rho_ego[a], acc[a], inv_2bmin[a])
-                d -= v_j_lon * v_j_lon * inv_2bmax[b]
-            else:
-                d = _stopping(v_j_lon, rho_other[b], acc[b], inv_2bmin[b])
-                d -= v_i * v_i * inv_2bmax[a]
-            rss_lon = max(0.0, d)
-        elif lon > 0.0:
-            rss_lon = _stopping(v_i, rho_ego[a], acc[a], inv_2bmin_correct[a])
-            rss_lon += _stopping(-v_j_lon, rho_other[b], acc[b], inv_2bmin[b])
-        else:
-            rss_lon = 0.0
-        if lat > 0.0:
-            u_j = -v_j_lat
-        elif lat < 0.0:
-            u_j = v_j_lat
-        else:
-            u_j = 0.0
-        disp = _lateral_displacement(0.0, rho_ego[a], lat_acc[a], inv_2lat_b[a])
-        disp += _lateral_displacement(u_j, rho_other[b], lat_acc[b], inv_2lat_b[b])
-        rss_lat = mu + max(0.0, disp)
+        # the ego accelerating for rho_ego, then braking (gently or firmly)
+        rho_i, acc_i = rho_ego[a], acc[a]
+        v_resp_i = v_i + rho_i * acc_i
+        base_i = v_i * rho_i + 0.5 * acc_i * rho_i * rho_i
+        ego_gentle = base_i + v_resp_i * v_resp_i * inv_2bmin[a]
+        ego_correct = base_i + v_resp_i * v_resp_i * inv_2bmin_correct[a]
+        # the other, at its speed along the ego's axis, braking gently
+        u = abs(v_j_lon)
+        rho_j, acc_j = rho_other[b], acc[b]
+        v_resp_j = u + rho_j * acc_j
+        other_gentle = u * rho_j + 0.5 * acc_j * rho_j * rho_j + v_resp_j * v_resp_j * inv_2bmin[b]
+        ego_behind = ego_gentle - v_j_lon * v_j_lon * inv_2bmax[b]
+        ego_ahead = other_gentle - v_i * v_i * inv_2bmax[a]
+        same = max(0.0, ego_behind if lon >= 0.0 else ego_ahead)
+        opposite = ego_correct + other_gentle if lon > 0.0 else 0.0
+        rss_lon = same if v_j_lon >= 0.0 else opposite
+        # lateral: the other's speed toward the ego (0 when level with it)
+        u_j = -v_j_lat if lat > 0.0 else v_j_lat
+        u_j = u_j if lat != 0.0 else 0.0
+        rho_l, acc_l = rho_other[b], lat_acc[b]
+        u_resp = u_j + rho_l * acc_l
+        disp = u_j * rho_l + 0.5 * acc_l * rho_l * rho_l + abs(u_resp) * u_resp * inv_2lat_b[b]
+        rss_lat = mu + max(0.0, ego_lat_disp[a] + disp)
         cdh = abs(cos_h[b] * c + sin_h[b] * s)  # |cos| and |sin| of heading_j - heading_i
         sdh = abs(sin_h[b] * c - cos_h[b] * s)
         half_lon_j = 0.5 * (cdh * length[b] + sdh * width[b])
@@ -321,12 +310,16 @@ def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
         lane_code = np.where(lanes == "", -1, lane_code).astype(np.int64)
     else:
         lane_code = np.zeros(frame.n, dtype=np.int64)
+    limit = frame.speed_limit
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speeding = (limit > 0.0) & (frame.speed > limit)  # NaN limit: no speeding factor
+        factor = np.where(speeding, 1.0 + params.speeding_gain * (frame.speed / limit - 1.0), 1.0)
+    other_gain = params.k_table()[frame.kind.astype(np.int64)] * factor
     out = _out(pairs.size, 5)
     field_kernel(
         i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
-        frame.speed, frame.mass,
-        frame.kind.astype(np.int64), frame.speed_limit, lane_code, params.k_table(),
-        params.wave_speed_mps, params.beta, params.angle == "bearing", params.speeding_gain,
+        frame.speed, frame.mass, other_gain, lane_code,
+        params.wave_speed_mps, params.beta, params.angle == "bearing",
         params.lane_boundary_factor, params.min_distance_m, *out,
     )  # fmt: skip
     names = ("field", "energy", "alpha_lon", "alpha_lat", "distance")
@@ -359,19 +352,22 @@ def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
         return np.where(ped, ped_value, vehicle_value).astype(np.float64)
 
     bmin = pick(p.ped_brake_min, p.brake_min)
+    rho_ego = pick(p.ped_response_time_s, p.response_time_s)
+    lat_acc = pick(p.ped_accel_max, p.lat_accel_max)
+    inv_2lat_b = 0.5 / pick(p.ped_brake_min, p.lat_brake_min)
+    # the ego's own lateral move toward the other, from rest: a per-agent constant
+    resp = rho_ego * lat_acc
+    ego_lat_disp = 0.5 * lat_acc * rho_ego * rho_ego + np.abs(resp) * resp * inv_2lat_b
     out = _out(pairs.size, 4)
     rss_kernel(
         i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
-        frame.speed, frame.length, frame.width,
-        pick(p.ped_response_time_s, p.response_time_s),
+        frame.speed, frame.length, frame.width, rho_ego,
         pick(p.ped_response_time_s, p.response_time_other_s),
         pick(p.ped_accel_max, p.accel_max),
         0.5 / bmin,
         0.5 / pick(p.ped_brake_max, p.brake_max),
         0.5 / pick(p.ped_brake_min, p.brake_min_correct),
-        pick(p.ped_accel_max, p.lat_accel_max),
-        0.5 / pick(p.ped_brake_min, p.lat_brake_min),
-        p.lat_fluctuation_margin, *out,
+        lat_acc, inv_2lat_b, ego_lat_disp, p.lat_fluctuation_margin, *out,
     )  # fmt: skip
     names = ("rss_lon", "rss_lat", "rss_lon_margin", "rss_lat_margin")
     return dict(zip(names, out, strict=True))
