@@ -39,7 +39,7 @@ def main() -> int:
     # A cap makes the learning-rate schedule time-aware (train.py), hence not bit-for-bit
     # reproducible; without one the same data and seed give the same checkpoint.
     ap.add_argument("--max-minutes", type=float, default=None)
-    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--no-campaign", action="store_true")
     args = ap.parse_args()
     data = Path(args.data)

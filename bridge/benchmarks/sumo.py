@@ -169,4 +169,11 @@ def compare(
         out["ssm_over_full_memory"] = round(memory["ssm"] / memory["full"], 2)
     if "ssm" in modes and "bare" in modes:
         out["ssm_slowdown_vs_bare"] = round(rate["bare"] / rate["ssm"], 2)
+    # What each adds to bare stepping, per vehicle-step: ssm_speedup is bounded by
+    # SSM's own slowdown (full / ssm <= bare / ssm), so it cannot show by itself
+    # whether risknet costs less than SSM does; these two figures can.
+    for mode in ("ssm", "full"):
+        if mode in modes and "bare" in modes:
+            extra = 1e6 * (1.0 / rate[mode] - 1.0 / rate["bare"])
+            out[f"{mode}_added_us_per_vehicle_step"] = round(extra, 2)
     return out

@@ -57,7 +57,15 @@ class TrainConfig:
     # event windows (the actor of a fired event, trigger to end) are rare: 0.5 % of
     # the regular samples. Training takes every 0.2 s time step inside them (not only
     # the 1 s grid) and weighs each of those targets this many times in the loss
-    event_weight: float = 4.0
+    event_weight: float = 2.0
+    # The model's EKF floors (initial position/velocity std, process-noise floor) are
+    # tight, which lets the NLL shrink the covariances of predictable agents to a
+    # few cm; trained that way from the start, the mean trajectories lagged (the
+    # NLL of near-exact samples dominates the gradient). So the first epochs run
+    # with these loose floors (the first checkpoint's), the last ``tight_epochs``
+    # and inference with the model's own; the best epoch is chosen among those.
+    loose_floors: tuple[float, float, float] | None = (0.01, 0.02, 0.01)
+    tight_epochs: int = 2
     train_seeds: str = "1-12"
     val_seeds: str = "13-14"
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -127,7 +127,16 @@ def train(
     history = []
     deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
     stopped_early = False
+    final = model.cfg
+    tight_from = 0 if cfg.loose_floors is None else max(cfg.epochs - cfg.tight_epochs, 0)
     for epoch in range(cfg.epochs):
+        tight = epoch >= tight_from
+        if tight:
+            model.cfg = final
+        else:
+            pos_std, vel_std, noise_std = cfg.loose_floors
+            model.cfg = replace(final, initial_pos_std=pos_std, initial_vel_std=vel_std,
+                                min_noise_std=noise_std)  # fmt: skip
         model.train()
         t_epoch = time.perf_counter()
         losses = []
@@ -166,8 +175,8 @@ def train(
         history.append(asdict(report))
         if on_epoch is not None:
             on_epoch(report)
-        # select on the mixture NLL only once the NLL phase has started
-        score = val["anll"] if phase == "nll" or epoch == cfg.epochs - 1 else math.inf
+        # select on the mixture NLL once the NLL phase runs with the final floors
+        score = val["anll"] if (phase == "nll" and tight) or epoch == cfg.epochs - 1 else math.inf
         if score < best[0] or best[1] is None:
             best = (
                 score,
@@ -176,6 +185,7 @@ def train(
             )
         if stopped_early:
             break
+    model.cfg = final
     model.load_state_dict(best[1])
     model.cfg = replace(model.cfg, cov_scale=fit_cov_scale(model, val_set))
     calibrated = validate(model, val_set, baseline_cov)
