@@ -280,6 +280,26 @@ def test_short_training_reduces_the_loss_and_is_deterministic(tiny_root, tmp_pat
     model, baseline_cov, card2 = checkpoint.load(tmp_path / "a.pt")
     assert card2["training"]["train_seeds"] == "1"
     assert baseline_cov.shape == (4, 2, HORIZON, 2, 2)
+    # the loose EKF floors were for the first epochs only: the checkpoint keeps the
+    # model's own, and the covariance scale fitted on the validation seeds
+    assert (model.cfg.initial_vel_std, model.cfg.min_noise_std) == (
+        TINY.initial_vel_std,
+        TINY.min_noise_std,
+    )
+    assert model.cfg.cov_scale == card2["calibration"]["cov_scale"]
+    assert 0.1 <= model.cfg.cov_scale <= 10.0
+
+
+def test_covariance_scale_brings_a_known_gaussian_to_nominal():
+    """Errors drawn from N(0, 4 I), judged under N(0, I): the fitted scale is 4."""
+    from risknet.predict.losses import mahalanobis_sq
+    from risknet.predict.train import cov_scale_for
+
+    g = torch.Generator().manual_seed(0)
+    errors = 2.0 * torch.randn(20000, 2, generator=g)
+    m2 = mahalanobis_sq(errors, torch.zeros(2), torch.eye(2))
+    assert cov_scale_for(m2) == pytest.approx(4.0, rel=0.05)
+    assert cov_scale_for(m2 / 4.0) == pytest.approx(1.0, rel=0.05)
 
 
 def test_split_is_by_seed(tiny_root):

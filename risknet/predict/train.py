@@ -61,22 +61,29 @@ def validate(model: Predictor, scenes: SceneSet, baseline_cov: torch.Tensor) -> 
     return out
 
 
-def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
-    """The factor on every output covariance that brings the most probable mode's
-    1- and 2-sigma shares on ``scenes`` (the validation seeds) closest to nominal
-    (smallest worse-of-the-two deviation), searched on a log grid from 1/10 to 10."""
-    model.cfg = replace(model.cfg, cov_scale=1.0)
-    pred = predict_scenes(model, scenes)
-    p, c = metrics.most_probable(pred["pos"], pred["probs"], pred["cov"])
-    m2 = mahalanobis_sq(pred["future"], p, c)[pred["regular"]].flatten()
+def cov_scale_for(m2: torch.Tensor) -> float:
+    """The factor s on a covariance that brings the shares of squared Mahalanobis
+    distances ``m2`` (under the unscaled covariance) inside the 1- and 2-sigma
+    ellipses closest to nominal: the smallest worse-of-the-two deviation, on a log
+    grid from 1/10 to 10. Scaling the covariance by s divides m2 by s."""
+    m2 = m2.flatten()
     best = (math.inf, 1.0)
     for s in np.exp(np.linspace(math.log(0.1), math.log(10.0), 241)):
-        c1 = float((m2 <= s).float().mean())  # (x/sqrt(s))^2 <= 1 <=> x^2 <= s
+        c1 = float((m2 <= s).float().mean())
         c2 = float((m2 <= 4.0 * s).float().mean())
         dev = max(abs(c1 - metrics.NOMINAL_1SIGMA), abs(c2 - metrics.NOMINAL_2SIGMA))
         if dev < best[0]:
             best = (dev, float(s))
     return round(best[1], 4)
+
+
+def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
+    """``cov_scale_for`` the most probable mode's predictions on ``scenes`` (the
+    validation seeds), predicted without any scale."""
+    model.cfg = replace(model.cfg, cov_scale=1.0)
+    pred = predict_scenes(model, scenes)
+    p, c = metrics.most_probable(pred["pos"], pred["probs"], pred["cov"])
+    return cov_scale_for(mahalanobis_sq(pred["future"], p, c)[pred["regular"]])
 
 
 def train(
