@@ -413,6 +413,27 @@ def _print_live_end(console, sinks) -> None:
         )
 
 
+def _print_profile(console, summaries) -> None:
+    from rich.table import Table
+
+    for s in summaries:
+        table = Table(title=f"Where the time went: {s.run_id}", title_justify="left")
+        for col in ("phase", "ms per step", "share of wall"):
+            table.add_column(col, justify="right" if col != "phase" else "left")
+        steps = max(s.steps, 1)
+        rows = dict(s.phase_time_s)
+        finish = rows.pop("finish", 0.0)
+        rows["other (start, loop, progress)"] = s.wall_time_s - sum(rows.values()) - finish
+        for name, seconds in rows.items():
+            share = seconds / s.wall_time_s if s.wall_time_s else 0.0
+            table.add_row(name, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
+        table.caption = (
+            f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
+            "engine includes loading the compiled kernels, once per process (~0.4 s)"
+        )
+        console.print(table)
+
+
 def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
     check_writable_dir(Path(args.out))
@@ -431,6 +452,8 @@ def _run_all(args: argparse.Namespace, specs, header: str) -> int:
         ]
         _print_summary(stdout, summaries)
         _print_live_end(stdout, live_sinks)
+        if getattr(args, "profile", False):
+            _print_profile(stdout, summaries)
     finally:
         if bus is not None:
             bus.close()
@@ -516,6 +539,11 @@ def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         "holds 4 row groups, so a killed run loses at most 4x this many steps",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="after the summary, where the wall time went: ms per step by phase",
+    )
     from bridge.live_options import add_publish_options
 
     add_publish_options(p)

@@ -112,6 +112,10 @@ class RunSummary:
     out: Path
     engine_time_s: float = 0.0
     sink_time_s: float = 0.0
+    # [s] wall time by phase: "sumo" (SUMO's step), "state" (its results read into a
+    # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
+    # summary's running figures), "finish" (after the last step: closing, encounters)
+    phase_time_s: dict[str, float] = field(default_factory=dict)
 
     @property
     def agents(self) -> int:
@@ -260,6 +264,9 @@ def execute_run(
 
     steps = agent_steps = pairs_scored = collisions = max_agents = 0
     engine_time = sink_time = 0.0
+    phase: dict[str, float] = {"hooks": 0.0, "bookkeeping": 0.0}
+    for sink in active_sinks:
+        phase.setdefault(type(sink).__name__, 0.0)
     top = _TopPairs()
     max_field = 0.0
     status, error = "failed", None
@@ -276,9 +283,14 @@ def execute_run(
             for hook in active_hooks:
                 # a hook may hand back the state with its collisions annotated (events)
                 state = hook.after_step(state, scores) or state
+            t2 = wallclock.perf_counter()
+            phase["hooks"] += t2 - t1
             for sink in active_sinks:
                 sink.write(state, scores)
-            sink_time += wallclock.perf_counter() - t1
+                t3 = wallclock.perf_counter()
+                phase[type(sink).__name__] += t3 - t2
+                t2 = t3
+            sink_time += t2 - t1
             engine_time += t1 - t0
             top.update(scores)
             steps += 1
@@ -288,6 +300,7 @@ def execute_run(
             max_agents = max(max_agents, state.frame.n)
             if scores.pairs.size:
                 max_field = max(max_field, float(scores.measures["field"].max()))
+            phase["bookkeeping"] += wallclock.perf_counter() - t2
             if on_step is not None:
                 on_step(state.frame.time, state.frame.n, scores.pairs.size)
         status = "completed"
@@ -309,6 +322,8 @@ def execute_run(
             # PET needs whole trajectories: computed once the run's agents are on disk.
             record.encounters = parquet.write_encounters()
         sink_time += wallclock.perf_counter() - t1
+        phase["finish"] = wallclock.perf_counter() - t1
+        phase.update(sumo=session.sumo_time_s, state=session.state_time_s, engine=engine_time)
         wall = wallclock.perf_counter() - started
         by_kind = {
             k.label: session.departed_by_kind[int(k)]
@@ -346,6 +361,7 @@ def execute_run(
         out=root,
         engine_time_s=engine_time,
         sink_time_s=sink_time,
+        phase_time_s=phase,
     )
 
 

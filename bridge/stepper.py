@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import time as wallclock
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -206,6 +207,9 @@ class SumoSession:
         self._person_speed: dict[str, float] = {}
         self._colliding: set[tuple[str, str]] = set()
         self.teleports = 0
+        # [s] wall time in SUMO's step, and in reading its results into a StepState
+        self.sumo_time_s = 0.0
+        self.state_time_s = 0.0
         self.last_time = 0.0  # [s] simulation time after the latest step
         self.departed_by_kind: Counter[int] = Counter()
 
@@ -266,17 +270,22 @@ class SumoSession:
         if not self._open:
             raise SumoError("the SUMO session is not running")
         sim = self._libsumo.simulation
+        t0 = wallclock.perf_counter()
         try:
             self._libsumo.simulationStep()
         except Exception as exc:
             raise SumoError(_sumo_errors(self.log_path) or f"SUMO step failed: {exc}") from None
+        t1 = wallclock.perf_counter()
+        self.sumo_time_s += t1 - t0
         self._step += 1
         self._track_departures_and_arrivals()
         self.teleports += sim.getStartingTeleportNumber()
         time = sim.getTime()
         self.last_time = time
         frame = self._frame(time)
-        return StepState(frame=frame, collisions=self._collisions(time))
+        state = StepState(frame=frame, collisions=self._collisions(time))
+        self.state_time_s += wallclock.perf_counter() - t1
+        return state
 
     def _track_departures_and_arrivals(self) -> None:
         lib = self._libsumo

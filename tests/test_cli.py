@@ -1,5 +1,7 @@
 """Bad input: one line on stderr, exit code 2, nothing written."""
 
+import re
+
 import pytest
 from helpers import risknet
 
@@ -114,3 +116,15 @@ def test_bad_set_override(tmp_path, override, message):
     assert proc.returncode == 2 and message in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.sumo
+def test_profile_shows_where_the_time_went(tmp_path):
+    proc = risknet("run", "highway", "--duration", 5, "--out", tmp_path / "d", "--no-progress",
+                   "--no-zenoh", "--profile")  # fmt: skip
+    out = proc.stdout
+    for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):
+        assert phase in out, out
+    shares = [float(v) for v in re.findall(r"([0-9.]+)%", out.split("Where the time went")[1])]
+    # the rows add up to the wall time less what came after the last step
+    assert len(shares) == 7 and 75.0 <= sum(shares) <= 100.5
