@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -211,7 +212,7 @@ def train(
             "torch": torch.__version__,
         },
         "data": {
-            "root": str(data_dir),
+            "root": Path(data_dir).name,  # the folder's name: no machine path in the card
             "train_runs": [r["run_id"] for r in train_runs],
             "val_runs": [r["run_id"] for r in val_runs],
             "train": describe(train_set),
