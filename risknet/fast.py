@@ -395,11 +395,15 @@ def _grid_pairs(
     cos_opposing, cutoff, count_only, starts, out_j,
 ):  # fmt: skip
     """For every agent a, the agents b != a within ``radius`` (minus opposing separated
-    road vehicles), in increasing b. With ``count_only`` it only counts them."""
+    road vehicles), in increasing b. With ``count_only`` it only counts them (into
+    ``starts``); otherwise it writes them at ``starts`` (known from a counting pass)
+    or, when ``starts[n]`` is -1, one agent after the other, filling ``starts`` as it
+    goes, and returns -1 as soon as ``out_j`` is too small."""
     n = x.shape[0]
     r2 = radius * radius
     buf = np.empty(n, dtype=np.int32)
     total = 0
+    sequential = not count_only and starts[n] == -1
     for a in range(n):
         m = 0
         for gx in range(cell_x[a] - 1, cell_x[a] + 2):
@@ -437,10 +441,16 @@ def _grid_pairs(
                     buf[w + 1] = buf[w]
                     w -= 1
                 buf[w + 1] = v
+            if sequential:
+                if total + m > out_j.shape[0]:
+                    return -1
+                starts[a] = total
             base = starts[a]
             for u in range(m):
                 out_j[base + u] = buf[u]
         total += m
+    if sequential:
+        starts[n] = total
     return total
 
 
@@ -463,12 +473,20 @@ def grid_pairs(frame, params):
     use_cut = params.opposing_lateral_cutoff_m is not None
     cutoff = float(params.opposing_lateral_cutoff_m) if use_cut else 0.0
     cos_opposing = float(np.cos(np.deg2rad(params.opposing_angle_deg)))
-    starts = np.zeros(n + 1, dtype=np.int64)
-    dummy = np.empty(0, dtype=np.int32)
     args = (frame.x, frame.y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, r,
             use_cut, cos_opposing, cutoff)  # fmt: skip
-    _grid_pairs(*args, True, starts, dummy)
-    out_j = np.empty(starts[-1], dtype=np.int32)
-    _grid_pairs(*args, False, starts, out_j)
+    # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
+    # denser frames overflow it and take the count-then-fill pair of passes.
+    starts = np.zeros(n + 1, dtype=np.int64)
+    starts[n] = -1
+    out_j = np.empty(64 * n, dtype=np.int32)
+    total = _grid_pairs(*args, False, starts, out_j)
+    if total < 0:
+        starts = np.zeros(n + 1, dtype=np.int64)
+        _grid_pairs(*args, True, starts, out_j[:0])
+        out_j = np.empty(starts[-1], dtype=np.int32)
+        _grid_pairs(*args, False, starts, out_j)
+    else:
+        out_j = out_j[:total].copy()
     out_i = np.repeat(np.arange(n, dtype=np.int32), np.diff(starts))
     return PairIndex(out_i, out_j)

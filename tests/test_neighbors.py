@@ -44,9 +44,12 @@ def brute_force(frame, p):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("cutoff", [None, 4.0])
-def test_equals_brute_force(seed, cutoff):
+# about 20, 50 and 180 neighbours per agent: the compiled search's single pass
+# (a buffer of 64 per agent on average) and its count-then-fill fallback both run
+@pytest.mark.parametrize("n", [150, 400, 1500])
+def test_equals_brute_force(seed, cutoff, n):
     rng = np.random.default_rng(seed)
-    frame = random_frame(rng, 400)
+    frame = random_frame(rng, n)
     p = NeighborParams(radius_m=60.0, opposing_lateral_cutoff_m=cutoff)
     expected = brute_force(frame, p)
     for reference in (True, False):
