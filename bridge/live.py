@@ -340,6 +340,13 @@ class _Active:
     other_id: str
 
 
+def _member(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """``np.isin`` for the short key arrays of one step: a set lookup per value, about
+    10x cheaper here than isin's sort-based general case (measured 108 us a call)."""
+    members = set(pool.tolist())
+    return np.fromiter((v in members for v in values.tolist()), dtype=bool, count=values.size)
+
+
 class AlertTracker:
     """Hysteresis per unordered pair and rule: one conflict is one ``raised`` and one ``cleared``.
 
@@ -368,6 +375,10 @@ class AlertTracker:
     def _codes_of(self, ids: np.ndarray) -> np.ndarray:
         """A stable integer per agent id over the run (pair keys are built from them)."""
         table, names = self._codes, self._names
+        try:  # the usual case: every id seen before
+            return np.fromiter(map(table.__getitem__, ids), dtype=np.int64, count=ids.shape[0])
+        except KeyError:
+            pass
         out = np.empty(ids.shape[0], dtype=np.int64)
         for n, agent in enumerate(ids.tolist()):
             code = table.get(agent)
@@ -404,12 +415,12 @@ class AlertTracker:
             keys, rows, hot_values = keys[pick], rows[pick], hot_values[pick]
             if active:
                 open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
-                still = np.isin(open_keys, keys)
+                still = _member(open_keys, keys)
                 for k in open_keys[~still].tolist():
                     if present is None:
                         present = set(frame.agent_id.tolist())
                     messages.append(self._cleared(rule, active.pop(k), frame, present, k))
-                is_open = np.isin(keys, open_keys[still])
+                is_open = _member(keys, open_keys[still])
                 for k, value in zip(
                     keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True
                 ):
