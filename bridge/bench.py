@@ -70,7 +70,9 @@ def _scaling(quick: bool) -> dict:
 def _sumo(quick: bool) -> dict:
     from bridge.benchmarks.sumo import compare
 
-    return compare(duration=10.0 if quick else 60.0, repeats=1 if quick else 3)
+    # 5 alternating repeats: with 3, the median ratio moved by +-0.04 between full
+    # runs on this shared machine
+    return compare(duration=10.0 if quick else 60.0, repeats=1 if quick else 5)
 
 
 def _zenoh(quick: bool) -> dict:

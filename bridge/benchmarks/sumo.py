@@ -163,6 +163,12 @@ def compare(
     }
     if "full" in modes and "bare" in modes:
         out["e2e_ratio_vs_bare"] = round(rate["full"] / rate["bare"], 3)
+        # each repeat's own ratio (its bare and full ran back to back): the spread
+        # shows how much of a difference the shared machine's noise can make
+        out["e2e_ratio_per_repeat"] = [
+            round(f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"], 3)
+            for b, f in zip(runs["bare"], runs["full"], strict=True)
+        ]
         out["pairs_per_step"] = round(runs["full"][-1]["pairs"] / runs["full"][-1]["steps"], 1)
     if "full" in modes and "ssm" in modes:
         out["ssm_speedup"] = round(rate["full"] / rate["ssm"], 3)
