@@ -154,7 +154,9 @@ def train(
             batch.raw = _hide_lane(batch.raw, rng, cfg.lane_dropout)
             bt = batch_tensors(batch)
             pos, cov, logits = model(bt["raw"], bt["kind"], bt["nb"], bt["bandwidth"], bt["target"])
-            weight = torch.from_numpy(np.where(batch.event, cfg.event_weight, 1.0)).float()
+            weight = np.where(batch.event, cfg.event_weight, 1.0)
+            weight = weight * np.asarray(cfg.family_weights)[batch.target_family()]
+            weight = torch.from_numpy(weight).float()
             frac = progress()
             wta = frac < cfg.warmup
             if wta:
