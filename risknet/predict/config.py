@@ -60,8 +60,8 @@ class TrainConfig:
     event_weight: float = 2.0
     # per family (highway, intersection, roundabout): the roundabout has 8 % of the
     # training targets and, at 13 m FDE, over a third of the total error; weighing its
-    # targets three times is what the first campaign-trained checkpoint lacked
-    family_weights: tuple[float, float, float] = (1.0, 1.0, 3.0)
+    # targets 5x gave the lowest validation FDE of 1x, 3x, 5x (2.87, 2.71, 2.58 m)
+    family_weights: tuple[float, float, float] = (1.0, 1.0, 5.0)
     # The model's EKF floors (initial position/velocity std, process-noise floor) are
     # tight, which lets the NLL shrink the covariances of predictable agents to a
     # few cm; trained that way from the start, the mean trajectories lagged (the
