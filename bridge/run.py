@@ -110,8 +110,6 @@ class RunSummary:
     max_agents_per_step: int
     top_pairs: list[TopPair]
     out: Path
-    engine_time_s: float = 0.0
-    sink_time_s: float = 0.0
     # [s] wall time by phase: "sumo" (SUMO's step), "state" (its results read into a
     # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
     # summary's running figures), "finish" (after the last step: closing, encounters)
@@ -263,8 +261,7 @@ def execute_run(
     upsert_run(root, record)
 
     steps = agent_steps = pairs_scored = collisions = max_agents = 0
-    engine_time = sink_time = 0.0
-    phase: dict[str, float] = {"hooks": 0.0, "bookkeeping": 0.0}
+    phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
     for sink in active_sinks:
         phase.setdefault(type(sink).__name__, 0.0)
     top = _TopPairs()
@@ -290,8 +287,7 @@ def execute_run(
                 t3 = wallclock.perf_counter()
                 phase[type(sink).__name__] += t3 - t2
                 t2 = t3
-            sink_time += t2 - t1
-            engine_time += t1 - t0
+            phase["engine"] += t1 - t0
             top.update(scores)
             steps += 1
             agent_steps += state.frame.n
@@ -321,9 +317,8 @@ def execute_run(
         if status == "completed":
             # PET needs whole trajectories: computed once the run's agents are on disk.
             record.encounters = parquet.write_encounters()
-        sink_time += wallclock.perf_counter() - t1
         phase["finish"] = wallclock.perf_counter() - t1
-        phase.update(sumo=session.sumo_time_s, state=session.state_time_s, engine=engine_time)
+        phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         wall = wallclock.perf_counter() - started
         by_kind = {
             k.label: session.departed_by_kind[int(k)]
@@ -359,8 +354,6 @@ def execute_run(
         max_agents_per_step=max_agents,
         top_pairs=top.result(),
         out=root,
-        engine_time_s=engine_time,
-        sink_time_s=sink_time,
         phase_time_s=phase,
     )
 

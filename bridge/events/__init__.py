@@ -41,7 +41,8 @@ class EventHookFactory:
 
     def __call__(self, context) -> EventInjector:
         from bridge.events.base import EventContext
-        from bridge.sinks import PartWriter, partition_dir
+        from bridge.sinks import PartWriter
+        from bridge.tables import partition_dir
 
         folder = partition_dir(context.root, "events", context.spec.scenario, context.run_id)
         if folder.exists():
