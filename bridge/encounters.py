@@ -72,6 +72,12 @@ ENCOUNTERS_SCHEMA = pa.schema(
 
 _PAIR_COLUMNS = ["step", "time", "ego_id", "other_id", "ego_kind", "other_kind", "distance",
                  "ttc", "ttc_2d", "field", "drac", "rss_lon_margin", "rss_lat_margin"]  # fmt: skip
+# the extremes an encounter keeps of each step measure (both groupers use these)
+_MIN_COLUMNS = ("distance", "ttc", "ttc_2d", "rss_lon_margin", "rss_lat_margin")
+_MAX_COLUMNS = ("field", "drac")
+_AGG_NAMES = {"distance": "min_distance", "ttc": "min_ttc", "ttc_2d": "min_ttc_2d",
+              "rss_lon_margin": "min_rss_lon_margin", "rss_lat_margin": "min_rss_lat_margin",
+              "field": "max_field", "drac": "max_drac"}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -148,13 +154,8 @@ def find_encounters(
         "start_time": time[starts],
         "end_time": np.maximum.reduceat(time, starts),
         "steps": np.add.reduceat(new_step.astype(np.int64), starts).astype(np.int32),
-        "min_distance": reduce("distance", np.fmin),
-        "min_ttc": reduce("ttc", np.fmin),
-        "min_ttc_2d": reduce("ttc_2d", np.fmin),
-        "max_field": reduce("field", np.fmax),
-        "max_drac": reduce("drac", np.fmax),
-        "min_rss_lon_margin": reduce("rss_lon_margin", np.fmin),
-        "min_rss_lat_margin": reduce("rss_lat_margin", np.fmin),
+        **{_AGG_NAMES[c]: reduce(c, np.fmin) for c in _MIN_COLUMNS},
+        **{_AGG_NAMES[c]: reduce(c, np.fmax) for c in _MAX_COLUMNS},
         "_a": a[starts],
         "_b": b[starts],
     })  # fmt: skip
@@ -292,12 +293,6 @@ def post_encroachment_times(
 
 
 # -- grouping while the run steps ---------------------------------------------------
-
-_MIN_COLUMNS = ("distance", "ttc", "ttc_2d", "rss_lon_margin", "rss_lat_margin")
-_MAX_COLUMNS = ("field", "drac")
-_AGG_NAMES = {"distance": "min_distance", "ttc": "min_ttc", "ttc_2d": "min_ttc_2d",
-              "rss_lon_margin": "min_rss_lon_margin", "rss_lat_margin": "min_rss_lat_margin",
-              "field": "max_field", "drac": "max_drac"}  # fmt: skip
 
 
 @njit(cache=True, nogil=True)

@@ -60,7 +60,14 @@ from bridge.live_options import (  # noqa: F401  (re-exported)
     default_port,
     key,
 )
-from bridge.tables import AGENTS_SCHEMA, agents_columns, build_table, pairs_columns, pairs_schema
+from bridge.tables import (
+    AGENTS_SCHEMA,
+    Vocabulary,
+    agents_columns,
+    build_table,
+    pairs_columns,
+    pairs_schema,
+)
 from risknet.frame import KIND_LABELS, PairScores
 
 if TYPE_CHECKING:
@@ -361,8 +368,7 @@ class AlertTracker:
         self.run_id = run_id
         self.max_active = max_active
         self.active: dict[str, dict[int, _Active]] = {r.column: {} for r in self.rules}
-        self._codes: dict[str, int] = {}
-        self._names: list[str] = []
+        self._ids = Vocabulary()  # stable codes of the agent ids (pair keys are built from them)
         self._next_id = 1
         self.raised = 0
         self.cleared = 0
@@ -371,22 +377,6 @@ class AlertTracker:
     @property
     def open_alerts(self) -> int:
         return sum(len(a) for a in self.active.values())
-
-    def _codes_of(self, ids: np.ndarray) -> np.ndarray:
-        """A stable integer per agent id over the run (pair keys are built from them)."""
-        table, names = self._codes, self._names
-        try:  # the usual case: every id seen before
-            return np.fromiter(map(table.__getitem__, ids), dtype=np.int64, count=ids.shape[0])
-        except KeyError:
-            pass
-        out = np.empty(ids.shape[0], dtype=np.int64)
-        for n, agent in enumerate(ids.tolist()):
-            code = table.get(agent)
-            if code is None:
-                code = table[agent] = len(names)
-                names.append(agent)
-            out[n] = code
-        return out
 
     def update(self, scores: PairScores) -> list[dict]:
         frame, pairs = scores.frame, scores.pairs
@@ -402,8 +392,8 @@ class AlertTracker:
             rows = np.flatnonzero(hot)
             if rows.size == 0 and not active:
                 continue
-            ci = self._codes_of(frame.agent_id[pairs.i[rows]])
-            cj = self._codes_of(frame.agent_id[pairs.j[rows]])
+            ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
+            cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
             keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
             hot_values = values[rows]
             # One row per unordered pair: the riskier of its two orders.
@@ -488,7 +478,7 @@ class AlertTracker:
     def _cleared(self, rule, state, frame, present, pair_key, reason: str | None = None) -> dict:
         self.cleared += 1
         if reason is None:
-            lo, hi = self._names[pair_key >> 32], self._names[pair_key & 0xFFFFFFFF]
+            lo, hi = self._ids.word(pair_key >> 32), self._ids.word(pair_key & 0xFFFFFFFF)
             reason = "below" if lo in present and hi in present else "gone"
         message = self._base("cleared", rule, state, frame)
         message.update(

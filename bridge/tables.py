@@ -100,23 +100,32 @@ class Vocabulary:
 
     def __init__(self) -> None:
         self._index: dict[str, int] = {}
+        self._words: list[str] = []  # the word of each code
 
     def codes(self, values: np.ndarray) -> np.ndarray:
         index = self._index
         try:  # the usual step: every word known (about 2x faster than the loop below)
             return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
         except KeyError:
-            # setdefault: a new word gets the next code, len() taken before insertion
-            return np.fromiter(
-                (index.setdefault(v, len(index)) for v in values), dtype=np.int32, count=len(values)
-            )
+            pass
+        out = np.empty(len(values), dtype=np.int32)
+        for n, word in enumerate(values):
+            code = index.get(word)
+            if code is None:  # a new word gets the next code
+                code = index[word] = len(self._words)
+                self._words.append(word)
+            out[n] = code
+        return out
+
+    def word(self, code: int) -> str:
+        return self._words[code]
 
     def dictionary(self) -> pa.Array:
-        return pa.array(list(self._index), type=pa.string())
+        return pa.array(self._words, type=pa.string())
 
     def words(self) -> np.ndarray:
         """Every word seen, at the index of its code."""
-        return np.array(list(self._index), dtype=object)
+        return np.array(self._words, dtype=object)
 
 
 KIND_DICTIONARY = pa.array(KIND_LABELS, type=pa.string())
