@@ -254,3 +254,96 @@ def test_lane_ttc_agrees_with_2d_ttc_on_a_straight_lane(dataset):
     assert len(straight) >= 10
     relative = np.abs(straight.ttc_2d - straight.ttc) / straight.ttc
     assert relative.max() < 0.05
+
+
+OVERLAP_SCRIPT = """
+import json, sys
+from pathlib import Path
+from bridge.run import RunSpec, execute_run
+
+out = Path(sys.argv[1])
+summaries = {}
+for name, overlap in (("overlapped", True), ("serial", False)):
+    spec = RunSpec("highway", seed=2, duration=25, out=out / name, run_id="same-run",
+                   events=("cut_in:at=8", "hard_brake:at=14"))
+    s = execute_run(spec, overlap_scoring=overlap)
+    summaries[name] = {"concurrent": s.scored_concurrently, "steps": s.steps,
+                       "pairs": s.pairs_scored, "top": [t.field for t in s.top_pairs]}
+print(json.dumps(summaries))
+"""
+
+
+def _table(root, name, order):
+    frame = read_table(root, name).to_pandas()
+    for col in frame.columns:
+        if frame[col].dtype.name == "category":
+            frame[col] = frame[col].astype(str)
+    return frame.sort_values(order).reset_index(drop=True)
+
+
+def test_scoring_beside_sumo_gives_the_serial_results(tmp_path):
+    """The engine and the sinks on their own thread (overlapping SUMO's next step)
+    write exactly what the one-thread loop writes: pairs, agents, events, summary."""
+    script = tmp_path / "overlap.py"
+    script.write_text(OVERLAP_SCRIPT)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    summaries = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summaries["overlapped"]["concurrent"] and not summaries["serial"]["concurrent"]
+    assert summaries["overlapped"]["steps"] == summaries["serial"]["steps"] == 250
+    assert summaries["overlapped"] == {**summaries["serial"], "concurrent": True}
+    a, b = tmp_path / "overlapped", tmp_path / "serial"
+    for name, order in (
+        ("pairs", ["step", "ego_id", "other_id"]),
+        ("agents", ["step", "agent_id"]),
+        ("events", ["event_id"]),
+    ):
+        left, right = _table(a, name, order), _table(b, name, order)
+        assert len(left) > 0, name
+        pd.testing.assert_frame_equal(left, right, check_exact=True)
+    events = _table(a, "events", ["event_id"])
+    assert set(events["status"]) == {"fired"}
+
+
+FAILING_SINK_SCRIPT = """
+import sys
+from pathlib import Path
+from bridge.run import RunSpec, execute_run
+
+class Failing:
+    def __init__(self, context):
+        self.steps = 0
+    def write(self, state, scores):
+        self.steps += 1
+        if self.steps == 40:
+            raise RuntimeError("sink broke at step 40")
+    def close(self, status):
+        print("closed", status)
+
+spec = RunSpec("intersection", seed=1, duration=20, out=Path(sys.argv[1]))
+try:
+    execute_run(spec, sinks=[Failing])
+except RuntimeError as exc:
+    print("raised", exc)
+"""
+
+
+def test_an_error_on_the_scoring_thread_fails_the_run(tmp_path):
+    script = tmp_path / "failing.py"
+    script.write_text(FAILING_SINK_SCRIPT)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "data")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "raised sink broke at step 40" in proc.stdout
+    assert "closed failed" in proc.stdout
+    (row,) = pq.read_table(tmp_path / "data" / "runs.parquet").to_pylist()
+    assert row["status"] == "failed" and "sink broke at step 40" in row["error"]
+    # the steps written before the error stay readable
+    steps = read_table(tmp_path / "data", "agents").column("step").to_numpy()
+    assert steps.size and steps.max() >= 39
