@@ -416,7 +416,6 @@ def _print_live_end(console, sinks) -> None:
 def _print_profile(console, summaries) -> None:
     from rich.table import Table
 
-    scoring = ("engine", "bookkeeping")  # plus one entry per sink
     for s in summaries:
         table = Table(title=f"Where the time went: {s.run_id}", title_justify="left")
         for col in ("phase", "ms per step", "share of wall"):
@@ -424,28 +423,10 @@ def _print_profile(console, summaries) -> None:
         steps = max(s.steps, 1)
         rows = dict(s.phase_time_s)
         finish = rows.pop("finish", 0.0)
-        if s.scored_concurrently:
-            # the scoring thread's phases overlap SUMO's: list them apart, and
-            # account the stepping thread's wall time on its own
-            threads = {"stepping thread": {}, "scoring thread (overlaps SUMO)": {}}
-            for name, seconds in rows.items():
-                on_scorer = name in scoring or name.endswith("Sink")
-                threads["scoring thread (overlaps SUMO)" if on_scorer else "stepping thread"][
-                    name
-                ] = seconds
-            stepping = threads["stepping thread"]
-            stepping["other (start, loop, progress)"] = (
-                s.wall_time_s - sum(stepping.values()) - finish
-            )
-        else:
-            rows["other (start, loop, progress)"] = s.wall_time_s - sum(rows.values()) - finish
-            threads = {"": rows}
-        for thread, phases in threads.items():
-            if thread:
-                table.add_row(f"[bold]{thread}[/bold]", "", "")
-            for name, seconds in phases.items():
-                share = seconds / s.wall_time_s if s.wall_time_s else 0.0
-                table.add_row(name, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
+        rows["other (start, loop, progress)"] = s.wall_time_s - sum(rows.values()) - finish
+        for name, seconds in rows.items():
+            share = seconds / s.wall_time_s if s.wall_time_s else 0.0
+            table.add_row(name, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
         table.caption = (
             f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
             "engine includes loading the compiled kernels, once per process (~0.4 s)"

@@ -10,10 +10,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import queue
 import secrets
 import shutil
-import threading
 import time as wallclock
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -61,19 +59,11 @@ class RunSpec:
 
 
 class StepHook(Protocol):
-    """Work between steps (event injectors, later external commands and forecasts).
-
-    A hook whose ``after_step`` reads the scores keeps ``needs_scores`` true (also
-    the default for a hook without the attribute): the run then scores each step
-    before the hooks see it. When no hook needs them, ``after_step`` gets ``None``
-    for the scores and scoring overlaps SUMO's next step (``execute_run``).
-    """
-
-    needs_scores: bool
+    """Work between steps (event injectors, later external commands and forecasts)."""
 
     def before_step(self, session: SumoSession, step: int) -> None: ...
 
-    def after_step(self, state: StepState, scores: PairScores | None) -> None: ...
+    def after_step(self, state: StepState, scores: PairScores) -> None: ...
 
     def close(self, status: str) -> None: ...
 
@@ -124,9 +114,6 @@ class RunSummary:
     # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
     # summary's running figures), "finish" (after the last step: closing, encounters)
     phase_time_s: dict[str, float] = field(default_factory=dict)
-    # True when the engine and the sinks ran on their own thread, overlapping SUMO's
-    # steps: their phases then do not add up with SUMO's to the wall time
-    scored_concurrently: bool = False
 
     @property
     def agents(self) -> int:
@@ -186,87 +173,6 @@ class _TopPairs:
         return sorted(self.best.values(), key=lambda t: -t.field)[: self.keep]
 
 
-@dataclass
-class _Tally:
-    """The summary's running figures, kept by whichever thread writes the steps."""
-
-    phase: dict[str, float]
-    steps: int = 0
-    agent_steps: int = 0
-    pairs_scored: int = 0
-    collisions: int = 0
-    max_agents: int = 0
-    max_field: float = 0.0
-    top: _TopPairs = field(default_factory=_TopPairs)
-
-    def add(self, state: StepState, scores: PairScores) -> None:
-        self.top.update(scores)
-        self.steps += 1
-        self.agent_steps += state.frame.n
-        self.pairs_scored += scores.pairs.size
-        self.collisions += len(state.collisions)
-        self.max_agents = max(self.max_agents, state.frame.n)
-        if scores.pairs.size:
-            self.max_field = max(self.max_field, float(scores.measures["field"].max()))
-
-
-def _needs_scores(hook) -> bool:
-    return bool(getattr(hook, "needs_scores", True))
-
-
-class _Scorer:
-    """Runs ``process(state)`` for each submitted step, in order, on one thread.
-
-    The queue is bounded, so the stepping thread waits (``wait_s``) rather than
-    run away from a slow consumer; its depth lets the first steps go on while the
-    scoring thread loads the compiled kernels (~0.4 s once per process). The first
-    error stops processing; it is raised on the stepping thread at its next
-    ``submit`` or at ``finish``.
-    """
-
-    def __init__(self, process: Callable[[StepState], None], depth: int = 64) -> None:
-        self._process = process
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._error: BaseException | None = None
-        self._finished = False
-        self.wait_s = 0.0
-        self._thread = threading.Thread(target=self._loop, name="risknet-scorer", daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        while True:
-            state = self._queue.get()
-            if state is None:
-                return
-            if self._error is None:  # after an error, drain so that submit never blocks
-                try:
-                    self._process(state)
-                except BaseException as exc:
-                    self._error = exc
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def submit(self, state: StepState) -> None:
-        self._raise()
-        t0 = wallclock.perf_counter()
-        self._queue.put(state)
-        self.wait_s += wallclock.perf_counter() - t0
-
-    def finish(self, raise_error: bool = True) -> None:
-        """Process what was submitted, stop the thread; raise its error if any."""
-        if not self._finished:
-            self._finished = True
-            t0 = wallclock.perf_counter()
-            self._queue.put(None)
-            self._thread.join()
-            self.wait_s += wallclock.perf_counter() - t0
-        if raise_error:
-            self._raise()
-
-
 def _version(package: str) -> str:
     try:
         return metadata.version(package)
@@ -281,15 +187,12 @@ def execute_run(
     sinks: Sequence[SinkFactory] = (),
     on_step: Callable[[float, int, int], None] | None = None,
     writer_options: dict | None = None,
-    overlap_scoring: bool = True,
 ) -> RunSummary:
     """Run one simulation to ``spec.duration`` and return its summary.
 
     ``hooks`` and ``sinks`` are factories called with the :class:`RunContext`
     once the scenario is built; the Parquet sink is always first.
-    ``on_step(sim_time, agents, pairs)`` is called after each step (progress),
-    from the scoring thread when scoring overlaps SUMO's steps (``overlap_scoring``
-    and no hook needing the scores; the results are the same either way).
+    ``on_step(sim_time, agents, pairs)`` is called after each step (progress).
     The run's row in ``runs.parquet`` is kept up to date whatever happens.
     """
     params = sumo_scenarios.resolve_params(spec.scenario, spec.params)
@@ -357,33 +260,12 @@ def execute_run(
         raise
     upsert_run(root, record)
 
-    tally = _Tally(phase={"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0})
+    steps = agent_steps = pairs_scored = collisions = max_agents = 0
+    phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
     for sink in active_sinks:
-        tally.phase.setdefault(type(sink).__name__, 0.0)
-
-    def score_and_write(state: StepState, scores: PairScores | None = None) -> None:
-        """The engine (unless the hooks needed the scores first), the sinks, the tally."""
-        phase = tally.phase
-        t0 = wallclock.perf_counter()
-        if scores is None:
-            scores = score_frame(state.frame, spec.engine)
-            phase["engine"] += wallclock.perf_counter() - t0
-        t2 = wallclock.perf_counter()
-        for sink in active_sinks:
-            sink.write(state, scores)
-            t3 = wallclock.perf_counter()
-            phase[type(sink).__name__] += t3 - t2
-            t2 = t3
-        tally.add(state, scores)
-        phase["bookkeeping"] += wallclock.perf_counter() - t2
-        if on_step is not None:
-            on_step(state.frame.time, state.frame.n, scores.pairs.size)
-
-    # Hooks that read the scores need each step scored before they run; otherwise
-    # step k is scored and written on a thread of its own while SUMO computes step
-    # k+1 (libsumo and the compiled kernels release the GIL), results unchanged.
-    overlap = overlap_scoring and not any(_needs_scores(h) for h in active_hooks)
-    scorer = _Scorer(score_and_write) if overlap else None
+        phase.setdefault(type(sink).__name__, 0.0)
+    top = _TopPairs()
+    max_field = 0.0
     status, error = "failed", None
     try:
         step = 0
@@ -393,19 +275,30 @@ def execute_run(
             state = session.step()
             step += 1
             t0 = wallclock.perf_counter()
-            scores = None if scorer is not None else score_frame(state.frame, spec.engine)
+            scores = score_frame(state.frame, spec.engine)
             t1 = wallclock.perf_counter()
             for hook in active_hooks:
                 # a hook may hand back the state with its collisions annotated (events)
                 state = hook.after_step(state, scores) or state
-            tally.phase["hooks"] += wallclock.perf_counter() - t1
-            if scorer is None:
-                tally.phase["engine"] += t1 - t0
-                score_and_write(state, scores)
-            else:
-                scorer.submit(state)
-        if scorer is not None:
-            scorer.finish()
+            t2 = wallclock.perf_counter()
+            phase["hooks"] += t2 - t1
+            for sink in active_sinks:
+                sink.write(state, scores)
+                t3 = wallclock.perf_counter()
+                phase[type(sink).__name__] += t3 - t2
+                t2 = t3
+            phase["engine"] += t1 - t0
+            top.update(scores)
+            steps += 1
+            agent_steps += state.frame.n
+            pairs_scored += scores.pairs.size
+            collisions += len(state.collisions)
+            max_agents = max(max_agents, state.frame.n)
+            if scores.pairs.size:
+                max_field = max(max_field, float(scores.measures["field"].max()))
+            phase["bookkeeping"] += wallclock.perf_counter() - t2
+            if on_step is not None:
+                on_step(state.frame.time, state.frame.n, scores.pairs.size)
         status = "completed"
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user"
@@ -414,9 +307,6 @@ def execute_run(
         error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
-        if scorer is not None:
-            scorer.finish(raise_error=False)  # the steps handed over are written first
-            tally.phase["waiting for the scorer"] = scorer.wait_s
         sim_time = session.last_time
         session.close()
         t1 = wallclock.perf_counter()
@@ -427,7 +317,6 @@ def execute_run(
         if status == "completed":
             # PET needs whole trajectories: computed once the run's agents are on disk.
             record.encounters = parquet.write_encounters()
-        phase = tally.phase
         phase["finish"] = wallclock.perf_counter() - t1
         phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         wall = wallclock.perf_counter() - started
@@ -441,32 +330,31 @@ def execute_run(
         record.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
         record.wall_time_s = wall
         record.sim_time_s = sim_time
-        record.steps = tally.steps
+        record.steps = steps
         record.agents = sum(by_kind.values())
         record.agents_by_kind = json.dumps(by_kind, sort_keys=True)
-        record.agent_steps = tally.agent_steps
-        record.pairs_scored = tally.pairs_scored
-        record.collisions = tally.collisions
+        record.agent_steps = agent_steps
+        record.pairs_scored = pairs_scored
+        record.collisions = collisions
         record.teleports = session.teleports
-        record.max_field = tally.max_field
+        record.max_field = max_field
         upsert_run(root, record)
 
     return RunSummary(
         run_id=run_id,
         scenario=spec.scenario,
         status=status,
-        steps=tally.steps,
+        steps=steps,
         sim_time_s=sim_time,
         wall_time_s=wall,
         agents_by_kind=by_kind,
-        agent_steps=tally.agent_steps,
-        pairs_scored=tally.pairs_scored,
-        collisions=tally.collisions,
-        max_agents_per_step=tally.max_agents,
-        top_pairs=tally.top.result(),
+        agent_steps=agent_steps,
+        pairs_scored=pairs_scored,
+        collisions=collisions,
+        max_agents_per_step=max_agents,
+        top_pairs=top.result(),
         out=root,
         phase_time_s=phase,
-        scored_concurrently=scorer is not None,
     )
 
 

@@ -125,12 +125,6 @@ def test_profile_shows_where_the_time_went(tmp_path):
     out = proc.stdout
     for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):
         assert phase in out, out
-    table = out.split("Where the time went")[1]
-    stepping, scoring = table.split("stepping thread")[1].split("scoring thread")
-    share = re.compile(r"([0-9.]+)%")
-    # the stepping thread's rows (hooks, waiting, SUMO, state, other) add up to the
-    # wall time less what came after the last step; the scoring thread's overlap them
-    shares = [float(v) for v in share.findall(stepping)]
-    assert len(shares) == 5 and 75.0 <= sum(shares) <= 100.5
-    assert "waiting for the scorer" in stepping and "engine" in scoring
-    assert len(share.findall(scoring)) == 3  # engine, bookkeeping, ParquetSink
+    shares = [float(v) for v in re.findall(r"([0-9.]+)%", out.split("Where the time went")[1])]
+    # the rows add up to the wall time less what came after the last step
+    assert len(shares) == 7 and 75.0 <= sum(shares) <= 100.5

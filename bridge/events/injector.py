@@ -93,8 +93,6 @@ def events_table(rows: list[dict]) -> pa.Table:
 class EventInjector:
     """A StepHook (see bridge.run): runs the events, links collisions, writes the table."""
 
-    needs_scores = False  # events watch the agents, not the scores: scoring may overlap
-
     def __init__(self, ctx: EventContext, events: tuple[EventSpec, ...], writer=None) -> None:
         self.ctx = ctx
         self.events = [
