@@ -580,10 +580,12 @@ def clear_run(root: str | Path, scenario: str, run_id: str) -> list[Path]:
 
 def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> dict:
     """Run one campaign run in this process; never raises (the error is in the result)."""
+    from bridge.allocator import retain_freed_heap
     from bridge.runs import this_worker
 
     for key, value in task.env:
         os.environ[key] = value
+    retain_freed_heap()  # as the risknet command does (bridge/allocator.py)
     spec = task.spec
     started = time.perf_counter()
     result: dict[str, Any] = {"run_id": spec.run_id, "worker": this_worker()}

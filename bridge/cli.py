@@ -608,6 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from bridge.allocator import retain_freed_heap
+
+    retain_freed_heap()  # large scenes: no page faults on every step's columns
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
