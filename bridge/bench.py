@@ -80,7 +80,17 @@ def _zenoh(quick: bool) -> dict:
 
     lat = zenoh.latency(messages=40 if quick else 200)
     thr = zenoh.throughput(seconds=1.5 if quick else 3.0, small_seconds=1.0 if quick else 2.0)
-    slow = zenoh.slow_subscriber(duration=10.0 if quick else 60.0, repeats=1 if quick else 3)
+    # The full run uses the e2e highway (~380 vehicles, ~15 s of wall time a run):
+    # on the default highway a 60 s run lasted ~2.5 s, start-up included, and the
+    # ratio swung 0.76-1.10 between invocations of the same code
+    from bridge.benchmarks.sumo import HIGHWAY_400
+
+    params = (
+        () if quick else tuple(a for k, v in HIGHWAY_400.items() for a in ("--param", f"{k}={v}"))
+    )
+    slow = zenoh.slow_subscriber(
+        duration=10.0 if quick else 60.0, repeats=1 if quick else 3, extra_args=params
+    )
     slow.pop("runs", None)  # per-run details: too long for the report
     return {
         "zenoh_p50_ms": lat["handoff_to_decoded_ms"]["p50"],
