@@ -56,8 +56,10 @@ class TrainConfig:
     max_val_targets: int = 6000
     # event windows (the actor of a fired event, trigger to end) are rare: 0.5 % of
     # the regular samples. Training takes every 0.2 s time step inside them (not only
-    # the 1 s grid) and weighs each of those targets this many times in the loss
-    event_weight: float = 2.0
+    # the 1 s grid) and weighs each of those targets this many times in the loss.
+    # Validation FDE below CV, overall / event windows, by weight: 2x 30.4 / 24.5 %,
+    # 5x 30.5 / 30.4 %, 10x 28.7 / 35.5 % (10x trades the overall figure away)
+    event_weight: float = 5.0
     # per family (highway, intersection, roundabout): the roundabout has 8 % of the
     # training targets and, at 13 m FDE, over a third of the total error; weighing its
     # targets 5x gave the lowest validation FDE of 1x, 3x, 5x (2.87, 2.71, 2.58 m)
