@@ -7,7 +7,6 @@ import sys
 import pytest
 
 CHECK = """
-import sys, time
 import numpy as np
 from bridge.allocator import retain_freed_heap
 
@@ -25,7 +24,7 @@ def churn():
 
 churn()
 default = churn()
-applied = retain_freed_heap() if sys.argv[1] == "on" else False
+applied = retain_freed_heap()
 churn()
 print(applied, default, churn())
 """
@@ -34,7 +33,7 @@ print(applied, default, churn())
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_freed_columns_do_not_fault_their_pages_in_again():
     out = subprocess.run(
-        [sys.executable, "-c", CHECK, "on"], capture_output=True, text=True, check=True
+        [sys.executable, "-c", CHECK], capture_output=True, text=True, check=True
     ).stdout.split()
     applied, default, retained = out[0] == "True", int(out[1]), int(out[2])
     assert applied
