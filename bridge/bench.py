@@ -83,13 +83,12 @@ def _zenoh(quick: bool) -> dict:
     # The full run uses the e2e highway (~380 vehicles, ~15 s of wall time a run):
     # on the default highway a 60 s run lasted ~2.5 s, start-up included, and the
     # ratio swung 0.76-1.10 between invocations of the same code
-    from bridge.benchmarks.sumo import HIGHWAY_400
+    from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 
-    params = (
-        () if quick else tuple(a for k, v in HIGHWAY_400.items() for a in ("--param", f"{k}={v}"))
-    )
     slow = zenoh.slow_subscriber(
-        duration=10.0 if quick else 60.0, repeats=1 if quick else 3, extra_args=params
+        duration=10.0 if quick else 60.0,
+        repeats=1 if quick else 3,
+        extra_args=() if quick else tuple(param_args(HIGHWAY_400)),
     )
     slow.pop("runs", None)  # per-run details: too long for the report
     return {

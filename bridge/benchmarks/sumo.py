@@ -29,6 +29,11 @@ HIGHWAY_400 = {"length": 5000, "demand": 5500}
 SSM_ARGS = ("--device.ssm.probability", "1", "--device.ssm.measures", "TTC DRAC PET")
 
 
+def param_args(params: dict) -> list[str]:
+    """Scenario parameters as ``risknet run`` arguments: ``--param KEY=VALUE`` each."""
+    return [arg for key, value in params.items() for arg in ("--param", f"{key}={value}")]
+
+
 def _peak_rss_mb() -> float:
     """This process's peak resident memory. Not ru_maxrss: Linux carries that over
     exec, so a spawned child would report its parent's peak."""
@@ -83,8 +88,7 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp) -> dict:
     argv = ["run", family, "--seed", str(seed), "--duration", f"{duration:g}",
             "--step-length", f"{step_length:g}", "--out", str(Path(tmp) / "data"),
             "--no-progress"]  # fmt: skip
-    for key, value in params.items():
-        argv += ["--param", f"{key}={value}"]
+    argv += param_args(params)
     if not zenoh:
         argv.append("--no-zenoh")
     t0 = time.perf_counter()
