@@ -6,9 +6,12 @@ tools/event_validation.py; these tests check the contracts on short runs.
 
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -189,6 +192,40 @@ def test_collision_is_linked_to_its_event_and_skips_are_logged(tmp_path):
     assert len(mine) == fired["linked_collisions"] >= 1
     pair = {fired["actor"], fired["target"]}
     assert any({c, v} == pair for c, v in zip(mine["collider"], mine["victim"], strict=True))
+
+
+@pytest.mark.sumo
+def test_a_settled_event_survives_kill_9(tmp_path):
+    """A fired event's row is on disk once it has ended (plus the 5 s linking grace),
+    not only when the run ends: kill -9 the run after that and the row is there,
+    while the event still pending at the kill is not."""
+    root = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "600",
+         "--out", str(root), "--no-progress", "--event", "hard_brake:at=2",
+         "--event", "hard_brake:at=500"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if list((root / "events").glob("scenario=highway/run=*/part-*.parquet")):
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.1)
+        else:
+            pytest.fail("no events part within 120 s")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    (row,) = _events(root).to_dict("records")
+    assert row["event_id"] == "e0" and row["status"] == "fired"
+    assert row["start_time"] == pytest.approx(2.0) and row["end_time"] > row["start_time"]
+    (run,) = pq.read_table(root / "runs.parquet").to_pylist()
+    assert run["status"] == "running"  # the run itself died mid-way
 
 
 SCRIPT = """

@@ -55,7 +55,9 @@ class EventHookFactory:
             step_length=float(context.spec.step_length),
             duration=float(context.spec.duration),
         )
-        self.injector = EventInjector(ctx, self.events, writer=PartWriter(folder, EVENTS_SCHEMA))
+        # one row group per part: every write is a finished file at once
+        writer = PartWriter(folder, EVENTS_SCHEMA, row_groups_per_part=1)
+        self.injector = EventInjector(ctx, self.events, writer=writer)
         return self.injector
 
 

@@ -3,8 +3,12 @@
 One :class:`EventInjector` per run holds every event of the run. Before each
 step it lets each event act on the simulation (through the session's libsumo
 handle); after each step it lets each event measure its actor-target pair and
-links SUMO's new collisions to the event that caused them; when the run ends
-it writes the ``events`` table.
+links SUMO's new collisions to the event that caused them, and writes the row
+of each fired event once it is settled: ended more than :data:`LINK_GRACE_S`
+ago, so no later collision can be linked to it and nothing in its row can
+change. Each such row is one finished part file of the ``events`` table at
+once (a ``kill -9`` later keeps it); the rest are written when the run ends.
+Rows are therefore in the order events settled: sort by ``event_index``.
 
 Collision linking rule: a collision gets the ``event_id`` of the first event
 (by index) that had chosen its pair (``selected_time`` <= collision time), has
@@ -103,6 +107,7 @@ class EventInjector:
         self.time = 0.0
         self._lib = None
         self._closed = False
+        self._written: set[int] = set()  # event indices whose row is on disk
 
     def before_step(self, session, step: int) -> None:
         if not self.events:
@@ -127,6 +132,8 @@ class EventInjector:
         self.time = state.frame.time
         for ev in self.events:
             ev.measure(self.view, self.time, state.collisions)
+        if self.writer is not None:
+            self._write([ev for ev in self.events if self._settled(ev)])
         if not state.collisions:
             return None
         linked = []
@@ -156,6 +163,28 @@ class EventInjector:
     def rows(self) -> list[dict]:
         return [ev.row() for ev in self.events]
 
+    def _settled(self, ev: Event) -> bool:
+        """Fired, done, and past the linking grace: its row is final."""
+        return (
+            ev.index not in self._written
+            and ev.phase == "done"
+            and ev.start_time is not None
+            and ev.end_time is not None
+            and self.time > ev.end_time + LINK_GRACE_S
+        )
+
+    def _write(self, events: list[Event]) -> None:
+        """The rows of ``events`` as one row group, and their part finished now."""
+        events = [ev for ev in events if ev.index not in self._written]
+        if not events:
+            return
+        rows = [ev.row() for ev in events]
+        columns = {name: _column(rows, name) for name in EVENTS_SCHEMA.names}
+        columns["step"] = np.zeros(len(rows))  # PartWriter counts rows by "step"
+        self.writer.append(columns)
+        self.writer.flush()
+        self._written.update(ev.index for ev in events)
+
     def close(self, status: str) -> None:
         if self._closed:
             return
@@ -164,11 +193,7 @@ class EventInjector:
         for ev in self.events:
             ev.end_of_run(self.time)
         if self.writer is not None:
-            rows = self.rows()
-            if rows:
-                columns = {name: _column(rows, name) for name in EVENTS_SCHEMA.names}
-                columns["step"] = np.zeros(len(rows))  # PartWriter counts rows by "step"
-                self.writer.append(columns)
+            self._write(self.events)
             self.writer.close()
 
 
