@@ -59,7 +59,12 @@ class RunSpec:
 
 
 class StepHook(Protocol):
-    """Work between steps (event injectors, later external commands and forecasts)."""
+    """Work between steps (event injectors, later external commands and forecasts).
+
+    ``before_step`` may act on SUMO through ``session.sumo`` (the libsumo module;
+    removing a vehicle or person there also drops the session's subscription, which
+    libsumo needs, see ``bridge.stepper._UnsubscribeOnRemove``).
+    """
 
     def before_step(self, session: SumoSession, step: int) -> None: ...
 

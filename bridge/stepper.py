@@ -186,6 +186,41 @@ def _sumo_errors(log_path: Path | None) -> str:
     return " ".join(e for e in errors if e)
 
 
+class _UnsubscribeOnRemove:
+    """A libsumo domain (``vehicle``, ``person``) whose ``remove`` unsubscribes first.
+
+    libsumo 1.28 fails the ``simulationStep`` after a subscribed vehicle was removed
+    ("Vehicle 'x' is not known"), and by then the simulation has advanced and that
+    step's subscription results are cut short (a 93-vehicle step returned 86), so
+    the run cannot go on. Every other call goes to the domain unchanged.
+    """
+
+    def __init__(self, domain) -> None:
+        self._domain = domain
+
+    def __getattr__(self, name):
+        return getattr(self._domain, name)
+
+    def remove(self, object_id: str, *args, **kwargs):
+        try:
+            self._domain.unsubscribe(object_id)
+        except Exception:  # not subscribed (not departed yet): nothing to drop
+            pass
+        return self._domain.remove(object_id, *args, **kwargs)
+
+
+class _HookHandle:
+    """What ``SumoSession.sumo`` hands to hooks: the libsumo module, with removal safe."""
+
+    def __init__(self, libsumo) -> None:
+        self._libsumo = libsumo
+        self.vehicle = _UnsubscribeOnRemove(libsumo.vehicle)
+        self.person = _UnsubscribeOnRemove(libsumo.person)
+
+    def __getattr__(self, name):
+        return getattr(self._libsumo, name)
+
+
 class SumoSession:
     """Owns the process's libsumo simulation. ``close()`` is safe to call twice."""
 
@@ -227,6 +262,7 @@ class SumoSession:
         self._open = True
         self._dt = libsumo.simulation.getDeltaT()
         self._libsumo = libsumo
+        self._handle = _HookHandle(libsumo)
 
     def close(self) -> None:
         if self._open:
@@ -248,10 +284,12 @@ class SumoSession:
     @property
     def sumo(self):
         """The libsumo module of this open session, for hooks that act on the simulation
-        (events). Starting, stepping and closing stay with the session."""
+        (events). Starting, stepping and closing stay with the session. Its
+        ``vehicle.remove`` and ``person.remove`` drop the session's subscription first
+        (see :class:`_HookHandle`)."""
         if not self._open:
             raise SumoError("the SUMO session is not running")
-        return self._libsumo
+        return self._handle
 
     @property
     def step_length(self) -> float:

@@ -241,9 +241,9 @@ class Remover:
     def before_step(self, session, step):
         (ev,) = events.injector.events
         if ev.phase == "active" and self.removed is None:
-            # the ego leaves mid-event (unsubscribed first: libsumo fails the next step
-            # on a removed vehicle that is still subscribed)
-            session.sumo.vehicle.unsubscribe(ev.target)
+            # the ego leaves mid-event; a plain remove, as a user hook would do it
+            # (the session's handle drops its subscription first: libsumo fails the
+            # next step on a removed vehicle that is still subscribed)
             session.sumo.vehicle.remove(ev.target)
             self.removed = ev.target
     def after_step(self, state, scores):
@@ -272,3 +272,7 @@ def test_vehicle_leaving_mid_event_is_handled(tmp_path):
     (row,) = _events(tmp_path / "data").to_dict("records")
     assert row["status"] == "fired" and row["reason"] == "target left the network"
     assert row["end_time"] is not None and row["end_time"] >= row["start_time"]
+    agents = read_table(tmp_path / "data", "agents").to_pandas()
+    seen = agents.loc[agents["agent_id"] == row["target"], "time"]
+    assert 0 < seen.max() <= row["end_time"] + 1e-9  # gone from the frames after it
+    assert agents["time"].max() >= 29.0  # and the run went on to its end
