@@ -1,8 +1,10 @@
 """Shared helpers for tests that run the real `risknet` command."""
 
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pyarrow.dataset as ds
 
@@ -23,3 +25,28 @@ def risknet(*args, env=None, timeout=300, check=True):
 
 def read_table(root, table):
     return ds.dataset(root / table, format="parquet", partitioning="hive").to_table()
+
+
+def kill_run_when(args, ready, what: str, timeout: float = 120.0) -> None:
+    """Start `python -m bridge.cli ARGS`, wait until ``ready()`` holds (polled), then
+    SIGKILL it: a real crash at a chosen moment. Fails if the command exits first
+    or ``ready`` never holds within ``timeout`` seconds (``what`` names it)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", *map(str, args)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            if proc.poll() is not None:
+                raise AssertionError(f"risknet {args} exited first:\n{proc.stderr.read().decode()}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} within {timeout:g} s")
+            time.sleep(0.1)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL

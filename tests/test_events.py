@@ -6,17 +6,14 @@ tools/event_validation.py; these tests check the contracts on short runs.
 
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from helpers import read_table, risknet
+from helpers import kill_run_when, read_table, risknet
 
 from bridge.events import EventError, catalogue, parse_event, resolve_events
 from bridge.events.geometry import box_gap, box_ttc
@@ -200,27 +197,12 @@ def test_a_settled_event_survives_kill_9(tmp_path):
     not only when the run ends: kill -9 the run after that and the row is there,
     while the event still pending at the kill is not."""
     root = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "600",
-         "--out", str(root), "--no-progress", "--event", "hard_brake:at=2",
-         "--event", "hard_brake:at=500"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    parts = root / "events" / "scenario=highway"
+    kill_run_when(
+        ["run", "highway", "--duration", 600, "--out", root, "--no-progress",
+         "--event", "hard_brake:at=2", "--event", "hard_brake:at=500"],
+        lambda: any(parts.glob("run=*/part-*.parquet")), "events part",
     )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            if list((root / "events").glob("scenario=highway/run=*/part-*.parquet")):
-                break
-            assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.1)
-        else:
-            pytest.fail("no events part within 120 s")
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
     (row,) = _events(root).to_dict("records")
     assert row["event_id"] == "e0" and row["status"] == "fired"
     assert row["start_time"] == pytest.approx(2.0) and row["end_time"] > row["start_time"]

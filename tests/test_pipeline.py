@@ -1,11 +1,6 @@
 """Real SUMO runs through the whole pipeline: scenario -> libsumo -> field -> Parquet."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import duckdb
 import numpy as np
@@ -14,7 +9,7 @@ import polars as pl
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from helpers import read_table, risknet
+from helpers import kill_run_when, read_table, risknet
 
 pytestmark = pytest.mark.sumo
 
@@ -156,40 +151,12 @@ def test_same_seed_same_pairs(tmp_path):
 
 def test_sigkill_leaves_a_readable_dataset(tmp_path):
     root = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bridge.cli",
-            "run",
-            "highway",
-            "--duration",
-            "600",
-            "--out",
-            str(root),
-            "--no-progress",
-            "--flush-steps",
-            "10",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        deadline = time.monotonic() + 120
-        parts_dir = root / "pairs" / "scenario=highway"
-        while time.monotonic() < deadline:
-            if len(list(parts_dir.glob("run=*/part-*.parquet"))) >= 2:
-                break
-            assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.2)
-        else:
-            pytest.fail("no finished part files within 120 s")
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    parts = root / "pairs" / "scenario=highway"
+    kill_run_when(
+        ["run", "highway", "--duration", 600, "--out", root, "--no-progress",
+         "--flush-steps", 10],
+        lambda: len(list(parts.glob("run=*/part-*.parquet"))) >= 2, "finished part files",
+    )  # fmt: skip
     for table in ("agents", "pairs"):
         data = read_table(root, table)
         assert data.num_rows > 0
