@@ -271,12 +271,21 @@ def test_short_training_reduces_the_loss_and_is_deterministic(tiny_root, tmp_pat
     from risknet.predict.train import TrainConfig, train
 
     cfg = TrainConfig(epochs=4, warmup=0.0, batch_targets=64, lr=3e-3, train_seeds="1",
-                      val_seeds="2", model=TINY, lane_dropout=0.0)  # fmt: skip
+                      val_seeds="2", model=TINY, lane_dropout=0.0,
+                      calibration_batches=6, calibration_every=3)  # fmt: skip
     card = train(tiny_root, tmp_path / "a.pt", cfg)
     losses = [h["train_loss"] for h in card["history"]]
     assert losses[-1] < losses[0]
     again = train(tiny_root, tmp_path / "b.pt", cfg)
     assert [h["train_loss"] for h in again["history"]] == losses
+    # the calibration stage: validated at its start and every 3 batches, and the
+    # state kept is the one closest to nominal there
+    stage = card["calibration"]["stage"]
+    assert [h["batch"] for h in stage] == [0, 3, 6]
+    kept = min(stage, key=lambda h: h["deviation"])
+    assert card["calibration"]["stage_batch_kept"] == kept["batch"]
+    assert card["calibration"]["cov_scale"] == kept["cov_scale"]
+    assert again["calibration"]["stage"] == stage
     model, baseline_cov, card2 = checkpoint.load(tmp_path / "a.pt")
     assert card2["training"]["train_seeds"] == "1"
     assert baseline_cov.shape == (4, 2, HORIZON, 2, 2)
@@ -300,6 +309,38 @@ def test_covariance_scale_brings_a_known_gaussian_to_nominal():
     m2 = mahalanobis_sq(errors, torch.zeros(2), torch.eye(2))
     assert cov_scale_for(m2) == pytest.approx(4.0, rel=0.05)
     assert cov_scale_for(m2 / 4.0) == pytest.approx(1.0, rel=0.05)
+
+
+def test_coverage_loss_is_near_zero_at_nominal_and_widens_narrow_ellipses():
+    """Truth drawn from N(0, I): the soft shares are close to nominal under the true
+    covariance; under a covariance s * I the gradient on s points back towards 1."""
+    from risknet.predict.losses import coverage_loss
+
+    g = torch.Generator().manual_seed(1)
+    b = 4000
+    truth = torch.randn(b, HORIZON, 2, generator=g)
+    pos = torch.zeros(b, 2, HORIZON, 2)  # mode 1 is the most probable; mode 0 far away
+    pos[:, 0] += 50.0
+    logits = torch.tensor([[0.0, 1.0]]).expand(b, 2)
+    nominal = (metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA)
+
+    def loss_and_grad(scale):
+        s = torch.tensor(scale, requires_grad=True)
+        cov = (s * torch.eye(2)).expand(b, 2, HORIZON, 2, 2)
+        loss = coverage_loss(pos, cov, logits, truth, nominal)
+        loss.backward()
+        return float(loss.detach()), float(s.grad)
+
+    at_one, _ = loss_and_grad(1.0)
+    assert at_one < 0.02**2
+    narrow, g_narrow = loss_and_grad(0.3)
+    wide, g_wide = loss_and_grad(3.0)
+    assert narrow > 100 * at_one and wide > 100 * at_one
+    assert g_narrow < 0 < g_wide  # descent widens the narrow one, narrows the wide one
+    # the mean gets no gradient: coverage is not bought by moving the prediction
+    pos.requires_grad_(True)
+    fixed_cov = 0.3 * torch.eye(2).expand(b, 2, HORIZON, 2, 2)
+    assert not coverage_loss(pos, fixed_cov, logits, truth, nominal).requires_grad
 
 
 def test_split_is_by_seed(tiny_root):

@@ -40,6 +40,9 @@ def main() -> int:
     # reproducible; without one the same data and seed give the same checkpoint.
     ap.add_argument("--max-minutes", type=float, default=None)
     ap.add_argument("--epochs", type=int, default=10)
+    # torch threads: the result depends on the count (float sums split differently),
+    # so the card records it; 2 uses both cores of the 2-core machine (1.35x faster)
+    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-campaign", action="store_true")
     args = ap.parse_args()
     data = Path(args.data)
@@ -51,7 +54,7 @@ def main() -> int:
     cfg = TrainConfig(
         epochs=args.epochs,
         seed=0,
-        threads=1,
+        threads=args.threads,
         max_minutes=args.max_minutes,
         train_seeds="1-12",
         val_seeds="13-14",

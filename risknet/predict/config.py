@@ -72,6 +72,27 @@ class TrainConfig:
     # and inference with the model's own; the best epoch is chosen among those.
     loose_floors: tuple[float, float, float] | None = (0.01, 0.02, 0.01)
     tight_epochs: int = 2
+    # Calibration stage, after the epochs. The mixture NLL leaves the most probable
+    # mode's ellipses the wrong shape for its own coverage: on the validation seeds
+    # 50 % of the true positions fell inside 1 sigma and 75 % inside 2 sigma, and no
+    # post-hoc scale (one, per horizon step, by mode probability, family or speed;
+    # even 350 such groups fitted in sample) brought both within 10 points of nominal
+    # (39 / 86 %): a tenth of the positions lie beyond 4 sigma. So the best epoch is
+    # trained on for ``calibration_batches`` more batches at ``calibration_lr`` with
+    # ``coverage_weight`` times the squared distance of the soft 1- and 2-sigma shares
+    # from nominal added to the NLL (losses.coverage_loss: covariances only, the
+    # trajectories get no gradient from it), and every ``calibration_every`` batches
+    # the state whose validation shares (after the covariance scale) are closest to
+    # nominal is kept, the stage's starting state included. 0 batches turns it off.
+    # From the shipped checkpoint of before (1250 batches, validated every 250):
+    # validation shares 50.3 / 75.7 % at its start, 46.6 / 78.8 % after 250 batches
+    # (kept; 48.8-49.5 / 76.3-77.2 % later on, the NLL pulling back), FDE +0.7 %;
+    # on the test seeds then 45.8 / 77.8 %. The same weight in the last two epochs
+    # instead, where the NLL pulls hardest: 48.8 / 75.6 % on test, no better.
+    calibration_batches: int = 1000
+    calibration_lr: float = 2e-4
+    calibration_every: int = 125
+    coverage_weight: float = 1000.0
     train_seeds: str = "1-12"
     val_seeds: str = "13-14"
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -56,3 +56,23 @@ def winner_takes_all(pos, cov, logits, future, weight=None) -> torch.Tensor:
     nll = -gaussian_log_prob(future, p, c).sum(-1)
     ce = torch.nn.functional.cross_entropy(logits, best, reduction="none")
     return _mean(nll + ce, weight)
+
+
+def soft_coverage(m2: torch.Tensor, radius_sq: float, temperature: float = 0.2) -> torch.Tensor:
+    """A differentiable share of squared Mahalanobis distances ``m2`` within
+    ``radius_sq``: a sigmoid step in log distance (``temperature`` wide), so points
+    near the ellipse's edge get a gradient and points far inside or outside none."""
+    log_m2 = torch.log(m2.clamp(min=1e-8))
+    return torch.sigmoid((math.log(radius_sq) - log_m2) / temperature).mean()
+
+
+def coverage_loss(pos, cov, logits, future, targets: tuple[float, float]) -> torch.Tensor:
+    """Squared distance of the most probable mode's 1- and 2-sigma coverage (soft, over
+    the batch's true positions) from ``targets``. Only the covariances get its
+    gradient: the mean is detached, so the term cannot buy coverage by moving the
+    predicted trajectories (tried: FDE +7 %)."""
+    best = logits.detach().argmax(-1)
+    rows = torch.arange(pos.shape[0])
+    m2 = mahalanobis_sq(future, pos[rows, best].detach(), cov[rows, best])
+    in1, in2 = soft_coverage(m2, 1.0), soft_coverage(m2, 4.0)
+    return (in1 - targets[0]) ** 2 + (in2 - targets[1]) ** 2

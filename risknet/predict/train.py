@@ -6,9 +6,13 @@ modes apart. Adam with a cosine learning-rate decay over the training progress
 (batches done / planned, or time spent / ``max_minutes`` when that is larger, so a
 time-capped run still ends at a low rate), gradient clipping at 1.0. Model
 selection uses the validation seeds only (best validation ANLL), never the test
-seeds. Single-threaded by default (the machine is shared) and deterministic for a
-given seed: the same data, seed and thread count give the same checkpoint, as long
-as no ``max_minutes`` cap is set (a cap makes the schedule follow the wall clock).
+seeds. Then the calibration stage (``calibrate``, ``TrainConfig.calibration_*``):
+a few more batches with a coverage term for the most probable mode's ellipses,
+keeping the state whose validation coverage is closest to nominal; and last one
+covariance scale fitted on the validation seeds. Single-threaded by default (the
+machine is shared) and deterministic for a given seed: the same data, seed and
+thread count give the same checkpoint, as long as no ``max_minutes`` cap is set (a
+cap makes the schedule follow the wall clock).
 
 Augmentation: the lane-offset feature is hidden (flag 0) on a random 25 % of
 nodes, so the model also works where no lane geometry is known (the Python API
@@ -30,7 +34,7 @@ from risknet.predict import checkpoint, metrics
 from risknet.predict.config import TrainConfig
 from risknet.predict.dataset import R_LKNOWN, R_LOFF, SceneSet, describe, load_scenes
 from risknet.predict.evaluate import fit_baseline_covariance, iter_batches, predict_scenes, tables
-from risknet.predict.losses import mahalanobis_sq, mixture_nll, winner_takes_all
+from risknet.predict.losses import coverage_loss, mahalanobis_sq, mixture_nll, winner_takes_all
 from risknet.predict.model import Predictor, batch_tensors
 
 
@@ -78,13 +82,88 @@ def cov_scale_for(m2: torch.Tensor) -> float:
     return round(best[1], 4)
 
 
-def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
-    """``cov_scale_for`` the most probable mode's predictions on ``scenes`` (the
-    validation seeds), predicted without any scale."""
+def calibration_shares(model: Predictor, scenes: SceneSet) -> dict:
+    """The most probable mode's 1- and 2-sigma shares on ``scenes`` (the validation
+    seeds) under the covariance scale ``cov_scale_for`` fits to them, the worse of
+    their two deviations from nominal, and the FDE. Leaves ``model.cfg.cov_scale`` 1."""
     model.cfg = replace(model.cfg, cov_scale=1.0)
     pred = predict_scenes(model, scenes)
     p, c = metrics.most_probable(pred["pos"], pred["probs"], pred["cov"])
-    return cov_scale_for(mahalanobis_sq(pred["future"], p, c)[pred["regular"]])
+    regular = pred["regular"]
+    m2 = mahalanobis_sq(pred["future"], p, c)[regular]
+    scale = cov_scale_for(m2)
+    in1, in2 = float((m2 <= scale).float().mean()), float((m2 <= 4.0 * scale).float().mean())
+    fde = torch.linalg.vector_norm(p[:, -1] - pred["future"][:, -1], dim=-1)[regular]
+    return {
+        "cov_scale": scale,
+        "in_1sigma": in1,
+        "in_2sigma": in2,
+        "deviation": max(abs(in1 - metrics.NOMINAL_1SIGMA), abs(in2 - metrics.NOMINAL_2SIGMA)),
+        "fde": float(fde.mean()),
+    }
+
+
+def _training_batch(scenes: SceneSet, group, rng, cfg: TrainConfig):
+    """The model inputs of one batch (lane offsets hidden at random) and its loss weights."""
+    batch = scenes.subset_scenes(group)
+    batch.raw = _hide_lane(batch.raw, rng, cfg.lane_dropout)
+    weight = np.where(batch.event, cfg.event_weight, 1.0)
+    weight = weight * np.asarray(cfg.family_weights)[batch.target_family()]
+    return batch_tensors(batch), torch.from_numpy(weight).float()
+
+
+def _snapshot(model: Predictor) -> dict:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def _forward(model: Predictor, bt: dict):
+    return model(bt["raw"], bt["kind"], bt["nb"], bt["bandwidth"], bt["target"])
+
+
+def _descend(model: Predictor, opt, loss: torch.Tensor) -> None:
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+
+
+def calibrate(model, train_set, val_set, cfg: TrainConfig, rng, on_batch=None):
+    """The calibration stage (see ``TrainConfig.calibration_batches``): returns the
+    validation history (``calibration_shares`` every ``calibration_every`` batches,
+    from batch 0) and the batch whose state the model keeps."""
+    nominal = (metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.calibration_lr)
+    history = [{"batch": 0, **calibration_shares(model, val_set)}]
+    best = (history[0]["deviation"], _snapshot(model), 0)
+    step = 0
+    while step < cfg.calibration_batches:
+        order = rng.permutation(train_set.n_scenes)
+        for group in iter_batches(train_set, cfg.batch_targets, order):
+            model.train()
+            bt, weight = _training_batch(train_set, group, rng, cfg)
+            pos, cov, logits = _forward(model, bt)
+            loss = mixture_nll(pos, cov, logits, bt["future"], weight)
+            loss = loss + cfg.coverage_weight * coverage_loss(
+                pos, cov, logits, bt["future"], nominal
+            )
+            _descend(model, opt, loss)
+            step += 1
+            if on_batch is not None:
+                on_batch(step, cfg.calibration_batches, float(loss.detach()))
+            if step % cfg.calibration_every == 0 or step == cfg.calibration_batches:
+                history.append({"batch": step, **calibration_shares(model, val_set)})
+                if history[-1]["deviation"] < best[0]:
+                    best = (history[-1]["deviation"], _snapshot(model), step)
+            if step >= cfg.calibration_batches:
+                break
+    model.load_state_dict(best[1])
+    return history, best[2]
+
+
+def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
+    """``cov_scale_for`` the most probable mode's predictions on ``scenes`` (the
+    validation seeds), predicted without any scale."""
+    return calibration_shares(model, scenes)["cov_scale"]
 
 
 def train(
@@ -150,13 +229,8 @@ def train(
         losses = []
         order = rng.permutation(train_set.n_scenes)
         for group in iter_batches(train_set, cfg.batch_targets, order):
-            batch = train_set.subset_scenes(group)
-            batch.raw = _hide_lane(batch.raw, rng, cfg.lane_dropout)
-            bt = batch_tensors(batch)
-            pos, cov, logits = model(bt["raw"], bt["kind"], bt["nb"], bt["bandwidth"], bt["target"])
-            weight = np.where(batch.event, cfg.event_weight, 1.0)
-            weight = weight * np.asarray(cfg.family_weights)[batch.target_family()]
-            weight = torch.from_numpy(weight).float()
+            bt, weight = _training_batch(train_set, group, rng, cfg)
+            pos, cov, logits = _forward(model, bt)
             frac = progress()
             wta = frac < cfg.warmup
             if wta:
@@ -166,10 +240,7 @@ def train(
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * frac))
             for g in opt.param_groups:
                 g["lr"] = max(lr, cfg.lr * 0.02)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
+            _descend(model, opt, loss)
             losses.append(float(loss.detach()))
             step += 1
             if on_batch is not None:
@@ -188,15 +259,19 @@ def train(
         # select on the mixture NLL once the NLL phase runs with the final floors
         score = val["anll"] if (phase == "nll" and tight) or epoch == cfg.epochs - 1 else math.inf
         if score < best[0] or best[1] is None:
-            best = (
-                score,
-                {k: v.detach().clone() for k, v in model.state_dict().items()},
-                epoch + 1,
-            )
+            best = (score, _snapshot(model), epoch + 1)
         if stopped_early:
             break
     model.cfg = final
     model.load_state_dict(best[1])
+    stage, kept = [], 0
+    if cfg.calibration_batches > 0 and not stopped_early:
+
+        def on_stage_batch(k, n, loss):
+            if on_batch is not None:
+                on_batch(total + k, total + n, loss)
+
+        stage, kept = calibrate(model, train_set, val_set, cfg, rng, on_stage_batch)
     model.cfg = replace(model.cfg, cov_scale=fit_cov_scale(model, val_set))
     calibrated = validate(model, val_set, baseline_cov)
     wall = time.perf_counter() - t_start
@@ -221,7 +296,12 @@ def train(
             "validation": describe(val_set),
         },
         "history": history,
-        "calibration": {"cov_scale": model.cfg.cov_scale, "val_after": calibrated},
+        "calibration": {
+            "cov_scale": model.cfg.cov_scale,
+            "val_after": calibrated,
+            "stage": stage,  # validation shares along the calibration stage
+            "stage_batch_kept": kept,
+        },
         "nominal_calibration": [metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA],
     }
     checkpoint.save(out_path, model, baseline_cov, card)
