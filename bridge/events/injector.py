@@ -160,21 +160,17 @@ class EventInjector:
                 return ev
         return None
 
-    def rows(self) -> list[dict]:
-        return [ev.row() for ev in self.events]
-
     def _settled(self, ev: Event) -> bool:
         """Fired, done, and past the linking grace: its row is final."""
         return (
-            ev.index not in self._written
-            and ev.phase == "done"
+            ev.phase == "done"
             and ev.start_time is not None
             and ev.end_time is not None
             and self.time > ev.end_time + LINK_GRACE_S
         )
 
     def _write(self, events: list[Event]) -> None:
-        """The rows of ``events`` as one row group, and their part finished now."""
+        """The rows of ``events`` not written yet as one row group, their part finished now."""
         events = [ev for ev in events if ev.index not in self._written]
         if not events:
             return
