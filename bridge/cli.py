@@ -423,13 +423,16 @@ def _print_profile(console, summaries) -> None:
         steps = max(s.steps, 1)
         rows = dict(s.phase_time_s)
         finish = rows.pop("finish", 0.0)
-        rows["other (start, loop, progress)"] = s.wall_time_s - sum(rows.values()) - finish
+        stepping = sum(v for k, v in rows.items() if k not in s.background_phases)
+        rows["other (start, loop, progress)"] = s.wall_time_s - stepping - finish
         for name, seconds in rows.items():
             share = seconds / s.wall_time_s if s.wall_time_s else 0.0
-            table.add_row(name, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
+            label = f"{name} (2nd thread)" if name in s.background_phases else name
+            table.add_row(label, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
         table.caption = (
             f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
             "engine includes loading the compiled kernels, once per process (~0.4 s)"
+            + ("; the 2nd thread's phases overlap SUMO's steps" if s.background_phases else "")
         )
         console.print(table)
 

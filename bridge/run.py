@@ -64,7 +64,14 @@ class StepHook(Protocol):
     ``before_step`` may act on SUMO through ``session.sumo`` (the libsumo module;
     removing a vehicle or person there also drops the session's subscription, which
     libsumo needs, see ``bridge.stepper._UnsubscribeOnRemove``).
+
+    ``lockstep`` (default True when a hook does not say): the hook needs each
+    step's scores (its ``after_step``) before the next ``before_step``, so steps are
+    scored on the stepping thread. A hook that does not act on SUMO sets it False
+    and the run scores on its second thread while SUMO steps (see ``execute_run``).
     """
+
+    lockstep: bool
 
     def before_step(self, session: SumoSession, step: int) -> None: ...
 
@@ -117,8 +124,11 @@ class RunSummary:
     out: Path
     # [s] wall time by phase: "sumo" (SUMO's step), "state" (its results read into a
     # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
-    # summary's running figures), "finish" (after the last step: closing, encounters)
+    # summary's running figures), "finish" (after the last step: closing, encounters),
+    # "waiting for the finisher" (the stepping thread, when the second thread lagged)
     phase_time_s: dict[str, float] = field(default_factory=dict)
+    # the phases that ran on the second thread, overlapping SUMO's steps
+    background_phases: tuple[str, ...] = ()
 
     @property
     def agents(self) -> int:
@@ -176,6 +186,94 @@ class _TopPairs:
 
     def result(self) -> list[TopPair]:
         return sorted(self.best.values(), key=lambda t: -t.field)[: self.keep]
+
+
+class _Tally:
+    """The summary's running figures and the wall time by phase, updated once per step."""
+
+    def __init__(self, sinks: Sequence[Sink]) -> None:
+        self.steps = self.agent_steps = self.pairs_scored = self.collisions = 0
+        self.max_agents = 0
+        self.max_field = 0.0
+        self.top = _TopPairs()
+        self.phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
+        for sink in sinks:
+            self.phase.setdefault(type(sink).__name__, 0.0)
+
+    def record(self, state: StepState, scores: PairScores, sinks: Sequence[Sink]) -> None:
+        """Feed the sinks with one step, then count it."""
+        t0 = wallclock.perf_counter()
+        for sink in sinks:
+            sink.write(state, scores)
+            t1 = wallclock.perf_counter()
+            self.phase[type(sink).__name__] += t1 - t0
+            t0 = t1
+        self.top.update(scores)
+        self.steps += 1
+        self.agent_steps += state.frame.n
+        self.pairs_scored += scores.pairs.size
+        self.collisions += len(state.collisions)
+        self.max_agents = max(self.max_agents, state.frame.n)
+        if scores.pairs.size:
+            self.max_field = max(self.max_field, float(scores.measures["field"].max()))
+        self.phase["bookkeeping"] += wallclock.perf_counter() - t0
+
+
+class _Finisher:
+    """Finishes each step (``finish(state, scores)``) inline, or on a second thread.
+
+    In the background the steps are taken in order, one queued at most (the
+    stepping thread waits when the finisher is two steps behind, so memory
+    stays bounded), and the first error is raised on the stepping thread at its
+    next ``submit`` or at ``close``.
+    """
+
+    def __init__(self, finish: Callable, background: bool) -> None:
+        self._finish = finish
+        self._error: BaseException | None = None
+        self._thread = None
+        self.background = background
+        self.wait_s = 0.0  # [s] the stepping thread spent waiting for the finisher
+        if background:
+            import queue
+            import threading
+
+            self._queue = queue.Queue(maxsize=1)
+            self._thread = threading.Thread(target=self._loop, name="risknet-finisher", daemon=True)
+            self._thread.start()
+
+    def _loop(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self._error is None:  # after an error the rest is dropped, not finished
+                try:
+                    self._finish(*item)
+                except BaseException as exc:
+                    self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def submit(self, state: StepState, scores: PairScores | None) -> None:
+        if self._thread is None:
+            self._finish(state, scores)
+            return
+        self._raise()
+        t0 = wallclock.perf_counter()
+        self._queue.put((state, scores))
+        self.wait_s += wallclock.perf_counter() - t0
+
+    def close(self, raise_error: bool = True) -> None:
+        """Wait until every submitted step is finished (idempotent)."""
+        if self._thread is not None:
+            t0 = wallclock.perf_counter()
+            self._queue.put(None)
+            self._thread.join()
+            self.wait_s += wallclock.perf_counter() - t0
+            self._thread = None
+        if raise_error:
+            self._raise()
 
 
 def _version(package: str) -> str:
@@ -265,55 +363,46 @@ def execute_run(
         raise
     upsert_run(root, record)
 
-    steps = agent_steps = pairs_scored = collisions = max_agents = 0
-    phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
-    for sink in active_sinks:
-        phase.setdefault(type(sink).__name__, 0.0)
-    top = _TopPairs()
-    max_field = 0.0
+    tally = _Tally(active_sinks)
+    # With SUMO's step off the GIL, a second thread finishes each step (scores it
+    # unless a hook needs the scores before the next step, then the sinks and the
+    # tally) while SUMO computes the next one. Results are the same either way.
+    lockstep = any(getattr(hook, "lockstep", True) for hook in active_hooks)
+
+    def score(state: StepState):
+        t0 = wallclock.perf_counter()
+        scores = score_frame(state.frame, spec.engine)
+        t1 = wallclock.perf_counter()
+        for hook in active_hooks:
+            # a hook may hand back the state with its collisions annotated (events)
+            state = hook.after_step(state, scores) or state
+        tally.phase["engine"] += t1 - t0
+        tally.phase["hooks"] += wallclock.perf_counter() - t1
+        return state, scores
+
+    def finish_step(state: StepState, scores: PairScores | None) -> None:
+        if scores is None:
+            state, scores = score(state)
+        tally.record(state, scores, active_sinks)
+        if on_step is not None:
+            on_step(state.frame.time, state.frame.n, scores.pairs.size)
+
+    finisher = _Finisher(finish_step, background=session.releases_gil)
+    background_phases = (
+        *(() if lockstep else ("engine", "hooks")),
+        *(type(sink).__name__ for sink in active_sinks),
+        "bookkeeping",
+    )
     status, error = "failed", None
-    try:
-        step = 0
-        while session.time + 0.5 * session.step_length < spec.duration:
-            for hook in active_hooks:
-                hook.before_step(session, step)
-            state = session.step()
-            step += 1
-            t0 = wallclock.perf_counter()
-            scores = score_frame(state.frame, spec.engine)
-            t1 = wallclock.perf_counter()
-            for hook in active_hooks:
-                # a hook may hand back the state with its collisions annotated (events)
-                state = hook.after_step(state, scores) or state
-            t2 = wallclock.perf_counter()
-            phase["hooks"] += t2 - t1
-            for sink in active_sinks:
-                sink.write(state, scores)
-                t3 = wallclock.perf_counter()
-                phase[type(sink).__name__] += t3 - t2
-                t2 = t3
-            phase["engine"] += t1 - t0
-            top.update(scores)
-            steps += 1
-            agent_steps += state.frame.n
-            pairs_scored += scores.pairs.size
-            collisions += len(state.collisions)
-            max_agents = max(max_agents, state.frame.n)
-            if scores.pairs.size:
-                max_field = max(max_field, float(scores.measures["field"].max()))
-            phase["bookkeeping"] += wallclock.perf_counter() - t2
-            if on_step is not None:
-                on_step(state.frame.time, state.frame.n, scores.pairs.size)
-        status = "completed"
-    except KeyboardInterrupt:
-        status, error = "interrupted", "interrupted by the user"
-        raise
-    except BaseException as exc:
-        error = f"{type(exc).__name__}: {exc}"
-        raise
-    finally:
+    wrapped_up = False
+
+    def wrap_up() -> None:
+        """Close everything and write the run's final row (once, from either exit path)."""
+        nonlocal wrapped_up
+        if wrapped_up:
+            return
+        wrapped_up = True
         sim_time = session.last_time
-        session.close()
         t1 = wallclock.perf_counter()
         for hook in active_hooks:
             hook.close(status)
@@ -322,9 +411,10 @@ def execute_run(
         if status == "completed":
             # PET needs whole trajectories: computed once the run's agents are on disk.
             record.encounters = parquet.write_encounters()
-        phase["finish"] = wallclock.perf_counter() - t1
-        phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
-        wall = wallclock.perf_counter() - started
+        tally.phase["finish"] = wallclock.perf_counter() - t1
+        tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
+        if finisher.background:
+            tally.phase["waiting for the finisher"] = finisher.wait_s
         by_kind = {
             k.label: session.departed_by_kind[int(k)]
             for k in AgentKind
@@ -333,33 +423,64 @@ def execute_run(
         record.status = status
         record.error = error
         record.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
-        record.wall_time_s = wall
+        record.wall_time_s = wallclock.perf_counter() - started
         record.sim_time_s = sim_time
-        record.steps = steps
+        record.steps = tally.steps
         record.agents = sum(by_kind.values())
         record.agents_by_kind = json.dumps(by_kind, sort_keys=True)
-        record.agent_steps = agent_steps
-        record.pairs_scored = pairs_scored
-        record.collisions = collisions
+        record.agent_steps = tally.agent_steps
+        record.pairs_scored = tally.pairs_scored
+        record.collisions = tally.collisions
         record.teleports = session.teleports
-        record.max_field = max_field
+        record.max_field = tally.max_field
         upsert_run(root, record)
+
+    def on_sumo_failure(message: str) -> None:
+        # SUMO failed inside a GIL-free step: the process exits after this, so the
+        # run is wrapped up here, as the ``finally`` below would (bridge.nogil_step).
+        nonlocal status, error
+        status, error = "failed", f"SumoError: {message}"
+        finisher.close()
+        wrap_up()
+
+    session.on_fatal.append(on_sumo_failure)
+    try:
+        step = 0
+        while session.time + 0.5 * session.step_length < spec.duration:
+            for hook in active_hooks:
+                hook.before_step(session, step)
+            state = session.step()
+            step += 1
+            finisher.submit(*(score(state) if lockstep else (state, None)))
+        finisher.close()
+        status = "completed"
+    except KeyboardInterrupt:
+        status, error = "interrupted", "interrupted by the user"
+        raise
+    except BaseException as exc:
+        error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        finisher.close(raise_error=False)
+        session.close()
+        wrap_up()
 
     return RunSummary(
         run_id=run_id,
         scenario=spec.scenario,
         status=status,
-        steps=steps,
-        sim_time_s=sim_time,
-        wall_time_s=wall,
-        agents_by_kind=by_kind,
-        agent_steps=agent_steps,
-        pairs_scored=pairs_scored,
-        collisions=collisions,
-        max_agents_per_step=max_agents,
-        top_pairs=top.result(),
+        steps=tally.steps,
+        sim_time_s=record.sim_time_s,
+        wall_time_s=record.wall_time_s,
+        agents_by_kind=json.loads(record.agents_by_kind),
+        agent_steps=tally.agent_steps,
+        pairs_scored=tally.pairs_scored,
+        collisions=tally.collisions,
+        max_agents_per_step=tally.max_agents,
+        top_pairs=tally.top.result(),
         out=root,
-        phase_time_s=phase,
+        phase_time_s=tally.phase,
+        background_phases=background_phases if finisher.background else (),
     )
 
 

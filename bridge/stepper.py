@@ -24,6 +24,7 @@ import os
 import sys
 import time as wallclock
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import numpy as np
 # traci.constants holds the variable ids; libsumo has no constants module.
 from traci import constants as tc
 
+from bridge.nogil_step import NogilStep
 from risknet.frame import DEFAULT_MASS_KG, AgentKind, Frame
 
 VEHICLE_VARS = (
@@ -148,6 +150,11 @@ class _StderrToFile:
         self.path = path
         self._saved: int | None = None
 
+    @property
+    def saved_fd(self) -> int | None:
+        """The stderr that was there before (None when nothing is redirected)."""
+        return self._saved
+
     def __enter__(self) -> _StderrToFile:
         if self.path is None:
             return self
@@ -247,6 +254,10 @@ class SumoSession:
         self.state_time_s = 0.0
         self.last_time = 0.0  # [s] simulation time after the latest step
         self.departed_by_kind: Counter[int] = Counter()
+        # Called with SUMO's message when a GIL-free step fails; the process exits
+        # afterwards (bridge.nogil_step). The run registers its clean-up here.
+        self.on_fatal: list[Callable[[str], None]] = []
+        self._nogil: NogilStep | None = None
 
     # -- lifecycle -------------------------------------------------------
     def start(self) -> None:
@@ -263,6 +274,20 @@ class SumoSession:
         self._dt = libsumo.simulation.getDeltaT()
         self._libsumo = libsumo
         self._handle = _HookHandle(libsumo)
+        self._nogil = NogilStep.bind()
+        if self._nogil is not None:
+            self._nogil.on_fatal = self._fatal
+            self._nogil.stderr_fd = self._redirect.saved_fd
+
+    @property
+    def releases_gil(self) -> bool:
+        """True when SUMO's step lets other threads run (see bridge.nogil_step)."""
+        return self._nogil is not None
+
+    def _fatal(self, message: str) -> None:
+        self._open = False  # libsumo is mid-step and broken: nothing may call it now
+        for callback in self.on_fatal:
+            callback(message)
 
     def close(self) -> None:
         if self._open:
@@ -310,7 +335,10 @@ class SumoSession:
         sim = self._libsumo.simulation
         t0 = wallclock.perf_counter()
         try:
-            self._libsumo.simulationStep()
+            if self._nogil is not None:
+                self._nogil()
+            else:
+                self._libsumo.simulationStep()
         except Exception as exc:
             raise SumoError(_sumo_errors(self.log_path) or f"SUMO step failed: {exc}") from None
         t1 = wallclock.perf_counter()

@@ -119,12 +119,21 @@ def test_bad_set_override(tmp_path, override, message):
 
 
 @pytest.mark.sumo
-def test_profile_shows_where_the_time_went(tmp_path):
+@pytest.mark.parametrize("swig_step", [False, True])
+def test_profile_shows_where_the_time_went(tmp_path, swig_step):
     proc = risknet("run", "highway", "--duration", 5, "--out", tmp_path / "d", "--no-progress",
-                   "--no-zenoh", "--profile")  # fmt: skip
+                   "--no-zenoh", "--profile",
+                   env={"RISKNET_SWIG_STEP": "1" if swig_step else "0"})  # fmt: skip
     out = proc.stdout
     for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):
         assert phase in out, out
-    shares = [float(v) for v in re.findall(r"([0-9.]+)%", out.split("Where the time went")[1])]
-    # the rows add up to the wall time less what came after the last step
-    assert len(shares) == 7 and 75.0 <= sum(shares) <= 100.5
+    rows = dict(re.findall(r"│ ([A-Za-z (),.0-9]+?) +│ +[0-9.]+ │ +([0-9.]+)% │", out))
+    serial = {name: float(v) for name, v in rows.items() if "(2nd thread)" not in name}
+    # the stepping thread's rows add up to the wall time less what came after the last step
+    assert 75.0 <= sum(serial.values()) <= 100.5, rows
+    if swig_step:  # everything on one thread, as before SUMO's step released the GIL
+        assert len(rows) == 7 and len(serial) == 7, rows
+    else:  # no events: scoring, sinks and the tally run on the second thread
+        background = {"engine", "hooks", "bookkeeping", "ParquetSink"}
+        assert {f"{name} (2nd thread)" for name in background} <= rows.keys(), rows
+        assert "waiting for the finisher" in serial, rows

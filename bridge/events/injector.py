@@ -109,6 +109,11 @@ class EventInjector:
         self._closed = False
         self._written: set[int] = set()  # event indices whose row is on disk
 
+    @property
+    def lockstep(self) -> bool:
+        """Events decide each step on the last one's view (bridge.run.StepHook)."""
+        return bool(self.events)
+
     def before_step(self, session, step: int) -> None:
         if not self.events:
             return

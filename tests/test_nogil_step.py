@@ -1,0 +1,187 @@
+"""SUMO's step without the GIL (bridge.nogil_step) and the run's second thread."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from helpers import read_table, risknet
+
+# Steps a 20 s highway with a thread counting in a loop; prints the frames' hash,
+# the counts made while SUMO stepped and the step mode.
+STEPPING = textwrap.dedent(
+    """
+    import hashlib, json, sys, tempfile, threading
+    import sumo_scenarios
+    from bridge.stepper import SumoSession, build_sumo_command
+
+    tmp = tempfile.mkdtemp()
+    built = sumo_scenarios.build("highway", {}, 3, 20.0, tmp)
+    session = SumoSession(build_sumo_command(
+        net_file=str(built.net_file), route_files=tuple(map(str, built.route_files)),
+        additional_files=tuple(map(str, built.additional_files)),
+        scenario_options=tuple(built.sumo_options), step_length=0.1, seed=3, duration=20.0,
+    ), log_path=tmp + "/sumo.log")
+    session.start()
+    count, running = [0], [True]
+
+    def spin():
+        while running[0]:
+            count[0] += 1
+
+    during_steps = [0]
+
+    def counted(call):  # the spinner's progress while SUMO's own step runs
+        def wrapper(*args):
+            before = count[0]
+            call(*args)
+            during_steps[0] += count[0] - before
+        return wrapper
+
+    if session.releases_gil:
+        session._nogil = counted(session._nogil)
+    else:
+        session._libsumo.simulationStep = counted(session._libsumo.simulationStep)
+    threading.Thread(target=spin, daemon=True).start()
+    digest, steps = hashlib.sha256(), 0
+    while session.last_time + 0.05 < 20.0:
+        state = session.step()
+        steps += 1
+        frame = state.frame
+        for column in (frame.x, frame.y, frame.speed, frame.heading, frame.leader_gap):
+            digest.update(column.tobytes())
+        digest.update("|".join(frame.agent_id.tolist()).encode())
+    running[0] = False
+    mode = session.releases_gil
+    session.close()
+    during_steps = during_steps[0]
+    print(json.dumps({"hash": digest.hexdigest(), "during_steps": during_steps,
+                      "steps": steps, "releases_gil": mode}))
+    """
+)
+
+
+def _stepping(swig: bool) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-c", STEPPING],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "RISKNET_SWIG_STEP": "1" if swig else "0"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.sumo
+def test_the_gil_free_step_gives_the_same_frames_and_lets_other_threads_run():
+    free, swig = _stepping(swig=False), _stepping(swig=True)
+    assert free["releases_gil"] is True and swig["releases_gil"] is False
+    assert free["steps"] == swig["steps"] == 200
+    assert free["hash"] == swig["hash"]  # bit for bit the same simulation
+    # With SWIG's call the counting thread hardly moves during a step (the GIL is
+    # held throughout; it gets the odd switch at the step's edges); without it, it
+    # counts all along: measured ~10-30x more here.
+    assert free["during_steps"] > 2 * max(swig["during_steps"], 1), (free, swig)
+
+
+# SUMO fails at t = 3 s, inside a step: it cannot write the state file asked for.
+FAILING_ARGS = "--save-state.times 3 --save-state.files /nonexistent-dir/state.xml"
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("swig", [False, True])
+def test_a_sumo_error_inside_a_step_fails_the_run_with_one_line(tmp_path, swig):
+    out = tmp_path / "d"
+    proc = risknet("run", "highway", "--duration", 10, "--out", out, "--no-progress",
+                   "--no-zenoh", "--sumo-args", FAILING_ARGS, check=False,
+                   env={"RISKNET_SWIG_STEP": "1" if swig else "0"})  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines == [
+        "risknet: error: SUMO step failed: Could not build output file "
+        "'/nonexistent-dir/state.xml' (No such file or directory)."
+    ], proc.stderr
+    run = pq.read_table(out / "runs.parquet").to_pylist()
+    assert len(run) == 1 and run[0]["status"] == "failed"
+    assert run[0]["error"] == "SumoError: " + lines[0].removeprefix("risknet: error: ")
+    # every step before the failing one is on disk and readable, and counted
+    assert run[0]["steps"] == 30 and run[0]["sim_time_s"] == pytest.approx(3.0)
+    agents = read_table(out, "agents")
+    assert sorted(set(agents.column("step").to_pylist())) == list(range(1, 31))
+    assert agents.num_rows == run[0]["agent_steps"]
+
+
+def _table(root, name, sort):
+    frame = read_table(root, name).drop_columns(["run"]).to_pandas()
+    for col in frame.columns:
+        if frame[col].dtype.name == "category":
+            frame[col] = frame[col].astype(str)
+    return frame.sort_values(sort).reset_index(drop=True)
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize(
+    "family, events",
+    [("intersection", ()), ("highway", ("--event", "hard_brake:at=3"))],
+    ids=["scored-on-the-2nd-thread", "events-in-lockstep"],
+)
+def test_the_second_thread_changes_no_result(tmp_path, family, events):
+    for name, swig in (("free", "0"), ("swig", "1")):
+        risknet("run", family, "--duration", 12, "--seed", 4, *events, "--out", tmp_path / name,
+                "--no-progress", "--no-zenoh", env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
+    keys = ["step", "ego_id", "other_id"]
+    free, swig = _table(tmp_path / "free", "pairs", keys), _table(tmp_path / "swig", "pairs", keys)
+    assert len(free) > 1000
+    pd.testing.assert_frame_equal(free, swig, check_exact=True)
+    for table, sort in (("agents", ["step", "agent_id"]), ("events", ["event_index"])):
+        pd.testing.assert_frame_equal(
+            _table(tmp_path / "free", table, sort), _table(tmp_path / "swig", table, sort),
+            check_exact=True,
+        )  # fmt: skip
+    if events:
+        fired = read_table(tmp_path / "free", "events").to_pylist()
+        assert len(fired) == 1 and fired[0]["start_time"] == pytest.approx(3.0)
+
+
+# A sink that fails on its 20th step: the error must reach the run from the second thread.
+FAILING_SINK = textwrap.dedent(
+    """
+    import sys
+    from pathlib import Path
+    from bridge.run import RunSpec, execute_run
+
+    class Failing:
+        def __init__(self, ctx):
+            self.steps = 0
+        def write(self, state, scores):
+            self.steps += 1
+            if self.steps == 20:
+                raise OSError("disk full (test)")
+        def close(self, status):
+            print("closed", status, self.steps)
+
+    try:
+        execute_run(RunSpec("highway", duration=10.0, out=Path(sys.argv[1])), sinks=[Failing])
+    except OSError as exc:
+        print("raised", exc)
+    """
+)
+
+
+@pytest.mark.sumo
+def test_an_error_on_the_second_thread_fails_the_run(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", FAILING_SINK, str(tmp_path / "d")],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    # the sink is closed once, after its failed step (no step is written after it)
+    assert proc.stdout.splitlines() == ["closed failed 20", "raised disk full (test)"]
+    run = pq.read_table(tmp_path / "d" / "runs.parquet").to_pylist()[0]
+    assert run["status"] == "failed" and run["error"] == "OSError: disk full (test)"
+    # the Parquet sink (first) wrote every step up to the failing one, and no later one
+    steps = set(read_table(tmp_path / "d", "agents").column("step").to_pylist())
+    assert steps == set(range(1, 21))
