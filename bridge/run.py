@@ -222,53 +222,77 @@ class _Tally:
 class _Finisher:
     """Finishes each step (``finish(state, scores)``) inline, or on a second thread.
 
-    In the background the steps are taken in order, one queued at most (the
-    stepping thread waits when the finisher is two steps behind, so memory
-    stays bounded), and the first error is raised on the stepping thread at its
-    next ``submit`` or at ``close``.
+    In the background the steps are finished in order. The stepping thread may run
+    ahead by up to ``max_agents`` queued agents (at least one step): the first
+    step's scoring loads the compiled kernels (~0.4 s), during which SUMO goes on
+    stepping (about 20 steps of a 380-vehicle highway), while a 10k-agent scene
+    queues two steps at most, so memory stays bounded. The first error is raised
+    on the stepping thread at its next ``submit`` or at ``close``; the steps after
+    it are dropped, not finished.
     """
 
-    def __init__(self, finish: Callable, background: bool) -> None:
+    def __init__(self, finish: Callable, background: bool, max_agents: int = 20_000) -> None:
         self._finish = finish
         self._error: BaseException | None = None
         self._thread = None
         self.background = background
+        self.max_agents = max_agents
         self.wait_s = 0.0  # [s] the stepping thread spent waiting for the finisher
         if background:
-            import queue
+            import collections
             import threading
 
-            self._queue = queue.Queue(maxsize=1)
+            self._queue: collections.deque = collections.deque()
+            self._queued_agents = 0
+            self._changed = threading.Condition()
             self._thread = threading.Thread(target=self._loop, name="risknet-finisher", daemon=True)
             self._thread.start()
 
     def _loop(self) -> None:
-        while (item := self._queue.get()) is not None:
-            if self._error is None:  # after an error the rest is dropped, not finished
+        while True:
+            with self._changed:
+                while not self._queue:
+                    self._changed.wait()
+                item = self._queue[0]
+            if item is None:
+                return
+            if self._error is None:
                 try:
                     self._finish(*item)
                 except BaseException as exc:
                     self._error = exc
+            with self._changed:
+                self._queue.popleft()
+                self._queued_agents -= item[0].frame.n
+                self._changed.notify_all()
 
     def _raise(self) -> None:
         if self._error is not None:
             error, self._error = self._error, None
             raise error
 
+    def _put(self, item, agents: int) -> None:
+        t0 = wallclock.perf_counter()
+        with self._changed:
+            while self._queue and self._queued_agents + agents > self.max_agents:
+                self._changed.wait()
+            self._queue.append(item)
+            self._queued_agents += agents
+            self._changed.notify_all()
+        self.wait_s += wallclock.perf_counter() - t0
+
     def submit(self, state: StepState, scores: PairScores | None) -> None:
         if self._thread is None:
             self._finish(state, scores)
             return
         self._raise()
-        t0 = wallclock.perf_counter()
-        self._queue.put((state, scores))
-        self.wait_s += wallclock.perf_counter() - t0
+        self._put((state, scores), state.frame.n)
 
     def close(self, raise_error: bool = True) -> None:
         """Wait until every submitted step is finished (idempotent)."""
         if self._thread is not None:
+            self._put(None, 0)
             t0 = wallclock.perf_counter()
-            self._queue.put(None)
             self._thread.join()
             self.wait_s += wallclock.perf_counter() - t0
             self._thread = None

@@ -185,3 +185,49 @@ def test_an_error_on_the_second_thread_fails_the_run(tmp_path):
     # the Parquet sink (first) wrote every step up to the failing one, and no later one
     steps = set(read_table(tmp_path / "d", "agents").column("step").to_pylist())
     assert steps == set(range(1, 21))
+
+
+def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from bridge.run import _Finisher
+
+    done, gate = [], threading.Event()
+
+    def finish(state, scores):
+        gate.wait()  # the first step blocks until the test lets it go (a kernel load)
+        if state.k == 7:
+            raise ValueError("step 7 failed")
+        done.append(state.k)
+
+    finisher = _Finisher(finish, background=True, max_agents=250)
+    submitted = []
+
+    def stepping():
+        try:
+            for k in range(10):
+                finisher.submit(SimpleNamespace(k=k, frame=SimpleNamespace(n=100)), None)
+                submitted.append(k)
+            finisher.close()
+        except ValueError as exc:
+            submitted.append(str(exc))
+
+    thread = threading.Thread(target=stepping)
+    thread.start()
+    time.sleep(0.3)
+    # 100 agents a step, at most 250 queued: steps 0 and 1 are queued, step 2 waits
+    assert submitted == [0, 1]
+    gate.set()
+    thread.join(timeout=10)
+    assert done == [0, 1, 2, 3, 4, 5, 6]  # in order; nothing after the failed step
+    assert submitted[-1] == "step 7 failed"
+    # a step wider than the bound still goes (alone), inline finishing needs no thread
+    inline = _Finisher(lambda s, _: done.append(s.k), background=False)
+    inline.submit(SimpleNamespace(k=99, frame=SimpleNamespace(n=10**6)), None)
+    assert done[-1] == 99
+    wide = _Finisher(lambda s, _: done.append(s.k), background=True, max_agents=10)
+    wide.submit(SimpleNamespace(k=100, frame=SimpleNamespace(n=10**6)), None)
+    wide.close()
+    assert done[-1] == 100
