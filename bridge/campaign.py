@@ -939,6 +939,10 @@ def _settle(root: Path, task: RunTask, result: dict) -> None:
         record.worker = f"{os.uname().nodename}:{result['worker_pid']}"
     record.status = "interrupted" if result["status"] == "interrupted" else "failed"
     record.error = result.get("error") or "failed"
+    if result.get("died") and row is not None and row["status"] == "failed" and row["error"]:
+        # the run wrote its own end before its process exited (a SUMO error inside
+        # a GIL-free step ends the process, bridge/nogil_step.py): keep its words
+        record.error = f"{row['error']}; {record.error}"
     record.finished_at = now
     if record.wall_time_s is None and result.get("wall_s") is not None:
         record.wall_time_s = result["wall_s"]

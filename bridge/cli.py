@@ -409,7 +409,7 @@ def _print_live_end(console, sinks) -> None:
         sent = ", ".join(f"{k} {v:,}" for k, v in sorted(s["published"].items())) or "nothing"
         console.print(
             f"zenoh: {sink.run_id}: sent {sent}; {s['dropped_steps']} steps dropped at hand-off; "
-            f"{s['write_cpu_us_per_step']:.0f} us/step on the stepping thread"
+            f"{s['write_cpu_us_per_step']:.0f} us/step in the run's write"
         )
 
 

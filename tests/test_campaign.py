@@ -265,6 +265,27 @@ def test_a_run_that_raises_is_recorded_failed_and_the_exit_code_says_so(tmp_path
 
 
 @pytest.mark.sumo
+def test_a_sumo_error_inside_a_step_keeps_its_message_when_the_worker_exits(tmp_path):
+    text = FOUR_RUNS.replace("seeds = [1, 2]", "seeds = [1]").replace(
+        'events = [[], ["hard_brake"]]', ""
+    )
+    # SUMO fails inside its (GIL-free) step at t = 3 s; the worker process exits 2
+    args = "--save-state.times 3 --save-state.files /nonexistent-dir/state.xml"
+    path = _write(tmp_path, f'sumo_args = "{args}"\n' + text)
+    root = tmp_path / "data"
+    proc = risknet("campaign", path, "--out", root, "--no-progress", check=False)
+    assert proc.returncode == 1, proc.stderr
+    (row,) = _rows(root).values()
+    assert row["status"] == "failed" and row["steps"] == 30
+    assert row["error"].startswith(
+        "SumoError: SUMO step failed: Could not build output file '/nonexistent-dir/state.xml'"
+    ), row["error"]
+    assert "exited with code 2" in row["error"]
+    assert "0 completed, 1 failed" in proc.stdout
+    assert read_table(root, "agents").num_rows == row["agent_steps"]
+
+
+@pytest.mark.sumo
 @pytest.mark.ray
 def test_ray_engine_on_a_local_instance(tmp_path, capsys):
     pytest.importorskip("ray")

@@ -151,7 +151,7 @@ def latency(
 ) -> dict:
     """Publish-to-decode latency of a ``pairs``-pair step, paced at ``rate_hz``.
 
-    ``handoff_to_decoded_ms``: from ``ZenohSink.write`` on the stepping thread
+    ``handoff_to_decoded_ms``: from the call of ``ZenohSink.write``
     (encoding on the publisher thread included) to the table decoded by a
     subscriber in another process. ``put_to_decoded_ms``: from the Zenoh put.
     """
