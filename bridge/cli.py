@@ -432,7 +432,8 @@ def _print_profile(console, summaries) -> None:
         table.caption = (
             f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
             "engine includes loading the compiled kernels, once per process (~0.4 s)"
-            + ("; the 2nd thread's phases overlap SUMO's steps" if s.background_phases else "")
+            + f"; {s.background_steps} of {s.steps} steps finished on the 2nd thread"
+            + (", overlapping SUMO's steps" if s.background_phases else "")
         )
         console.print(table)
 

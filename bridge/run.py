@@ -127,8 +127,10 @@ class RunSummary:
     # summary's running figures), "finish" (after the last step: closing, encounters),
     # "waiting for the finisher" (the stepping thread, when the second thread lagged)
     phase_time_s: dict[str, float] = field(default_factory=dict)
-    # the phases that ran on the second thread, overlapping SUMO's steps
+    # the phases that ran on the second thread, overlapping SUMO's steps (for most
+    # steps: ``background_steps`` of them; see _Finisher for when it is used)
     background_phases: tuple[str, ...] = ()
+    background_steps: int = 0
 
     @property
     def agents(self) -> int:
@@ -222,21 +224,36 @@ class _Tally:
 class _Finisher:
     """Finishes each step (``finish(state, scores)``) inline, or on a second thread.
 
-    In the background the steps are finished in order. The stepping thread may run
-    ahead by up to ``max_agents`` queued agents (at least one step): the first
-    step's scoring loads the compiled kernels (~0.4 s), during which SUMO goes on
-    stepping (about 20 steps of a 380-vehicle highway), while a 10k-agent scene
-    queues two steps at most, so memory stays bounded. The first error is raised
-    on the stepping thread at its next ``submit`` or at ``close``; the steps after
-    it are dropped, not finished.
+    The second thread pays only while SUMO's step, which runs without the GIL, is
+    long enough to hide the finishing work: at default demand the intersection
+    and the roundabout step in 0.1-0.2 ms of SUMO time, and there the two threads
+    only contend for the GIL (measured 0.91-0.93x the inline loop), while the
+    default highway (~2 ms) gains 1.2-1.3x and the 380-vehicle one (~15 ms)
+    about 1.2x. So each step is finished in the background while the smoothed
+    CPU time of SUMO's step is above ``BACKGROUND_ABOVE_S`` and inline once it
+    falls below ``INLINE_BELOW_S`` (the gap between them keeps the mode from
+    flapping); runs start in the background, so that the first step's kernel
+    loading (~0.45 s) overlaps SUMO's next steps. Either way steps are finished
+    in order and the results are the same.
+
+    In the background the stepping thread may run ahead by up to ``max_agents``
+    queued agents (at least one step): about 50 steps of the 380-vehicle
+    highway, two of a 10k-agent scene, so memory stays bounded. The first error
+    is raised on the stepping thread at its next ``submit`` or at ``close``; the
+    steps after it are dropped, not finished.
     """
+
+    BACKGROUND_ABOVE_S = 1.0e-3
+    INLINE_BELOW_S = 0.5e-3
 
     def __init__(self, finish: Callable, background: bool, max_agents: int = 20_000) -> None:
         self._finish = finish
         self._error: BaseException | None = None
         self._thread = None
-        self.background = background
+        self._inline = not background
+        self._sumo_cpu_s: float | None = None  # smoothed CPU time of SUMO's step
         self.max_agents = max_agents
+        self.background_steps = 0
         self.wait_s = 0.0  # [s] the stepping thread spent waiting for the finisher
         if background:
             import collections
@@ -281,11 +298,32 @@ class _Finisher:
             self._changed.notify_all()
         self.wait_s += wallclock.perf_counter() - t0
 
-    def submit(self, state: StepState, scores: PairScores | None) -> None:
-        if self._thread is None:
+    def _drain(self) -> None:
+        t0 = wallclock.perf_counter()
+        with self._changed:
+            while self._queue:
+                self._changed.wait()
+        self.wait_s += wallclock.perf_counter() - t0
+
+    def _choose(self, sumo_cpu_s: float) -> None:
+        smooth = self._sumo_cpu_s
+        smooth = sumo_cpu_s if smooth is None else 0.9 * smooth + 0.1 * sumo_cpu_s
+        self._sumo_cpu_s = smooth
+        if self._inline and smooth > self.BACKGROUND_ABOVE_S:
+            self._inline = False
+        elif not self._inline and smooth < self.INLINE_BELOW_S:
+            self._drain()  # the queued steps first: order is kept
+            self._inline = True
+
+    def submit(self, state: StepState, scores: PairScores | None, sumo_cpu_s: float) -> None:
+        """Finish one step; ``sumo_cpu_s``: CPU time of the SUMO step that made it."""
+        if self._thread is not None:
+            self._raise()
+            self._choose(sumo_cpu_s)
+        if self._inline:
             self._finish(state, scores)
             return
-        self._raise()
+        self.background_steps += 1
         self._put((state, scores), state.frame.n)
 
     def close(self, raise_error: bool = True) -> None:
@@ -437,7 +475,7 @@ def execute_run(
             record.encounters = parquet.write_encounters()
         tally.phase["finish"] = wallclock.perf_counter() - t1
         tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
-        if finisher.background:
+        if session.releases_gil:
             tally.phase["waiting for the finisher"] = finisher.wait_s
         by_kind = {
             k.label: session.departed_by_kind[int(k)]
@@ -475,7 +513,7 @@ def execute_run(
                 hook.before_step(session, step)
             state = session.step()
             step += 1
-            finisher.submit(*(score(state) if lockstep else (state, None)))
+            finisher.submit(*(score(state) if lockstep else (state, None)), session.last_sumo_cpu_s)
         finisher.close()
         status = "completed"
     except KeyboardInterrupt:
@@ -504,7 +542,8 @@ def execute_run(
         top_pairs=tally.top.result(),
         out=root,
         phase_time_s=tally.phase,
-        background_phases=background_phases if finisher.background else (),
+        background_phases=background_phases if 2 * finisher.background_steps > tally.steps else (),
+        background_steps=finisher.background_steps,
     )
 
 

@@ -251,6 +251,7 @@ class SumoSession:
         self.teleports = 0
         # [s] wall time in SUMO's step, and in reading its results into a StepState
         self.sumo_time_s = 0.0
+        self.last_sumo_cpu_s = 0.0  # [s] CPU time of SUMO's latest step
         self.state_time_s = 0.0
         self.last_time = 0.0  # [s] simulation time after the latest step
         self.departed_by_kind: Counter[int] = Counter()
@@ -334,6 +335,7 @@ class SumoSession:
             raise SumoError("the SUMO session is not running")
         sim = self._libsumo.simulation
         t0 = wallclock.perf_counter()
+        c0 = wallclock.thread_time()
         try:
             if self._nogil is not None:
                 self._nogil()
@@ -341,6 +343,9 @@ class SumoSession:
                 self._libsumo.simulationStep()
         except Exception as exc:
             raise SumoError(_sumo_errors(self.log_path) or f"SUMO step failed: {exc}") from None
+        # CPU time, not wall time: with the GIL released, the wall time would include
+        # waiting to take it back from another thread
+        self.last_sumo_cpu_s = wallclock.thread_time() - c0
         t1 = wallclock.perf_counter()
         self.sumo_time_s += t1 - t0
         self._step += 1

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -126,14 +127,18 @@ def _table(root, name, sort):
 
 @pytest.mark.sumo
 @pytest.mark.parametrize(
-    "family, events",
-    [("intersection", ()), ("highway", ("--event", "hard_brake:at=3"))],
-    ids=["scored-on-the-2nd-thread", "events-in-lockstep"],
+    "events", [(), ("--event", "hard_brake:at=3")], ids=["scored-on-the-2nd-thread", "lockstep"]
 )
-def test_the_second_thread_changes_no_result(tmp_path, family, events):
+def test_the_second_thread_changes_no_result(tmp_path, events):
+    finished_there = {}
     for name, swig in (("free", "0"), ("swig", "1")):
-        risknet("run", family, "--duration", 12, "--seed", 4, *events, "--out", tmp_path / name,
-                "--no-progress", "--no-zenoh", env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
+        proc = risknet("run", "highway", "--duration", 12, "--seed", 4, *events,
+                       "--out", tmp_path / name, "--no-progress", "--no-zenoh", "--profile",
+                       env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
+        caption = re.search(r"(\d+) of (\d+) steps finished on the 2nd thread", proc.stdout)
+        finished_there[name] = int(caption.group(1))
+    # the default highway's SUMO steps (~2 ms) are long enough for the 2nd thread
+    assert finished_there["free"] > 100 and finished_there["swig"] == 0, finished_there
     keys = ["step", "ego_id", "other_id"]
     free, swig = _table(tmp_path / "free", "pairs", keys), _table(tmp_path / "swig", "pairs", keys)
     assert len(free) > 1000
@@ -208,7 +213,7 @@ def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
     def stepping():
         try:
             for k in range(10):
-                finisher.submit(SimpleNamespace(k=k, frame=SimpleNamespace(n=100)), None)
+                finisher.submit(SimpleNamespace(k=k, frame=SimpleNamespace(n=100)), None, 2e-3)
                 submitted.append(k)
             finisher.close()
         except ValueError as exc:
@@ -225,9 +230,35 @@ def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
     assert submitted[-1] == "step 7 failed"
     # a step wider than the bound still goes (alone), inline finishing needs no thread
     inline = _Finisher(lambda s, _: done.append(s.k), background=False)
-    inline.submit(SimpleNamespace(k=99, frame=SimpleNamespace(n=10**6)), None)
+    inline.submit(SimpleNamespace(k=99, frame=SimpleNamespace(n=10**6)), None, 2e-3)
     assert done[-1] == 99
     wide = _Finisher(lambda s, _: done.append(s.k), background=True, max_agents=10)
-    wide.submit(SimpleNamespace(k=100, frame=SimpleNamespace(n=10**6)), None)
+    wide.submit(SimpleNamespace(k=100, frame=SimpleNamespace(n=10**6)), None, 2e-3)
     wide.close()
     assert done[-1] == 100
+
+
+def test_the_finisher_goes_inline_while_sumo_steps_are_short_and_keeps_the_order():
+    import threading
+    from types import SimpleNamespace
+
+    from bridge.run import _Finisher
+
+    where = []
+
+    def finish(state, scores):
+        where.append((state.k, threading.current_thread() is threading.main_thread()))
+
+    finisher = _Finisher(finish, background=True)
+    # smoothed SUMO step CPU time: long steps (background), short ones (inline), long again
+    times = [5e-3] * 10 + [0.1e-3] * 40 + [5e-3] * 40
+    for k, sumo_s in enumerate(times):
+        finisher.submit(SimpleNamespace(k=k, frame=SimpleNamespace(n=10)), None, sumo_s)
+    finisher.close()
+    assert [k for k, _ in where] == list(range(len(times)))  # in order across the switches
+    inline = [k for k, on_main in where if on_main]
+    # Smoothing 0.9 / 0.1 from 5 ms: below 0.5 ms after n short steps when
+    # 0.1 + 4.9 * 0.9**n < 0.5, n = 24 (step 33); back above 1 ms after m long ones
+    # when 5 - (5 - 0.172) * 0.9**m > 1, m = 2 (step 51, so 50 is the last inline).
+    assert inline == list(range(33, 51)), inline
+    assert finisher.background_steps == len(times) - len(inline)
