@@ -24,6 +24,7 @@ import numpy as np
 
 import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
+from bridge.finisher import StepFinisher
 from bridge.runs import RunRecord, upsert_run
 from bridge.sinks import ParquetSink, Sink
 from bridge.stepper import StepState, SumoError, SumoSession, build_sumo_command
@@ -128,7 +129,7 @@ class RunSummary:
     # "waiting for the finisher" (the stepping thread, when the second thread lagged)
     phase_time_s: dict[str, float] = field(default_factory=dict)
     # the phases that ran on the second thread, overlapping SUMO's steps (for most
-    # steps: ``background_steps`` of them; see _Finisher for when it is used)
+    # steps: ``background_steps`` of them; see bridge.finisher for when it is used)
     background_phases: tuple[str, ...] = ()
     background_steps: int = 0
 
@@ -219,123 +220,6 @@ class _Tally:
         if scores.pairs.size:
             self.max_field = max(self.max_field, float(scores.measures["field"].max()))
         self.phase["bookkeeping"] += wallclock.perf_counter() - t0
-
-
-class _Finisher:
-    """Finishes each step (``finish(state, scores)``) inline, or on a second thread.
-
-    The second thread pays only while SUMO's step, which runs without the GIL, is
-    long enough to hide the finishing work: at default demand the intersection
-    and the roundabout step in 0.1-0.2 ms of SUMO time, and there the two threads
-    only contend for the GIL (measured 0.91-0.93x the inline loop), while the
-    default highway (~2 ms) gains 1.2-1.3x and the 380-vehicle one (~15 ms)
-    about 1.2x. So each step is finished in the background while the smoothed
-    CPU time of SUMO's step is above ``BACKGROUND_ABOVE_S`` and inline once it
-    falls below ``INLINE_BELOW_S`` (the gap between them keeps the mode from
-    flapping); runs start in the background, so that the first step's kernel
-    loading (~0.45 s) overlaps SUMO's next steps. Either way steps are finished
-    in order and the results are the same.
-
-    In the background the stepping thread may run ahead by up to ``max_agents``
-    queued agents (at least one step): about 50 steps of the 380-vehicle
-    highway, two of a 10k-agent scene, so memory stays bounded. The first error
-    is raised on the stepping thread at its next ``submit`` or at ``close``; the
-    steps after it are dropped, not finished.
-    """
-
-    BACKGROUND_ABOVE_S = 1.0e-3
-    INLINE_BELOW_S = 0.5e-3
-
-    def __init__(self, finish: Callable, background: bool, max_agents: int = 20_000) -> None:
-        self._finish = finish
-        self._error: BaseException | None = None
-        self._thread = None
-        self._inline = not background
-        self._sumo_cpu_s: float | None = None  # smoothed CPU time of SUMO's step
-        self.max_agents = max_agents
-        self.background_steps = 0
-        self.wait_s = 0.0  # [s] the stepping thread spent waiting for the finisher
-        if background:
-            import collections
-            import threading
-
-            self._queue: collections.deque = collections.deque()
-            self._queued_agents = 0
-            self._changed = threading.Condition()
-            self._thread = threading.Thread(target=self._loop, name="risknet-finisher", daemon=True)
-            self._thread.start()
-
-    def _loop(self) -> None:
-        while True:
-            with self._changed:
-                while not self._queue:
-                    self._changed.wait()
-                item = self._queue[0]
-            if item is None:
-                return
-            if self._error is None:
-                try:
-                    self._finish(*item)
-                except BaseException as exc:
-                    self._error = exc
-            with self._changed:
-                self._queue.popleft()
-                self._queued_agents -= item[0].frame.n
-                self._changed.notify_all()
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def _put(self, item, agents: int) -> None:
-        t0 = wallclock.perf_counter()
-        with self._changed:
-            while self._queue and self._queued_agents + agents > self.max_agents:
-                self._changed.wait()
-            self._queue.append(item)
-            self._queued_agents += agents
-            self._changed.notify_all()
-        self.wait_s += wallclock.perf_counter() - t0
-
-    def _drain(self) -> None:
-        t0 = wallclock.perf_counter()
-        with self._changed:
-            while self._queue:
-                self._changed.wait()
-        self.wait_s += wallclock.perf_counter() - t0
-
-    def _choose(self, sumo_cpu_s: float) -> None:
-        smooth = self._sumo_cpu_s
-        smooth = sumo_cpu_s if smooth is None else 0.9 * smooth + 0.1 * sumo_cpu_s
-        self._sumo_cpu_s = smooth
-        if self._inline and smooth > self.BACKGROUND_ABOVE_S:
-            self._inline = False
-        elif not self._inline and smooth < self.INLINE_BELOW_S:
-            self._drain()  # the queued steps first: order is kept
-            self._inline = True
-
-    def submit(self, state: StepState, scores: PairScores | None, sumo_cpu_s: float) -> None:
-        """Finish one step; ``sumo_cpu_s``: CPU time of the SUMO step that made it."""
-        if self._thread is not None:
-            self._raise()
-            self._choose(sumo_cpu_s)
-        if self._inline:
-            self._finish(state, scores)
-            return
-        self.background_steps += 1
-        self._put((state, scores), state.frame.n)
-
-    def close(self, raise_error: bool = True) -> None:
-        """Wait until every submitted step is finished (idempotent)."""
-        if self._thread is not None:
-            self._put(None, 0)
-            t0 = wallclock.perf_counter()
-            self._thread.join()
-            self.wait_s += wallclock.perf_counter() - t0
-            self._thread = None
-        if raise_error:
-            self._raise()
 
 
 def _version(package: str) -> str:
@@ -449,7 +333,7 @@ def execute_run(
         if on_step is not None:
             on_step(state.frame.time, state.frame.n, scores.pairs.size)
 
-    finisher = _Finisher(finish_step, background=session.releases_gil)
+    finisher = StepFinisher(finish_step, background=session.releases_gil)
     background_phases = (
         *(() if lockstep else ("engine", "hooks")),
         *(type(sink).__name__ for sink in active_sinks),

@@ -6,11 +6,16 @@ import re
 import subprocess
 import sys
 import textwrap
+import threading
+import time
+from types import SimpleNamespace
 
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from helpers import read_table, risknet
+
+from bridge.finisher import StepFinisher
 
 # Steps a 20 s highway with a thread counting in a loop; prints the frames' hash,
 # the counts made while SUMO stepped and the step mode.
@@ -193,12 +198,6 @@ def test_an_error_on_the_second_thread_fails_the_run(tmp_path):
 
 
 def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
-    import threading
-    import time
-    from types import SimpleNamespace
-
-    from bridge.run import _Finisher
-
     done, gate = [], threading.Event()
 
     def finish(state, scores):
@@ -207,7 +206,7 @@ def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
             raise ValueError("step 7 failed")
         done.append(state.k)
 
-    finisher = _Finisher(finish, background=True, max_agents=250)
+    finisher = StepFinisher(finish, background=True, max_agents=250)
     submitted = []
 
     def stepping():
@@ -229,27 +228,22 @@ def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
     assert done == [0, 1, 2, 3, 4, 5, 6]  # in order; nothing after the failed step
     assert submitted[-1] == "step 7 failed"
     # a step wider than the bound still goes (alone), inline finishing needs no thread
-    inline = _Finisher(lambda s, _: done.append(s.k), background=False)
+    inline = StepFinisher(lambda s, _: done.append(s.k), background=False)
     inline.submit(SimpleNamespace(k=99, frame=SimpleNamespace(n=10**6)), None, 2e-3)
     assert done[-1] == 99
-    wide = _Finisher(lambda s, _: done.append(s.k), background=True, max_agents=10)
+    wide = StepFinisher(lambda s, _: done.append(s.k), background=True, max_agents=10)
     wide.submit(SimpleNamespace(k=100, frame=SimpleNamespace(n=10**6)), None, 2e-3)
     wide.close()
     assert done[-1] == 100
 
 
 def test_the_finisher_goes_inline_while_sumo_steps_are_short_and_keeps_the_order():
-    import threading
-    from types import SimpleNamespace
-
-    from bridge.run import _Finisher
-
     where = []
 
     def finish(state, scores):
         where.append((state.k, threading.current_thread() is threading.main_thread()))
 
-    finisher = _Finisher(finish, background=True)
+    finisher = StepFinisher(finish, background=True)
     # smoothed SUMO step CPU time: long steps (background), short ones (inline), long again
     times = [5e-3] * 10 + [0.1e-3] * 40 + [5e-3] * 40
     for k, sumo_s in enumerate(times):
