@@ -110,8 +110,8 @@ class StepFinisher:
     def submit(self, state: StepState, scores: PairScores | None, sumo_cpu_s: float) -> None:
         """Finish one step; ``sumo_cpu_s``: CPU time of the SUMO step that made it."""
         if self._thread is not None:
+            self._choose(sumo_cpu_s)  # may wait for the queued steps: raise after it
             self._raise()
-            self._choose(sumo_cpu_s)
         if self._inline:
             self._finish(state, scores)
             return

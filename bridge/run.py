@@ -340,14 +340,9 @@ def execute_run(
         "bookkeeping",
     )
     status, error = "failed", None
-    wrapped_up = False
 
     def wrap_up() -> None:
-        """Close everything and write the run's final row (once, from either exit path)."""
-        nonlocal wrapped_up
-        if wrapped_up:
-            return
-        wrapped_up = True
+        """Close everything and write the run's final row (from either exit path)."""
         sim_time = session.last_time
         t1 = wallclock.perf_counter()
         for hook in active_hooks:
@@ -386,7 +381,7 @@ def execute_run(
         # run is wrapped up here, as the ``finally`` below would (bridge.nogil_step).
         nonlocal status, error
         status, error = "failed", f"SumoError: {message}"
-        finisher.close()
+        finisher.close(raise_error=False)
         wrap_up()
 
     session.on_fatal.append(on_sumo_failure)

@@ -256,3 +256,23 @@ def test_the_finisher_goes_inline_while_sumo_steps_are_short_and_keeps_the_order
     # when 5 - (5 - 0.172) * 0.9**m > 1, m = 2 (step 51, so 50 is the last inline).
     assert inline == list(range(33, 51)), inline
     assert finisher.background_steps == len(times) - len(inline)
+
+
+def test_an_error_met_while_switching_to_inline_stops_the_step_that_triggered_it():
+    done = []
+
+    def finish(state, scores):
+        time.sleep(0.05)  # still queued when the switch comes
+        if state.k == 1:
+            raise ValueError("step 1 failed")
+        done.append(state.k)
+
+    finisher = StepFinisher(finish, background=True)
+    step = lambda k: SimpleNamespace(k=k, frame=SimpleNamespace(n=10))  # noqa: E731
+    # smoothed: 0.6 ms (background), 0.54, then 0.486 < 0.5 ms: step 2 switches to inline
+    finisher.submit(step(0), None, 0.6e-3)
+    finisher.submit(step(1), None, 0.0)
+    with pytest.raises(ValueError, match="step 1 failed"):
+        finisher.submit(step(2), None, 0.0)  # waits for 0 and 1 first, then raises
+    finisher.close()
+    assert done == [0]  # step 2 was not finished after the failure
