@@ -80,14 +80,16 @@ def _zenoh(quick: bool) -> dict:
 
     lat = zenoh.latency(messages=40 if quick else 200)
     thr = zenoh.throughput(seconds=1.5 if quick else 3.0, small_seconds=1.0 if quick else 2.0)
-    # The full run uses the e2e highway (~380 vehicles, ~15 s of wall time a run):
-    # on the default highway a 60 s run lasted ~2.5 s, start-up included, and the
-    # ratio swung 0.76-1.10 between invocations of the same code
+    # The full run uses the e2e highway (~380 vehicles, ~10 s of wall time a 40 s
+    # run): on the default highway a 60 s run lasted ~2.5 s, start-up included, and
+    # the ratio swung 0.76-1.10 between invocations of the same code. Five pairs,
+    # not three: single pairs of the same code read 0.88-1.21 (six pairs, 1.016
+    # overall), and three-pair medians 0.81-1.04.
     from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 
     slow = zenoh.slow_subscriber(
-        duration=10.0 if quick else 60.0,
-        repeats=1 if quick else 3,
+        duration=10.0 if quick else 40.0,
+        repeats=1 if quick else 5,
         extra_args=() if quick else tuple(param_args(HIGHWAY_400)),
     )
     slow.pop("runs", None)  # per-run details: too long for the report
