@@ -5,6 +5,8 @@ import re
 import pytest
 from helpers import risknet
 
+from bridge.benchmarks.sumo import HIGHWAY_400, param_args
+
 
 @pytest.mark.parametrize(
     "args, message",
@@ -121,8 +123,10 @@ def test_bad_set_override(tmp_path, override, message):
 @pytest.mark.sumo
 @pytest.mark.parametrize("swig_step", [False, True])
 def test_profile_shows_where_the_time_went(tmp_path, swig_step):
+    # the e2e highway: SUMO's steps (~15 ms) are far above the second thread's
+    # threshold (bridge/finisher.py); the default highway's early ones are near it
     proc = risknet("run", "highway", "--duration", 5, "--out", tmp_path / "d", "--no-progress",
-                   "--no-zenoh", "--profile",
+                   "--no-zenoh", "--profile", *param_args(HIGHWAY_400),
                    env={"RISKNET_SWIG_STEP": "1" if swig_step else "0"})  # fmt: skip
     out = proc.stdout
     for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):

@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 from helpers import read_table, risknet
 
+from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 from bridge.finisher import StepFinisher
 
 # Steps a 20 s highway with a thread counting in a loop; prints the frames' hash,
@@ -138,11 +139,11 @@ def test_the_second_thread_changes_no_result(tmp_path, events):
     finished_there = {}
     for name, swig in (("free", "0"), ("swig", "1")):
         proc = risknet("run", "highway", "--duration", 12, "--seed", 4, *events,
-                       "--out", tmp_path / name, "--no-progress", "--no-zenoh", "--profile",
-                       env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
+                       *param_args(HIGHWAY_400), "--out", tmp_path / name, "--no-progress",
+                       "--no-zenoh", "--profile", env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
         caption = re.search(r"(\d+) of (\d+) steps finished on the 2nd thread", proc.stdout)
         finished_there[name] = int(caption.group(1))
-    # the default highway's SUMO steps (~2 ms) are long enough for the 2nd thread
+    # the e2e highway's SUMO steps (~15 ms) are far above the 2nd thread's threshold
     assert finished_there["free"] > 100 and finished_there["swig"] == 0, finished_there
     keys = ["step", "ego_id", "other_id"]
     free, swig = _table(tmp_path / "free", "pairs", keys), _table(tmp_path / "swig", "pairs", keys)
@@ -163,6 +164,7 @@ FAILING_SINK = textwrap.dedent(
     """
     import sys
     from pathlib import Path
+    from bridge.benchmarks.sumo import HIGHWAY_400
     from bridge.run import RunSpec, execute_run
 
     class Failing:
@@ -176,7 +178,8 @@ FAILING_SINK = textwrap.dedent(
             print("closed", status, self.steps)
 
     try:
-        execute_run(RunSpec("highway", duration=10.0, out=Path(sys.argv[1])), sinks=[Failing])
+        spec = RunSpec("highway", params=HIGHWAY_400, duration=10.0, out=Path(sys.argv[1]))
+        execute_run(spec, sinks=[Failing])
     except OSError as exc:
         print("raised", exc)
     """
