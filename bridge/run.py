@@ -341,8 +341,9 @@ def execute_run(
     )
     status, error = "failed", None
 
-    def wrap_up() -> None:
-        """Close everything and write the run's final row (from either exit path)."""
+    def wrap_up() -> dict[str, int]:
+        """Close everything, write the run's final row (from either exit path); the
+        agents that departed, by kind."""
         sim_time = session.last_time
         t1 = wallclock.perf_counter()
         for hook in active_hooks:
@@ -375,6 +376,7 @@ def execute_run(
         record.teleports = session.teleports
         record.max_field = tally.max_field
         upsert_run(root, record)
+        return by_kind
 
     def on_sumo_failure(message: str) -> None:
         # SUMO failed inside a GIL-free step: the process exits after this, so the
@@ -404,7 +406,7 @@ def execute_run(
     finally:
         finisher.close(raise_error=False)
         session.close()
-        wrap_up()
+        by_kind = wrap_up()
 
     return RunSummary(
         run_id=run_id,
@@ -413,7 +415,7 @@ def execute_run(
         steps=tally.steps,
         sim_time_s=record.sim_time_s,
         wall_time_s=record.wall_time_s,
-        agents_by_kind=json.loads(record.agents_by_kind),
+        agents_by_kind=by_kind,
         agent_steps=tally.agent_steps,
         pairs_scored=tally.pairs_scored,
         collisions=tally.collisions,

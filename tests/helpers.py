@@ -27,6 +27,21 @@ def read_table(root, table):
     return ds.dataset(root / table, format="parquet", partitioning="hive").to_table()
 
 
+# SUMO fails inside a step at t = 3 s (after 30 steps of 0.1 s): it cannot write the
+# state file asked for. A user error that only shows while stepping.
+SUMO_FAILS_AT_3S = "--save-state.times 3 --save-state.files /nonexistent-dir/state.xml"
+
+
+def sorted_table(root, table, keys):
+    """A table of one run as pandas, without its run id, categories as strings, sorted
+    by ``keys``: what two runs of the same inputs must agree on exactly."""
+    frame = read_table(root, table).drop_columns(["run"]).to_pandas()
+    for col in frame.columns:
+        if frame[col].dtype.name == "category":
+            frame[col] = frame[col].astype(str)
+    return frame.sort_values(keys).reset_index(drop=True)
+
+
 def kill_run_when(args, ready, what: str, timeout: float = 120.0) -> None:
     """Start `python -m bridge.cli ARGS`, wait until ``ready()`` holds (polled), then
     SIGKILL it: a real crash at a chosen moment. Fails if the command exits first

@@ -13,7 +13,7 @@ import pytest
 
 from bridge.campaign import CampaignError, load_campaign
 from bridge.cli import main
-from tests.helpers import read_table, risknet
+from tests.helpers import SUMO_FAILS_AT_3S, read_table, risknet
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "demo-campaign.toml"
 
@@ -270,8 +270,7 @@ def test_a_sumo_error_inside_a_step_keeps_its_message_when_the_worker_exits(tmp_
         'events = [[], ["hard_brake"]]', ""
     )
     # SUMO fails inside its (GIL-free) step at t = 3 s; the worker process exits 2
-    args = "--save-state.times 3 --save-state.files /nonexistent-dir/state.xml"
-    path = _write(tmp_path, f'sumo_args = "{args}"\n' + text)
+    path = _write(tmp_path, f'sumo_args = "{SUMO_FAILS_AT_3S}"\n' + text)
     root = tmp_path / "data"
     proc = risknet("campaign", path, "--out", root, "--no-progress", check=False)
     assert proc.returncode == 1, proc.stderr

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from helpers import read_table, risknet
+from helpers import SUMO_FAILS_AT_3S, read_table, risknet, sorted_table
 
 from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 from bridge.finisher import StepFinisher
@@ -96,16 +96,12 @@ def test_the_gil_free_step_gives_the_same_frames_and_lets_other_threads_run():
     assert free["during_steps"] > 2 * max(swig["during_steps"], 1), (free, swig)
 
 
-# SUMO fails at t = 3 s, inside a step: it cannot write the state file asked for.
-FAILING_ARGS = "--save-state.times 3 --save-state.files /nonexistent-dir/state.xml"
-
-
 @pytest.mark.sumo
 @pytest.mark.parametrize("swig", [False, True])
 def test_a_sumo_error_inside_a_step_fails_the_run_with_one_line(tmp_path, swig):
     out = tmp_path / "d"
     proc = risknet("run", "highway", "--duration", 10, "--out", out, "--no-progress",
-                   "--no-zenoh", "--sumo-args", FAILING_ARGS, check=False,
+                   "--no-zenoh", "--sumo-args", SUMO_FAILS_AT_3S, check=False,
                    env={"RISKNET_SWIG_STEP": "1" if swig else "0"})  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -123,14 +119,6 @@ def test_a_sumo_error_inside_a_step_fails_the_run_with_one_line(tmp_path, swig):
     assert agents.num_rows == run[0]["agent_steps"]
 
 
-def _table(root, name, sort):
-    frame = read_table(root, name).drop_columns(["run"]).to_pandas()
-    for col in frame.columns:
-        if frame[col].dtype.name == "category":
-            frame[col] = frame[col].astype(str)
-    return frame.sort_values(sort).reset_index(drop=True)
-
-
 @pytest.mark.sumo
 @pytest.mark.parametrize(
     "events", [(), ("--event", "hard_brake:at=3")], ids=["scored-on-the-2nd-thread", "lockstep"]
@@ -145,15 +133,13 @@ def test_the_second_thread_changes_no_result(tmp_path, events):
         finished_there[name] = int(caption.group(1))
     # the e2e highway's SUMO steps (~15 ms) are far above the 2nd thread's threshold
     assert finished_there["free"] > 100 and finished_there["swig"] == 0, finished_there
-    keys = ["step", "ego_id", "other_id"]
-    free, swig = _table(tmp_path / "free", "pairs", keys), _table(tmp_path / "swig", "pairs", keys)
-    assert len(free) > 1000
-    pd.testing.assert_frame_equal(free, swig, check_exact=True)
-    for table, sort in (("agents", ["step", "agent_id"]), ("events", ["event_index"])):
-        pd.testing.assert_frame_equal(
-            _table(tmp_path / "free", table, sort), _table(tmp_path / "swig", table, sort),
-            check_exact=True,
-        )  # fmt: skip
+    tables = {"pairs": ["step", "ego_id", "other_id"], "agents": ["step", "agent_id"],
+              "events": ["event_index"]}  # fmt: skip
+    for table, keys in tables.items():
+        free = sorted_table(tmp_path / "free", table, keys)
+        swig = sorted_table(tmp_path / "swig", table, keys)
+        assert table != "pairs" or len(free) > 1000
+        pd.testing.assert_frame_equal(free, swig, check_exact=True)
     if events:
         fired = read_table(tmp_path / "free", "events").to_pylist()
         assert len(fired) == 1 and fired[0]["start_time"] == pytest.approx(3.0)

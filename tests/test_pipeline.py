@@ -9,7 +9,7 @@ import polars as pl
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from helpers import kill_run_when, read_table, risknet
+from helpers import kill_run_when, read_table, risknet, sorted_table
 
 pytestmark = pytest.mark.sumo
 
@@ -112,10 +112,7 @@ def test_other_readers_agree(dataset):
 
 
 def _sorted_pairs(root):
-    frame = read_table(root, "pairs").drop_columns(["run"]).to_pandas()
-    for col in ("scenario", "ego_id", "other_id", "ego_kind", "other_kind"):
-        frame[col] = frame[col].astype(str)
-    return frame.sort_values(["step", "ego_id", "other_id"]).reset_index(drop=True)
+    return sorted_table(root, "pairs", ["step", "ego_id", "other_id"])
 
 
 def test_same_seed_same_pairs(tmp_path):
