@@ -33,9 +33,14 @@ class StepFinisher:
 
     In the background the stepping thread may run ahead by up to ``max_agents``
     queued agents (at least one step): about 50 steps of the 380-vehicle
-    highway, two of a 10k-agent scene, so memory stays bounded. The first error
-    is raised on the stepping thread at its next ``submit`` or at ``close``; the
-    steps after it are dropped, not finished.
+    highway, two of a 10k-agent scene, so memory stays bounded.
+
+    Once a step fails the finisher stays failed: no later step is finished,
+    whether it was queued before the failure or submitted after it (a sink never
+    sees a step after the one it failed on). The failure is kept apart from the
+    error to report: the first error is raised on the stepping thread at its next
+    ``submit`` (and again at every later one) or at ``close``, and ``failed`` is
+    set as soon as it is recorded.
     """
 
     BACKGROUND_ABOVE_S = 1.0e-3
@@ -43,7 +48,9 @@ class StepFinisher:
 
     def __init__(self, finish: Callable, background: bool, max_agents: int = 20_000) -> None:
         self._finish = finish
-        self._error: BaseException | None = None
+        self._error: BaseException | None = None  # the first failure; never cleared
+        self._error_raised = False  # close raises it only if no submit has
+        self.failed = threading.Event()
         self._thread = None
         self._inline = not background
         self._sumo_cpu_s: float | None = None  # smoothed CPU time of SUMO's step
@@ -65,20 +72,25 @@ class StepFinisher:
                 item = self._queue[0]
             if item is None:
                 return
-            if self._error is None:
+            if not self.failed.is_set():
                 try:
                     self._finish(*item)
                 except BaseException as exc:
-                    self._error = exc
+                    self._fail(exc)
             with self._changed:
                 self._queue.popleft()
                 self._queued_agents -= item[0].frame.n
                 self._changed.notify_all()
 
+    def _fail(self, exc: BaseException) -> None:
+        if self._error is None:
+            self._error = exc
+            self.failed.set()
+
     def _raise(self) -> None:
         if self._error is not None:
-            error, self._error = self._error, None
-            raise error
+            self._error_raised = True
+            raise self._error
 
     def _put(self, item, agents: int) -> None:
         t0 = wallclock.perf_counter()
@@ -111,22 +123,28 @@ class StepFinisher:
         """Finish one step; ``sumo_cpu_s``: CPU time of the SUMO step that made it."""
         if self._thread is not None:
             self._choose(sumo_cpu_s)  # may wait for the queued steps: raise after it
-            self._raise()
+        self._raise()
         if self._inline:
-            self._finish(state, scores)
+            try:
+                self._finish(state, scores)
+            except BaseException as exc:
+                self._fail(exc)
+                self._error_raised = True
+                raise
             return
         self.background_steps += 1
         self._put((state, scores), state.frame.n)
 
     def close(self, raise_error: bool = True) -> None:
-        """Wait until every submitted step is finished (idempotent)."""
+        """Wait until every submitted step is finished or dropped (idempotent); raise
+        the first error unless a ``submit`` already has, or ``raise_error`` is false."""
         if self._thread is not None:
             self._put(None, 0)
             t0 = wallclock.perf_counter()
             self._thread.join()
             self.wait_s += wallclock.perf_counter() - t0
             self._thread = None
-        if raise_error:
+        if raise_error and not self._error_raised:
             self._raise()
 
 

@@ -7,7 +7,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 from types import SimpleNamespace
 
 import pandas as pd
@@ -186,44 +185,112 @@ def test_an_error_on_the_second_thread_fails_the_run(tmp_path):
     assert steps == set(range(1, 21))
 
 
-def test_the_finisher_keeps_order_bounds_the_queue_and_raises_the_first_error():
-    done, gate = [], threading.Event()
+def _step(k: int, agents: int = 100) -> SimpleNamespace:
+    return SimpleNamespace(k=k, frame=SimpleNamespace(n=agents))
+
+
+def test_the_finisher_keeps_order_and_bounds_the_queue():
+    # 100 agents a step and at most 250 queued: while step k is being finished
+    # (it stays queued until done), only step k + 1 can be queued beside it.
+    attempted = [threading.Event() for _ in range(12)]
+    returned, done, too_far = [], [], []
 
     def finish(state, scores):
-        gate.wait()  # the first step blocks until the test lets it go (a kernel load)
-        if state.k == 7:
-            raise ValueError("step 7 failed")
+        attempted[state.k + 2].wait(10)  # the stepping thread has tried to run ahead
+        if len(returned) > state.k + 2:  # submit(k + 2) returned: it was not held back
+            too_far.append(state.k)
         done.append(state.k)
 
     finisher = StepFinisher(finish, background=True, max_agents=250)
-    submitted = []
 
     def stepping():
-        try:
-            for k in range(10):
-                finisher.submit(SimpleNamespace(k=k, frame=SimpleNamespace(n=100)), None, 2e-3)
-                submitted.append(k)
-            finisher.close()
-        except ValueError as exc:
-            submitted.append(str(exc))
+        for k in range(10):
+            attempted[k].set()
+            finisher.submit(_step(k), None, 2e-3)
+            returned.append(k)
+        attempted[10].set()
+        attempted[11].set()
+        finisher.close()
 
     thread = threading.Thread(target=stepping)
     thread.start()
-    time.sleep(0.3)
-    # 100 agents a step, at most 250 queued: steps 0 and 1 are queued, step 2 waits
-    assert submitted == [0, 1]
-    gate.set()
-    thread.join(timeout=10)
-    assert done == [0, 1, 2, 3, 4, 5, 6]  # in order; nothing after the failed step
-    assert submitted[-1] == "step 7 failed"
-    # a step wider than the bound still goes (alone), inline finishing needs no thread
+    thread.join(timeout=30)
+    assert not thread.is_alive()
+    assert done == list(range(10))
+    assert too_far == []
+    # a step wider than the bound still goes (alone); inline finishing needs no thread
     inline = StepFinisher(lambda s, _: done.append(s.k), background=False)
-    inline.submit(SimpleNamespace(k=99, frame=SimpleNamespace(n=10**6)), None, 2e-3)
+    inline.submit(_step(99, 10**6), None, 2e-3)
     assert done[-1] == 99
     wide = StepFinisher(lambda s, _: done.append(s.k), background=True, max_agents=10)
-    wide.submit(SimpleNamespace(k=100, frame=SimpleNamespace(n=10**6)), None, 2e-3)
+    wide.submit(_step(100, 10**6), None, 2e-3)
     wide.close()
     assert done[-1] == 100
+
+
+class _HeldStep(SimpleNamespace):
+    """A step whose agent count, read a second time (when the finisher thread frees
+    its queue slot after finishing or failing it), waits for ``release``."""
+
+    def __init__(self, k: int, release: threading.Event) -> None:
+        super().__init__(k=k, frame=self)
+        self._reads, self._release = 0, release
+
+    @property
+    def n(self) -> int:
+        self._reads += 1
+        if self._reads > 1:
+            self._release.wait(10)
+        return 100
+
+
+def test_no_step_after_a_failed_one_is_finished_queued_or_submitted_later():
+    eight_queued, raised, done = threading.Event(), threading.Event(), []
+
+    def finish(state, scores):
+        if state.k == 7:
+            eight_queued.wait(10)
+            raise ValueError("step 7 failed")
+        done.append(state.k)
+
+    finisher = StepFinisher(finish, background=True)
+    for k in range(9):  # step 7 is held until step 8 is queued behind it
+        finisher.submit(_HeldStep(k, raised) if k == 7 else _step(k), None, 2e-3)
+    eight_queued.set()
+    assert finisher.failed.wait(10)
+    # The finisher thread has recorded the failure and is held before it takes up
+    # step 8; the stepping thread raises the error now, then lets it go on. (The
+    # failure used to be forgotten once raised, and step 8 was finished.)
+    with pytest.raises(ValueError, match="step 7 failed"):
+        finisher.submit(_step(9), None, 2e-3)
+    raised.set()
+    finisher.close()  # already raised: close does not raise it again
+    assert done == [0, 1, 2, 3, 4, 5, 6]
+    with pytest.raises(ValueError, match="step 7 failed"):  # nor is any later step
+        finisher.submit(_step(10), None, 2e-3)
+    assert done == [0, 1, 2, 3, 4, 5, 6]
+    # close raises an error that no submit has raised yet
+    late = StepFinisher(lambda s, _: (_ for _ in ()).throw(ValueError("late")), background=True)
+    late.submit(_step(0), None, 2e-3)
+    with pytest.raises(ValueError, match="late"):
+        late.close()
+
+
+def test_an_inline_failure_stops_every_later_step():
+    done = []
+
+    def finish(state, scores):
+        if state.k == 1:
+            raise ValueError("step 1 failed")
+        done.append(state.k)
+
+    finisher = StepFinisher(finish, background=False)
+    finisher.submit(_step(0), None, 0.0)
+    for k in (1, 2):
+        with pytest.raises(ValueError, match="step 1 failed"):
+            finisher.submit(_step(k), None, 0.0)
+    finisher.close()
+    assert done == [0]
 
 
 def test_the_finisher_goes_inline_while_sumo_steps_are_short_and_keeps_the_order():
@@ -248,20 +315,20 @@ def test_the_finisher_goes_inline_while_sumo_steps_are_short_and_keeps_the_order
 
 
 def test_an_error_met_while_switching_to_inline_stops_the_step_that_triggered_it():
-    done = []
+    done, one_queued = [], threading.Event()
 
     def finish(state, scores):
-        time.sleep(0.05)  # still queued when the switch comes
+        one_queued.wait(10)  # step 0 is held until step 1 is queued behind it
         if state.k == 1:
             raise ValueError("step 1 failed")
         done.append(state.k)
 
     finisher = StepFinisher(finish, background=True)
-    step = lambda k: SimpleNamespace(k=k, frame=SimpleNamespace(n=10))  # noqa: E731
     # smoothed: 0.6 ms (background), 0.54, then 0.486 < 0.5 ms: step 2 switches to inline
-    finisher.submit(step(0), None, 0.6e-3)
-    finisher.submit(step(1), None, 0.0)
+    finisher.submit(_step(0), None, 0.6e-3)
+    finisher.submit(_step(1), None, 0.0)
+    one_queued.set()
     with pytest.raises(ValueError, match="step 1 failed"):
-        finisher.submit(step(2), None, 0.0)  # waits for 0 and 1 first, then raises
+        finisher.submit(_step(2), None, 0.0)  # waits for 0 and 1 first, then raises
     finisher.close()
     assert done == [0]  # step 2 was not finished after the failure
