@@ -33,7 +33,6 @@ import fcntl
 import hashlib
 import itertools
 import json
-import math
 import os
 import re
 import shlex
@@ -48,6 +47,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import sumo_scenarios
+
 DEFAULT_OUT = "risknet-data"
 DEFAULT_DURATION = 60.0
 DEFAULT_STEP_LENGTH = 0.1
@@ -59,7 +60,7 @@ CONFLICT_TTC_S = 1.5
 TOP_KEYS = {
     "name": "campaign name (string, required)",
     "description": "free text",
-    "duration": "simulated seconds per run (number > 0, default 60)",
+    "duration": "simulated seconds per run (number in (0, 86400], default 60)",
     "step_length": "SUMO step length in seconds (number in (0, 10], default 0.1)",
     "seeds": "seeds of every run: an integer, a list of integers or {start, count} (required)",
     "matrix": "the [[matrix]] entries (at least one)",
@@ -278,8 +279,11 @@ def _check_keys(table: Mapping, allowed: Mapping[str, str], path: tuple, what: s
 
 
 def _duration(value: object, path: tuple) -> float:
-    if not _is_number(value) or not math.isfinite(value) or value <= 0:
-        raise _Bad(path, f"expected simulated seconds > 0, got {value!r}")
+    if not _is_number(value) or not 0 < value <= sumo_scenarios.MAX_DURATION_S:
+        raise _Bad(
+            path,
+            f"expected simulated seconds in (0, {sumo_scenarios.MAX_DURATION_S:g}], got {value!r}",
+        )
     return float(value)
 
 
@@ -365,7 +369,6 @@ def _zenoh(value: object, path: tuple):
 
 
 def _parse(data: dict, source: Path) -> Campaign:
-    import sumo_scenarios
     from risknet.config import ConfigError, EngineConfig, config_from_dict, load_config
 
     _check_keys(data, TOP_KEYS, (), "the campaign file")
@@ -1193,7 +1196,6 @@ def _params_label(run: PlannedRun, defaults: Mapping) -> str:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    import sumo_scenarios
     from bridge.cli import UserError, _console, check_writable_dir
 
     if args.address and args.engine != "ray":

@@ -509,7 +509,10 @@ def positive_int(text: str) -> int:
 def _add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
     p.add_argument("--seed", type=int, default=1, help="seed of demand and SUMO (default 1)")
     p.add_argument(
-        "--duration", type=float, default=duration, help=f"simulated seconds (default {duration:g})"
+        "--duration",
+        type=float,
+        default=duration,
+        help=f"simulated seconds, at most 86400 (default {duration:g})",
     )
     p.add_argument(
         "--step-length", type=float, default=0.1, help="SUMO step length in seconds (default 0.1)"

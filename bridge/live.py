@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import ipaddress
 import json
 import math
 import os
@@ -130,14 +131,48 @@ def _one_line(exc: BaseException) -> str:
     return text[:300]
 
 
-_ENDPOINT = re.compile(r"^[a-z0-9+-]+/.+$")
+_ENDPOINT = re.compile(r"^(?P<protocol>[a-z0-9+-]+)/(?P<address>[^#?]+)(?P<rest>[#?].*)?$")
+# Protocols whose address is HOST:PORT (Zenoh's endpoint syntax: PROTOCOL/ADDRESS,
+# optionally followed by ?config and #metadata); others (unixsock-stream, serial,
+# vsock) are passed to Zenoh as they are.
+_HOST_PORT_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}
+_HOSTNAME = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?$")
+
+
+def _endpoint_problem(endpoint: str) -> str | None:
+    """Why ``endpoint`` cannot be a valid Zenoh endpoint, or None."""
+    match = _ENDPOINT.match(endpoint)
+    if match is None:
+        return "not PROTOCOL/ADDRESS"
+    if match["protocol"] not in _HOST_PORT_PROTOCOLS:
+        return None
+    host, sep, port = match["address"].rpartition(":")
+    if not sep or not host:
+        return "no HOST:PORT"
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        return f"bad port {port!r} (0-65535)"
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            return f"bad IPv6 address {host!r}"
+    elif re.fullmatch(r"[0-9.]+", host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return f"bad IPv4 address {host!r}"
+    elif not _HOSTNAME.match(host):
+        return f"bad host name {host!r}"
+    return None
 
 
 def check_endpoints(option: str, endpoints: Iterable[str]) -> None:
     for endpoint in endpoints:
-        if not _ENDPOINT.match(endpoint):
+        problem = _endpoint_problem(endpoint)
+        if problem is not None:
             raise ZenohConfigError(
-                f"{option} {endpoint!r}: expected a Zenoh endpoint such as tcp/127.0.0.1:7448"
+                f"{option} {endpoint!r}: {problem}; expected a Zenoh endpoint "
+                "such as tcp/127.0.0.1:7448"
             )
 
 

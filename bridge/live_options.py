@@ -172,4 +172,10 @@ def add_subscribe_arguments(p) -> None:
         action="store_true",
         help="exit once every run seen has finished (its final status or its token is gone)",
     )
-    p.add_argument("--timeout", type=float, default=None, metavar="S", help="exit after S seconds")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="exit after S seconds (exit code 1 if no run was reached by then)",
+    )

@@ -51,8 +51,10 @@ class RunSpec:
     campaign: str | None = None  # the campaign this run belongs to (bridge.campaign)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"duration must be a positive number of seconds, got {self.duration}")
+        try:
+            sumo_scenarios.check_duration(self.duration)
+        except sumo_scenarios.ScenarioError as exc:
+            raise ValueError(str(exc)) from None
         if not (math.isfinite(self.step_length) and 0 < self.step_length <= 10):
             raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
         if self.seed < 0:

@@ -587,6 +587,14 @@ def main(args) -> int:
             f"{sub.dropped} dropped here (slow reader)",
             file=sys.stderr,
         )
+    if not watch.runs:
+        where = ", ".join([*sub.connect, *(f"listening on {ep}" for ep in sub.listen)])
+        print(
+            f"risknet subscribe: reached no run on {args.keyexpr} ({where or 'the config'}) "
+            f"within {wallclock.monotonic() - watch.started:.0f} s; is a run publishing there?",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

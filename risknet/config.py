@@ -20,7 +20,9 @@ A TOML file has one table per model; every key is optional::
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
+import typing
 from dataclasses import dataclass
 from dataclasses import field as default
 from pathlib import Path
@@ -50,6 +52,43 @@ class EngineConfig:
 _CLASSES = {"neighbors": NeighborParams, "field": FieldParams, "rss": RSSParams, "drf": DRFParams}
 
 
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _typed(value: object, hint: object, where: str) -> object:
+    """``value`` as the parameter's declared type, or a ConfigError naming ``where``
+    (the key), the value and the type expected."""
+    if hint is float:
+        if not _is_number(value) or not math.isfinite(value):
+            raise ConfigError(f"{where}: bad value {value!r}; expected a finite number")
+        return float(value)
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ConfigError(f"{where}: bad value {value!r}; expected an integer")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: bad value {value!r}; expected true or false")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: bad value {value!r}; expected a string")
+        return value
+    if typing.get_origin(hint) is dict:
+        key_type, value_type = typing.get_args(hint)
+        if not isinstance(value, dict):
+            raise ConfigError(
+                f"{where}: bad value {value!r}; expected a table of "
+                f"{key_type.__name__} = {value_type.__name__}"
+            )
+        return {
+            _typed(k, key_type, f"{where} key"): _typed(v, value_type, f"{where}.{k}")
+            for k, v in value.items()
+        }
+    return value
+
+
 def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConfig:
     unknown = set(data) - set(_CLASSES)
     if unknown:
@@ -67,6 +106,8 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> EngineConf
             raise ConfigError(
                 f"{source}: unknown key(s) {sorted(bad)} in [{section}]; known: {sorted(known)}"
             )
+        hints = typing.get_type_hints(cls)
+        values = {k: _typed(v, hints[k], f"{source}: {section}.{k}") for k, v in values.items()}
         try:
             parts[section] = cls(**values)
         except (TypeError, ValueError) as exc:

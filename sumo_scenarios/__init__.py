@@ -5,17 +5,27 @@ Networks are generated as plain XML, converted by the eclipse-sumo wheel's
 """
 
 from ._types import ParamSpec, ScenarioError, ScenarioFamily
-from .core import FAMILIES, BuiltScenario, build, default_cache_dir, resolve_params
+from .core import (
+    FAMILIES,
+    MAX_DURATION_S,
+    BuiltScenario,
+    build,
+    check_duration,
+    default_cache_dir,
+    resolve_params,
+)
 from .netbuild import SCHEMA_VERSION
 
 __all__ = [
     "FAMILIES",
+    "MAX_DURATION_S",
     "SCHEMA_VERSION",
     "BuiltScenario",
     "ParamSpec",
     "ScenarioError",
     "ScenarioFamily",
     "build",
+    "check_duration",
     "default_cache_dir",
     "resolve_params",
 ]

@@ -20,6 +20,24 @@ FAMILIES: dict[str, ScenarioFamily] = {
 ROUTES_NAME = "routes.rou.xml"
 VTYPES_NAME = "vtypes.add.xml"
 
+#: [s] the longest run: the whole demand is drawn and written as XML before SUMO
+#: starts, so a duration is bounded to keep that in memory (one simulated day is
+#: ~130,000 vehicles at the highway's highest demand; split longer studies into runs).
+MAX_DURATION_S = 86_400.0
+
+
+def check_duration(value: object) -> float:
+    """``value`` as simulated seconds in (0, MAX_DURATION_S], or a ScenarioError."""
+    try:
+        duration = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        duration = float("nan")
+    if isinstance(value, bool) or not 0 < duration <= MAX_DURATION_S:
+        raise ScenarioError(
+            f"bad duration {value!r}; expected simulated seconds in (0, {MAX_DURATION_S:g}]"
+        )
+    return duration
+
 
 def get_family(family: str) -> ScenarioFamily:
     try:
@@ -86,12 +104,7 @@ def build(
     p = resolve_params(family, params)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ScenarioError(f"bad seed {seed!r}; expected a non-negative integer")
-    try:
-        duration = float(duration)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"bad duration {duration!r}; expected seconds > 0") from None
-    if not duration > 0 or duration == float("inf"):
-        raise ScenarioError(f"bad duration {duration!r}; expected seconds > 0")
+    duration = check_duration(duration)
     net_params = {s.name: p[s.name] for s in fam.params if s.affects_network}
     src = fam.network(p)
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()

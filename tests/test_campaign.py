@@ -84,6 +84,11 @@ BAD = [
     ('name = "x"\nseeds = 1 2\n[[matrix]]\n', 2, "not valid TOML"),
     ('name = "x"\nseeds = [1]\nseed = 3\n[[matrix]]\nscenario = "highway"\n', 3, "seed: unknown"),
     ('name = "x"\nduration = "9"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n', 2, "duration"),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nduration = 1e9\n',
+        5,
+        "matrix[0].duration: expected simulated seconds in (0, 86400]",
+    ),
     ('name = "x"\nseeds = [1, -2]\n[[matrix]]\nscenario = "highway"\n', 2, "seeds[1]"),
     ('name = "x"\n[[matrix]]\nscenario = "highway"\n', 1, 'missing key "seeds"'),
     ('name = "x"\nseeds = [1]\n', 1, "no [[matrix]]"),

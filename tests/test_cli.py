@@ -17,6 +17,8 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--param", "lanes"], "KEY=VALUE"),
         (["run", "highway", "--duration", "-5"], "duration"),
         (["run", "highway", "--duration", "nan"], "duration"),
+        # refused before any demand is drawn (it would be ~10^9 vehicles)
+        (["run", "highway", "--duration", "1e9"], "expected simulated seconds in (0, 86400]"),
         (["run", "highway", "--step-length", "0"], "step length"),
         (["run", "highway", "--seed", "x"], "--seed"),
         (["run"], "scenario"),
@@ -111,6 +113,12 @@ def test_measures_lists_units_directions_and_parameters():
         ("beta=1", "SECTION.KEY"),
         ("field.angle=sideways", "angle"),
         ("drf.t_la_s=-1", "t_la_s"),
+        # the key, the value and the type expected, like --param
+        ("field.beta=abc", "field.beta: bad value 'abc'; expected a finite number"),
+        ("field.beta=true", "field.beta: bad value True; expected a finite number"),
+        ("field.angle=3", "field.angle: bad value 3; expected a string"),
+        ('field.k_by_kind={car="x"}', "field.k_by_kind.car: bad value 'x'"),
+        ("neighbors.radius_m=inf", "neighbors.radius_m: bad value inf"),
     ],
 )
 def test_bad_set_override(tmp_path, override, message):

@@ -318,6 +318,9 @@ def test_bad_live_options_are_user_errors(tmp_path, capsys):
         ["run", "highway", "--zenoh-config", str(tmp_path / "missing.json5")],
         ["subscribe", "--top", "0"],
         ["subscribe", "risknet/a//b"],
+        ["subscribe", "--connect", "tcp/999.1.1.1:1"],  # no such address
+        ["subscribe", "--connect", "tcp/127.0.0.1:70000"],
+        ["run", "highway", "--connect", "tcp/bad_host:7447"],
     ):
         out = tmp_path / "out"
         extra = ["--out", str(out)] if args[0] == "run" else []
@@ -325,6 +328,14 @@ def test_bad_live_options_are_user_errors(tmp_path, capsys):
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("risknet: error:"), (args, lines)
         assert not out.exists()
+
+
+def test_a_subscriber_that_reaches_no_run_says_so():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    proc = risknet("subscribe", "--connect", endpoint, "--timeout", 1, "--json", check=False)
+    assert proc.returncode == 1 and proc.stdout == ""
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("risknet subscribe: reached no run on risknet/**") and endpoint in last
 
 
 @pytest.mark.sumo
