@@ -8,10 +8,10 @@ float64; only the stored results are float32. The reference implementations
 stay the definition: ``tests/test_fast.py`` checks that both agree within
 float32 tolerance on random frames, and ``risknet bench`` measures the gain.
 
-Why numba: plain numpy reached about 4-7 M pairs/s for the field alone on one
-core here (temporaries and gathers dominate); the fused kernels reach the
-targets of the performance issue with one small, widely packaged dependency
-and no C toolchain at install time. Kernels are compiled on first use and
+Why numba: plain numpy is bound by its array temporaries and gathers and falls
+well short of the engine's pairs-per-second targets; the fused kernels meet
+them (see docs/performance.md) with one small, widely packaged dependency and
+no C toolchain at install time. Kernels are compiled on first use and
 cached on disk (``cache=True``).
 """
 
@@ -199,7 +199,7 @@ def rss_kernel(
     # replace branches and divisions per pair. The cases of the longitudinal
     # distance (same or opposite direction, who is in front) share their stopping
     # distances and are chosen by selects, not branches: on mixed traffic the
-    # branches were unpredictable and cost more than the arithmetic.
+    # branches are unpredictable and cost more than the arithmetic.
     for p in range(i.shape[0]):
         a = i[p]
         b = j[p]

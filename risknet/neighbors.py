@@ -46,7 +46,8 @@ class NeighborParams:
 
 def _unordered_within_radius(frame: Frame, radius_m: float) -> np.ndarray:
     """Unordered pairs (a < b) with centre distance <= radius, sorted, shape [P, 2]."""
-    from scipy.spatial import cKDTree  # the reference path only: scipy costs ~0.3 s to import
+    # imported here: only the reference path needs scipy, which is slow to import
+    from scipy.spatial import cKDTree
 
     if frame.n < 2:
         return np.empty((0, 2), dtype=np.int64)

@@ -60,7 +60,8 @@ CASES = [
 
 def _job(args):
     family, params, seed, duration, event, out = args
-    from bridge.run import RunSpec, execute_run
+    from bridge.sim.run import execute_run
+    from bridge.sim.spec import RunSpec
 
     spec = RunSpec(
         family,

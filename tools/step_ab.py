@@ -1,12 +1,13 @@
-"""Bare stepping, the run loop with SUMO's GIL-free step, and the old one-thread loop.
+"""Bare stepping, the run loop with SUMO's GIL-free step, and with the SWIG step.
 
 Runs, alternating in fresh processes (``bridge.benchmarks.sumo.measure``), the
 same scenario, seed and length three ways: ``bare`` (the libsumo session
 alone), ``new`` (``risknet run`` as it runs by default: SUMO's step without the
-GIL and the second thread, see bridge/nogil_step.py and bridge/finisher.py) and
-``old`` (the same with ``RISKNET_SWIG_STEP=1``: the SWIG wrapper's step, one
-thread). Prints vehicle-steps/s (medians), each loop's ratio to bare, the
-ratio of the loops, and the per-repeat ratios.
+GIL and the second thread, see bridge/sim/nogil_step.py and bridge/sim/finisher.py) and
+``old`` (the same with ``RunSpec.release_gil`` False: the SWIG wrapper's step,
+which holds the GIL, so the run is in effect one thread). Prints vehicle-steps/s
+(medians), each loop's ratio to bare, the ratio of the loops, and the per-repeat
+ratios.
 
 Usage: ``python tools/step_ab.py [--family highway] [--e2e] [--repeats 4]
 [--duration 60] [--no-zenoh]``; ``--e2e`` uses the benchmark's ~380-vehicle
@@ -16,7 +17,6 @@ highway (``HIGHWAY_400``) instead of the family's defaults.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 
 from bridge.benchmarks.sumo import HIGHWAY_400, measure
@@ -34,24 +34,17 @@ def main() -> None:
     args = parser.parse_args()
     params = HIGHWAY_400 if args.e2e else {}
     rates: dict[str, list[float]] = {m: [] for m in MODES}
-    saved = os.environ.get("RISKNET_SWIG_STEP")
-    try:
-        for _ in range(args.repeats):
-            for mode in MODES:
-                os.environ["RISKNET_SWIG_STEP"] = "1" if mode == "old" else "0"
-                result = measure(
-                    "bare" if mode == "bare" else "full",
-                    args.family,
-                    params,
-                    duration=args.duration,
-                    zenoh=not args.no_zenoh,
-                )
-                rates[mode].append(result["vehicle_steps_per_s"])
-    finally:
-        if saved is None:
-            os.environ.pop("RISKNET_SWIG_STEP", None)
-        else:
-            os.environ["RISKNET_SWIG_STEP"] = saved
+    for _ in range(args.repeats):
+        for mode in MODES:
+            result = measure(
+                "bare" if mode == "bare" else "full",
+                args.family,
+                params,
+                duration=args.duration,
+                zenoh=not args.no_zenoh,
+                release_gil=mode != "old",
+            )
+            rates[mode].append(result["vehicle_steps_per_s"])
     med = {m: statistics.median(v) for m, v in rates.items()}
     print(f"{args.family}{' (e2e)' if args.e2e else ''}, {args.repeats} alternating repeats")
     print("vehicle-steps/s: " + ", ".join(f"{m} {med[m]:,.0f}" for m in MODES))

@@ -24,7 +24,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from risknet.predict.cli import evaluate_dataset, print_tables  # noqa: E402
+from bridge.cli.predict import print_tables  # noqa: E402
+from risknet.predict.evaluate import evaluate_dataset  # noqa: E402
 from risknet.predict.model import ModelConfig  # noqa: E402
 from risknet.predict.train import TrainConfig, train  # noqa: E402
 

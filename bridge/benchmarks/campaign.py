@@ -20,7 +20,8 @@ def campaign_speedup(
     """Run one ``runs``-run campaign (seeds 1..runs, ``duration`` simulated s each) with 1
     worker, then with ``workers``, each into a fresh dataset root, on a warm network cache."""
     import sumo_scenarios
-    from bridge.campaign import load_campaign, run_campaign
+    from bridge.campaign.runner import run_campaign
+    from bridge.campaign.spec import load_campaign
 
     with tempfile.TemporaryDirectory(prefix="risknet-bench-campaign-") as tmp:
         tmp = Path(tmp)
@@ -38,7 +39,7 @@ def campaign_speedup(
         load_before = os.getloadavg()[0]
         for n in (1, workers):
             t0 = time.perf_counter()
-            result = run_campaign(campaign, tmp / f"out-{n}w", workers=n, progress=False)
+            result = run_campaign(campaign, tmp / f"out-{n}w", workers=n)
             walls[n] = time.perf_counter() - t0
             if result.failed:
                 raise RuntimeError(f"benchmark campaign had failed runs: {result.failed}")

@@ -49,7 +49,7 @@ def _peak_rss_mb() -> float:
 
 def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> dict:
     import sumo_scenarios
-    from bridge.stepper import SumoSession, build_sumo_command
+    from bridge.sim.session import SumoSession, build_sumo_command
 
     t0 = time.perf_counter()
     built = sumo_scenarios.build(family, params, seed, duration, tmp)
@@ -73,41 +73,50 @@ def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> d
     return {"wall_s": time.perf_counter() - t0, "agent_steps": agent_steps, "steps": steps}
 
 
-def _full(family, params, seed, duration, step_length, zenoh, tmp) -> dict:
+def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True) -> dict:
     import pyarrow.parquet as pq
 
     # Imports are not run cost: ``bare`` imports libsumo and the stepper before its
     # clock starts, so ``full`` imports what a run needs (numba, pandas, pyarrow,
     # Zenoh; ~0.8 s) before its own. Compiling/loading the kernels stays inside.
-    import bridge.live  # noqa: F401
-    import bridge.run  # noqa: F401
-    from bridge.cli import build_parser, main
+    from bridge.live.bus import open_bus
+    from bridge.live.options import LiveOptions
+    from bridge.live.sink import zenoh_sink_factory
+    from bridge.sim.allocator import retain_freed_heap
+    from bridge.sim.run import execute_run
+    from bridge.sim.spec import RunSpec
 
-    build_parser()  # imports the modules the command line needs
-
-    argv = ["run", family, "--seed", str(seed), "--duration", f"{duration:g}",
-            "--step-length", f"{step_length:g}", "--out", str(Path(tmp) / "data"),
-            "--no-progress"]  # fmt: skip
-    argv += param_args(params)
-    if not zenoh:
-        argv.append("--no-zenoh")
+    retain_freed_heap()  # as the risknet command does
+    out = Path(tmp) / "data"
     t0 = time.perf_counter()
-    code = main(argv)
+    spec = RunSpec(family, params=dict(params), seed=seed, duration=duration,
+                   step_length=step_length, out=out, release_gil=release_gil)  # fmt: skip
+    bus = None
+    try:
+        if zenoh:
+            options = LiveOptions()
+            bus = open_bus(options)
+            summary = execute_run(spec, sinks=[zenoh_sink_factory(bus, options)])
+        else:
+            summary = execute_run(spec)
+    finally:
+        if bus is not None:
+            bus.close()
     wall = time.perf_counter() - t0
-    if code != 0:
-        raise RuntimeError(f"risknet run exited {code}")
-    row = pq.read_table(Path(tmp) / "data" / "runs.parquet").to_pylist()[0]
+    if summary.status != "completed":
+        raise RuntimeError(f"risknet run ended {summary.status}")
+    row = pq.read_table(out / "runs.parquet").to_pylist()[0]
     return {"wall_s": wall, "agent_steps": row["agent_steps"], "steps": row["steps"],
             "pairs": row["pairs_scored"]}  # fmt: skip
 
 
-def _child(mode, family, params, seed, duration, step_length, zenoh, queue) -> None:
+def _child(mode, family, params, seed, duration, step_length, zenoh, release_gil, queue):
     import contextlib
     import io
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
         if mode == "full":
-            result = _full(family, params, seed, duration, step_length, zenoh, tmp)
+            result = _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil)
         else:
             extra = (*SSM_ARGS, "--device.ssm.file", str(Path(tmp) / "ssm.xml"))
             result = _stepping(family, params, seed, duration, step_length,
@@ -124,12 +133,13 @@ def measure(
     duration: float = 60.0,
     step_length: float = 0.1,
     zenoh: bool = True,
+    release_gil: bool = True,
 ) -> dict:
-    """One run of ``mode`` in a fresh spawned process."""
+    """One run of ``mode`` in a fresh spawned process (``release_gil``: RunSpec's)."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     proc = ctx.Process(target=_child, args=(mode, family, dict(params or {}), seed, duration,
-                                            step_length, zenoh, queue))  # fmt: skip
+                                            step_length, zenoh, release_gil, queue))  # fmt: skip
     proc.start()
     try:
         result = queue.get(timeout=900)

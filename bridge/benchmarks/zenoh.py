@@ -1,6 +1,6 @@
 """Live publishing over Zenoh, measured with real processes on loopback.
 
-- :func:`latency`: a 10k-pair step from :class:`bridge.live.ZenohSink` to a
+- :func:`latency`: a 10k-pair step from :class:`bridge.live.sink.ZenohSink` to a
   subscriber in another process that decodes it (median and p99).
 - :func:`throughput`: 10k-pair steps/s through the sink to a decoding
   subscriber, and small messages/s on one key.
@@ -8,16 +8,16 @@
   sleeps in its Zenoh handler, divided by the throughput with none (and with
   ``--no-zenoh`` for reference).
 
-Each returns a JSON-ready dict. ``python -m bridge.benchmarks.zenoh [--quick]``
+Each returns a JSON-ready dict. ``python tools/zenoh_bench.py [--quick]``
 runs all three and prints them. Everything stays on 127.0.0.1 with
 multicast scouting off.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -30,10 +30,14 @@ import tempfile
 import threading
 import time as wallclock
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 SUBSCRIBER_MODES = ("decode", "count", "sleep")
+# stop after this many messages (0: no limit), after this many seconds without
+# one (0: never), and sleep this long in the handler (the slow subscriber)
+SUBSCRIBER_OPTIONS = {"count": 0, "idle": 0.0, "sleep": 0.0}
 
 
 def _free_port() -> int:
@@ -84,18 +88,16 @@ def _at_step(scores, step: int):
     return PairScores(frame=frame, pairs=scores.pairs, measures=scores.measures)
 
 
-class _Subscriber:
+class SubscriberProcess:
     """A subscriber in another process (``python -m bridge.benchmarks.zenoh _subscriber``)."""
 
     def __init__(self, mode: str, keyexpr: str, *, connect=None, listen=None, **options) -> None:
-        command = [sys.executable, "-m", "bridge.benchmarks.zenoh", "_subscriber"]
-        command += ["--mode", mode, "--key", keyexpr]
-        if connect:
-            command += ["--connect", connect]
-        if listen:
-            command += ["--listen", listen]
-        for name, value in options.items():
-            command += [f"--{name.replace('_', '-')}", str(value)]
+        unknown = set(options) - set(SUBSCRIBER_OPTIONS)
+        if mode not in SUBSCRIBER_MODES or unknown:
+            raise ValueError(f"subscriber mode {mode!r} / options {sorted(unknown)}")
+        spec = {**SUBSCRIBER_OPTIONS, **options, "mode": mode, "key": keyexpr}
+        spec.update(connect=connect, listen=listen)
+        command = [sys.executable, "-m", "bridge.benchmarks.zenoh", json.dumps(spec)]
         self.proc = subprocess.Popen(
             command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
@@ -134,7 +136,8 @@ def _wait(predicate, timeout: float, what: str) -> None:
 @contextlib.contextmanager
 def _publisher(run_id: str):
     """A sink on a private loopback port, and that port's endpoint."""
-    from bridge.live import LiveBus, ZenohSink
+    from bridge.live.bus import LiveBus
+    from bridge.live.sink import ZenohSink
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with LiveBus.open(listen=[endpoint]) as bus:
@@ -155,16 +158,16 @@ def latency(
     (encoding on the publisher thread included) to the table decoded by a
     subscriber in another process. ``put_to_decoded_ms``: from the Zenoh put.
     """
-    from bridge.stepper import StepState
+    from bridge.sim.session import StepState
 
     base = synthetic_step(pairs)
     run_id = "bench-latency"
     with _publisher(run_id) as (_bus, sink, endpoint):
-        sub = _Subscriber(
+        sub = SubscriberProcess(
             "decode", f"risknet/{run_id}/pairs", connect=endpoint, count=warmup + messages, idle=2.0
         )
         try:
-            _wait(lambda: sink._matching.get("pairs"), 15.0, "the subscriber to match")
+            _wait(lambda: sink.subscribed("pairs"), 15.0, "the subscriber to match")
             period = 1.0 / rate_hz
             next_t = wallclock.perf_counter()
             for k in range(1, warmup + messages + 1):
@@ -205,33 +208,33 @@ def throughput(pairs: int = 10_000, seconds: float = 3.0, small_seconds: float =
     """Steps/s of ``pairs``-pair tables through the sink, and small messages/s on one key."""
     import zenoh
 
-    from bridge.stepper import StepState
+    from bridge.sim.session import StepState
 
     base = synthetic_step(pairs)
     run_id = "bench-throughput"
     with _publisher(run_id) as (bus, sink, endpoint):
-        sub = _Subscriber("decode", f"risknet/{run_id}/pairs", connect=endpoint, idle=2.0)
+        sub = SubscriberProcess("decode", f"risknet/{run_id}/pairs", connect=endpoint, idle=2.0)
         try:
-            _wait(lambda: sink._matching.get("pairs"), 15.0, "the subscriber to match")
+            _wait(lambda: sink.subscribed("pairs"), 15.0, "the subscriber to match")
             # As fast as the publisher thread takes them: at most one step waiting.
             started = wallclock.perf_counter()
             k = 0
             while wallclock.perf_counter() - started < seconds:
-                if len(sink._steps) > 1:
+                if sink.queued_steps > 1:
                     wallclock.sleep(0.0002)
                     continue
                 k += 1
                 scores = _at_step(base, k)
                 sink.write(StepState(scores.frame, ()), scores)
             written_s = wallclock.perf_counter() - started
-            _wait(lambda: not sink._steps, 10.0, "the hand-off queue to drain")
+            _wait(lambda: not sink.queued_steps, 10.0, "the hand-off queue to drain")
             big = sub.result(timeout=30.0)
         finally:
             sub.kill()
         stats = sink.stats()
         # Small messages: raw puts of a status-sized JSON on one key.
         small_key = f"risknet/{run_id}/small"
-        counter = _Subscriber("count", small_key, connect=endpoint, idle=1.5)
+        counter = SubscriberProcess("count", small_key, connect=endpoint, idle=1.5)
         try:
             publisher = bus.session.declare_publisher(
                 small_key, congestion_control=zenoh.CongestionControl.DROP
@@ -277,6 +280,7 @@ def _run_once(
     out: Path,
     tag: str,
     zenoh_args: list[str],
+    *,
     stats_dir: Path,
     extra: list[str],
 ) -> dict:
@@ -285,6 +289,7 @@ def _run_once(
     run_id = f"bench-{scenario}-{tag}"
     command = [sys.executable, "-m", "bridge.cli", "run", scenario, "--duration", str(duration)]
     command += ["--out", str(out), "--run-id", run_id, "--no-progress", *zenoh_args, *extra]
+    # the command line's override of LiveOptions.stats_dir (bridge.cli.live_args.STATS_ENV)
     env = {**os.environ, "RISKNET_ZENOH_STATS": str(stats_dir)}
     with tempfile.TemporaryFile("w+") as log:
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log, env=env)
@@ -329,54 +334,31 @@ def slow_subscriber(
     """
     results: dict[str, list[dict]] = {"none": [], "slow": [], "no_zenoh": []}
     slow_seen: list[dict] = []
+    order = []
+    for r in range(repeats):
+        order += ["none", "slow"] if r % 2 == 0 else ["slow", "none"]
+    order.append("no_zenoh")
     with tempfile.TemporaryDirectory(prefix="risknet-bench-") as tmp:
         root = Path(tmp)
-        stats_dir = root / "stats"
-        order = []
-        for r in range(repeats):
-            order += ["none", "slow"] if r % 2 == 0 else ["slow", "none"]
-        order.append("no_zenoh")
         for n, case in enumerate(order):
-            out = root / f"data-{n}"
             tag = f"{case}-{n}"
-            if case == "no_zenoh":
-                results[case].append(
-                    _run_once(
-                        scenario, duration, out, tag, ["--no-zenoh"], stats_dir, [*extra_args]
-                    )
-                )
-                continue
+            run = functools.partial(
+                _run_once, scenario, duration, root / f"data-{n}", tag,
+                stats_dir=root / "stats", extra=[*extra_args],
+            )  # fmt: skip
             endpoint = f"tcp/127.0.0.1:{_free_port()}"
-            if case == "none":
-                results[case].append(
-                    _run_once(
-                        scenario,
-                        duration,
-                        out,
-                        tag,
-                        ["--listen", endpoint],
-                        stats_dir,
-                        [*extra_args],
-                    )
-                )
-                continue
-            run_id = f"bench-{scenario}-{tag}"
-            sub = _Subscriber("sleep", f"risknet/{run_id}/**", listen=endpoint, sleep=sleep_s)
-            try:
-                results[case].append(
-                    _run_once(
-                        scenario,
-                        duration,
-                        out,
-                        tag,
-                        ["--connect", endpoint],
-                        stats_dir,
-                        [*extra_args],
-                    )
-                )
-                slow_seen.append(sub.result(timeout=30.0, stop=True))
-            finally:
-                sub.kill()
+            if case == "no_zenoh":
+                results[case].append(run(["--no-zenoh"]))
+            elif case == "none":
+                results[case].append(run(["--listen", endpoint]))
+            else:
+                key = f"risknet/bench-{scenario}-{tag}/**"
+                sub = SubscriberProcess("sleep", key, listen=endpoint, sleep=sleep_s)
+                try:
+                    results[case].append(run(["--connect", endpoint]))
+                    slow_seen.append(sub.result(timeout=30.0, stop=True))
+                finally:
+                    sub.kill()
 
     def med(case: str, figure: str) -> float:
         return statistics.median(r[figure] for r in results[case])
@@ -407,21 +389,14 @@ def slow_subscriber(
 
 
 # -- the subscriber process ------------------------------------------------------
-def _subscriber_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="bridge.benchmarks.zenoh _subscriber")
-    p.add_argument("--mode", choices=SUBSCRIBER_MODES, required=True)
-    p.add_argument("--key", required=True)
-    p.add_argument("--connect")
-    p.add_argument("--listen")
-    p.add_argument("--count", type=int, default=0, help="stop after this many messages")
-    p.add_argument("--idle", type=float, default=0.0, help="stop after S s without messages")
-    p.add_argument("--sleep", type=float, default=0.0, help="seconds slept in the handler")
-    args = p.parse_args(argv)
+def _subscriber_main(spec: str) -> int:
+    """The subscriber process: ``spec`` is the JSON that SubscriberProcess passes."""
+    args = SimpleNamespace(**json.loads(spec))
 
     import zenoh
 
-    from bridge.live import zenoh_config
-    from bridge.subscribe import RiskSubscriber
+    from bridge.live.bus import zenoh_config
+    from bridge.live.subscriber import RiskSubscriber
 
     cfg = zenoh_config(
         connect=[args.connect] if args.connect else [],
@@ -496,30 +471,5 @@ def _subscriber_main(argv: list[str]) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "_subscriber":
-        return _subscriber_main(argv[1:])
-    p = argparse.ArgumentParser(prog="python -m bridge.benchmarks.zenoh", description=__doc__)
-    p.add_argument("--quick", action="store_true", help="fewer messages, shorter runs")
-    p.add_argument("--only", choices=("latency", "throughput", "slow"), action="append")
-    p.add_argument("--scenario", default="highway")
-    args = p.parse_args(argv)
-    only = set(args.only or ("latency", "throughput", "slow"))
-    out = {}
-    if "latency" in only:
-        out["latency"] = latency(messages=50 if args.quick else 300)
-    if "throughput" in only:
-        out["throughput"] = throughput(seconds=1.5 if args.quick else 3.0)
-    if "slow" in only:
-        out["slow_subscriber"] = slow_subscriber(
-            scenario=args.scenario,
-            duration=20.0 if args.quick else 60.0,
-            repeats=1 if args.quick else 3,
-        )
-    print(json.dumps(out, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the subscriber process of SubscriberProcess
+    sys.exit(_subscriber_main(sys.argv[1]))

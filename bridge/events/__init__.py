@@ -41,8 +41,8 @@ class EventHookFactory:
 
     def __call__(self, context) -> EventInjector:
         from bridge.events.base import EventContext
-        from bridge.sinks import PartWriter
-        from bridge.tables import partition_dir
+        from bridge.store.layout import partition_dir
+        from bridge.store.sinks import PartWriter
 
         folder = partition_dir(context.root, "events", context.spec.scenario, context.run_id)
         if folder.exists():

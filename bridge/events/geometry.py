@@ -11,6 +11,13 @@ rectangles moving at constant velocity without rotating:
   touch). The relative motion is a ray; it is clipped against the Minkowski
   sum of the two rectangles (a convex polygon), as Jiao's two-dimensional
   TTC does with corner-edge tests.
+
+Why a third 2-D TTC beside ``risknet.baselines.ttc2d`` (vectorised over pairs)
+and its compiled kernel in ``risknet.fast``: this one is the events' ground
+truth, deliberately written apart from the measures it is used to judge (a
+different method, Minkowski polygon clipping instead of corner-edge tests, for
+one pair at a time), so that an error in the engine's TTC cannot hide in the
+ground truth too. The tests hold the three to the same hand-computed cases.
 """
 
 from __future__ import annotations

@@ -90,12 +90,8 @@ def events_json(events: tuple[EventSpec, ...]) -> str:
     )
 
 
-def events_table(rows: list[dict]) -> pa.Table:
-    return pa.Table.from_pylist(rows, schema=EVENTS_SCHEMA)
-
-
 class EventInjector:
-    """A StepHook (see bridge.run): runs the events, links collisions, writes the table."""
+    """A StepHook (see bridge.sim.run): runs the events, links collisions, writes the table."""
 
     def __init__(self, ctx: EventContext, events: tuple[EventSpec, ...], writer=None) -> None:
         self.ctx = ctx
@@ -111,7 +107,7 @@ class EventInjector:
 
     @property
     def lockstep(self) -> bool:
-        """Events decide each step on the last one's view (bridge.run.StepHook)."""
+        """Events decide each step on the last one's view (bridge.sim.run.StepHook)."""
         return bool(self.events)
 
     def before_step(self, session, step: int) -> None:

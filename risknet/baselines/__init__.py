@@ -1,4 +1,4 @@
-"""Classic risk measures beside the RiskNet field, each registered in ``risknet.measures``.
+"""Classic risk measures beside the RiskNet field, each listed in ``risknet.measures``.
 
 - ``lane``: TTC, THW and DRAC for follower/leader pairs, 1-D along the lane,
   as SUMO's SSM device defines them;
@@ -6,13 +6,12 @@
 - ``rss``: RSS safe distances and margins (ad-rss-lib formulas);
 - ``drf``: Kolekar et al.'s driver's risk field, the paper's "NC Field".
 
-The import order below is the column order of the ``pairs`` table.
+Each module defines its functions and its ``MEASURE`` (columns, unit,
+direction) and imports nothing from ``risknet.measures``; the registry and
+the column order are ``risknet.measures.ALL_MEASURES``.
 """
 
-# isort: off
-from risknet.baselines import lane, ttc2d, rss, drf
-
-# isort: on
+from risknet.baselines import drf, lane, rss, ttc2d
 from risknet.baselines.drf import DRFParams
 from risknet.baselines.rss import RSSParams
 

@@ -14,7 +14,7 @@ other agent's box (in m^2 x field units; the paper leaves the unit abstract).
 
 Defaults are the fitted values reported by Kolekar et al. (p = 0.0064,
 t_la = 3.5 s, c = 0.5 m, m = 0.001) as restated in a public DRF
-implementation; REFERENCES.md lists another set seen in one reproduction
+implementation; docs/references.md lists another set seen in one reproduction
 (p 0.4, t_la 2.75 s, m 0.3, c 2.55), selectable through the parameters.
 
 The path is taken as straight along the ego's heading: the Frame carries no
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from risknet.frame import KIND_LABELS, AgentKind, Frame, PairIndex
-from risknet.measures import Column, Measure, _fast, register
+from risknet.measure_types import Column, Measure
 
 _GRID = np.array([-1.0 / 3.0, 0.0, 1.0 / 3.0])  # sample points at the centres of 3 x 3 cells
 
@@ -99,11 +99,15 @@ def drf(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray]:
     return {"drf": cost * area * z.mean(axis=(1, 2))}
 
 
-register(
-    Measure(
-        name="drf",
-        columns=(Column("drf", "m^2", True, "Kolekar's driver's risk field over the other's box"),),
-        compute=drf,
-        fast=lambda frame, pairs, config: _fast().drf_columns(frame, pairs, config.drf),
-    )
+def drf_fast(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray]:
+    from risknet import fast  # numba compiles or loads its cache on first use
+
+    return fast.drf_columns(frame, pairs, config.drf)
+
+
+MEASURE = Measure(
+    name="drf",
+    columns=(Column("drf", "m^2", True, "Kolekar's driver's risk field over the other's box"),),
+    compute=drf,
+    fast=drf_fast,
 )

@@ -1,6 +1,6 @@
 """Lane-based measures for follower/leader pairs: TTC (1-D), THW and DRAC.
 
-As SUMO's SSM device defines them (REFERENCES.md): with the bumper-to-bumper
+As SUMO's SSM device defines them (docs/references.md): with the bumper-to-bumper
 gap g from the follower's front to the leader's rear and the closing speed
 dv = v_follower - v_leader along the lane,
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from risknet.frame import Frame, PairIndex
 from risknet.leaders import following_pairs, leaders
-from risknet.measures import Column, Measure, _fast, register
+from risknet.measure_types import Column, Measure
 
 
 def lane_measures(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.ndarray]:
@@ -45,15 +45,19 @@ def lane_measures(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.n
     return {"ttc": ttc, "thw": thw, "drac": drac}
 
 
-register(
-    Measure(
-        name="lane",
-        columns=(
-            Column("ttc", "s", False, "1-D time to collision, follower/leader on a lane (SSM)"),
-            Column("thw", "s", False, "time headway: gap / follower speed"),
-            Column("drac", "m/s^2", True, "deceleration rate to avoid the crash: dv^2 / 2 gap"),
-        ),
-        compute=lane_measures,
-        fast=lambda frame, pairs, config: _fast().lane_columns(frame, pairs, leaders(frame)),
-    )
+def lane_fast(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray]:
+    from risknet import fast  # numba compiles or loads its cache on first use
+
+    return fast.lane_columns(frame, pairs, leaders(frame))
+
+
+MEASURE = Measure(
+    name="lane",
+    columns=(
+        Column("ttc", "s", False, "1-D time to collision, follower/leader on a lane (SSM)"),
+        Column("thw", "s", False, "time headway: gap / follower speed"),
+        Column("drac", "m/s^2", True, "deceleration rate to avoid the crash: dv^2 / 2 gap"),
+    ),
+    compute=lane_measures,
+    fast=lane_fast,
 )

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from risknet.frame import AgentKind, Frame, PairIndex
-from risknet.measures import Column, Measure, _fast, register
+from risknet.measure_types import Column, Measure
 
 
 @dataclass(frozen=True)
@@ -165,16 +165,20 @@ def rss_measures(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray
     }
 
 
-register(
-    Measure(
-        name="rss",
-        columns=(
-            Column("rss_lon", "m", None, "RSS safe longitudinal distance"),
-            Column("rss_lat", "m", None, "RSS safe lateral distance"),
-            Column("rss_lon_margin", "m", False, "longitudinal gap minus rss_lon (< 0: unsafe)"),
-            Column("rss_lat_margin", "m", False, "lateral gap minus rss_lat (< 0: unsafe)"),
-        ),
-        compute=rss_measures,
-        fast=lambda frame, pairs, config: _fast().rss_columns(frame, pairs, config.rss),
-    )
+def rss_fast(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray]:
+    from risknet import fast  # numba compiles or loads its cache on first use
+
+    return fast.rss_columns(frame, pairs, config.rss)
+
+
+MEASURE = Measure(
+    name="rss",
+    columns=(
+        Column("rss_lon", "m", None, "RSS safe longitudinal distance"),
+        Column("rss_lat", "m", None, "RSS safe lateral distance"),
+        Column("rss_lon_margin", "m", False, "longitudinal gap minus rss_lon (< 0: unsafe)"),
+        Column("rss_lat_margin", "m", False, "lateral gap minus rss_lat (< 0: unsafe)"),
+    ),
+    compute=rss_measures,
+    fast=rss_fast,
 )

@@ -1,6 +1,6 @@
 """2-D time to collision of two oriented bounding boxes at constant velocity.
 
-Following Jiao's two-dimensional TTC (REFERENCES.md): the boxes move at
+Following Jiao's two-dimensional TTC (docs/references.md): the boxes move at
 their current velocities; the time to collision is the earliest time a corner
 of one box, moving with the relative velocity, reaches an edge of the other,
 taken over all 4 corners x 4 edges in both directions (32 ray/segment tests
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from risknet.frame import Frame, PairIndex
-from risknet.measures import Column, Measure, _fast, register
+from risknet.measure_types import Column, Measure
 
 # Corners in order around the box: front-left, front-right, rear-right, rear-left.
 _CORNER_SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
@@ -47,7 +47,7 @@ def _cross(ax, ay, bx, by):
     return ax * by - ay * bx
 
 
-def _first_hit(corners: np.ndarray, velocity: np.ndarray, box: np.ndarray) -> np.ndarray:
+def first_hit(corners: np.ndarray, velocity: np.ndarray, box: np.ndarray) -> np.ndarray:
     """Earliest t >= 0 when a corner moving with ``velocity`` [P, 2] meets an edge of ``box``."""
     start = box  # [P, 4, 2] edge k runs from corner k to corner k+1
     end = np.roll(box, -1, axis=1)
@@ -93,18 +93,20 @@ def ttc_2d(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.ndarray]
         frame.x[jk], frame.y[jk], frame.heading[jk], frame.length[jk], frame.width[jk]
     )
     rel = np.stack([wx[k], wy[k]], axis=-1)
-    t = np.minimum(_first_hit(box_i, rel, box_j), _first_hit(box_j, -rel, box_i))
+    t = np.minimum(first_hit(box_i, rel, box_j), first_hit(box_j, -rel, box_i))
     result[k] = np.where(boxes_overlap(box_i, box_j), 0.0, t)
     return {"ttc_2d": result}
 
 
-register(
-    Measure(
-        name="ttc_2d",
-        columns=(
-            Column("ttc_2d", "s", False, "2-D TTC of the oriented boxes at constant velocity"),
-        ),
-        compute=ttc_2d,
-        fast=lambda frame, pairs, config: _fast().ttc2d_columns(frame, pairs),
-    )
+def ttc_2d_fast(frame: Frame, pairs: PairIndex, config) -> dict[str, np.ndarray]:
+    from risknet import fast  # numba compiles or loads its cache on first use
+
+    return fast.ttc2d_columns(frame, pairs)
+
+
+MEASURE = Measure(
+    name="ttc_2d",
+    columns=(Column("ttc_2d", "s", False, "2-D TTC of the oriented boxes at constant velocity"),),
+    compute=ttc_2d,
+    fast=ttc_2d_fast,
 )

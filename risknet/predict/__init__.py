@@ -15,7 +15,7 @@ __all__ = ["CheckpointError", "Forecast", "TrajectoryPredictor"]
 
 
 def __getattr__(name: str):
-    # Lazy: importing a torch-free submodule (config, dataset, cli) must not import torch.
+    # Lazy: importing a torch-free submodule (config, dataset) must not import torch.
     if name in ("Forecast", "TrajectoryPredictor"):
         from risknet.predict import api
 

@@ -428,15 +428,6 @@ def scenes_from_run(
 
 
 # -- reading a dataset folder ------------------------------------------------------
-def _read_partitioned(root: Path, table: str):
-    import pyarrow.dataset as ds
-
-    folder = root / table
-    if not folder.is_dir():
-        return None
-    return ds.dataset(folder, format="parquet", partitioning="hive")
-
-
 def list_runs(root: str | Path) -> list[dict]:
     """``[{run_id, scenario, seed}]`` of a dataset (from runs.parquet, else partitions)."""
     root = Path(root)

@@ -78,21 +78,6 @@ def q_from_cholesky(raw: torch.Tensor, min_std: float = 1e-2):
     return l11 * l11, l11 * l21, l21 * l21 + l22 * l22
 
 
-def step_covariance_blocks(p, c, v, q, dt: float = DT):
-    """Eq. (23) for the double integrator, in 2x2 blocks (cheap on CPU; equals ``step_covariance``).
-
-    ``Lambda = [[P, C], [C^T, V]]`` with P, V symmetric; ``p, c, v [..., 2, 2]``;
-    ``q = (q11, q12, q22)``. ``F Lambda F^T`` gives P + dt (C + C^T) + dt^2 V,
-    C + dt V, V; ``G Q G^T`` adds dt^4/4 Q, dt^3/2 Q, dt^2 Q.
-    """
-    q11, q12, q22 = q
-    qm = torch.stack([torch.stack([q11, q12], -1), torch.stack([q12, q22], -1)], -2)
-    p_new = p + dt * (c + c.transpose(-1, -2)) + dt * dt * v + (dt**4 / 4) * qm
-    c_new = c + dt * v + (dt**3 / 2) * qm
-    v_new = v + dt * dt * qm
-    return p_new, c_new, v_new
-
-
 def position_noise_weights(horizon: int, dt: float = DT) -> torch.Tensor:
     """``W [H, H]``: the position block of eq. (23) unrolled, ``P_p = P_p^0 + sum_k W[p, k] Q_k``.
 

@@ -1,6 +1,6 @@
 """Held-out evaluation: the model against constant velocity and constant acceleration.
 
-The tables (``evaluate``) follow REFERENCES.md's MTP-GO definitions (see
+The tables (``evaluate``) follow the MTP-GO definitions of docs/references.md (see
 ``metrics.py``): overall, per family, and on event windows (the actor of a
 fired event, at every 5 Hz prediction time from the event's trigger to its end).
 The overall and per-family rows use the regular 1 s sampling grid only, so the
@@ -138,7 +138,10 @@ def tables(pred: dict, baseline_cov: torch.Tensor) -> dict:
 
 
 def targets_check(result: dict) -> dict:
-    """The issue's targets, checked on a result of ``tables``."""
+    """The predictor's accuracy targets, checked on a result of ``tables``: FDE at
+    least 30 % below constant velocity (overall and on event windows), ANLL and FNLL
+    below the constant-velocity Gaussian, 1- and 2-sigma shares within 10 points of
+    nominal."""
     out = {}
     for where in ("overall", "event_windows"):
         block = result.get(where, {})
@@ -156,3 +159,25 @@ def targets_check(result: dict) -> dict:
         "ok": abs(c1) <= 0.1 and abs(c2) <= 0.1,
     }
     return out
+
+
+def evaluate_dataset(model_path, data_dir, seeds: str | None = None, batch_targets: int = 512):
+    """Load, predict and tabulate; returns ``(result, card, runs)``."""
+    from risknet.predict import checkpoint
+    from risknet.predict.dataset import load_scenes, parse_seeds
+
+    torch.set_num_threads(1)
+    model, baseline_cov, card = checkpoint.load(model_path)
+    chosen = parse_seeds(seeds)
+    seen = set()
+    for key in ("train_seeds", "val_seeds"):
+        seen |= parse_seeds(card.get("training", {}).get(key)) or set()
+    scenes, runs = load_scenes(data_dir, chosen, exclude_seeds=None if chosen else seen)
+    if scenes.n_targets == 0:
+        raise ValueError(f"{data_dir}: no evaluation samples (held-out seeds: none found)")
+    result = tables(predict_scenes(model, scenes, batch_targets), baseline_cov)
+    result["targets"] = targets_check(result)
+    result["runs"] = [r["run_id"] for r in runs]
+    overlap = sorted({r["seed"] for r in runs} & seen)
+    result["seen_seeds_evaluated"] = overlap
+    return result, card, runs

@@ -1,4 +1,4 @@
-"""Prediction metrics, as MTP-GO defines them (positions only; REFERENCES.md).
+"""Prediction metrics, as MTP-GO defines them (positions only; docs/references.md).
 
 All functions take predictions for B targets with L modes over H steps:
 ``pos [B, L, H, 2]``, ``cov [B, L, H, 2, 2]`` (may be None), ``probs [B, L]``,

@@ -31,8 +31,15 @@ import numpy as np
 import torch
 
 from risknet.predict import checkpoint, metrics
-from risknet.predict.config import TrainConfig
-from risknet.predict.dataset import R_LKNOWN, R_LOFF, SceneSet, describe, load_scenes
+from risknet.predict.config import ModelConfig, TrainConfig
+from risknet.predict.dataset import (
+    R_LKNOWN,
+    R_LOFF,
+    SceneSet,
+    describe,
+    load_scenes,
+    parse_seeds,
+)
 from risknet.predict.evaluate import fit_baseline_covariance, iter_batches, predict_scenes, tables
 from risknet.predict.losses import coverage_loss, mahalanobis_sq, mixture_nll, winner_takes_all
 from risknet.predict.model import Predictor, batch_tensors
@@ -166,22 +173,28 @@ def fit_cov_scale(model: Predictor, scenes: SceneSet) -> float:
     return calibration_shares(model, scenes)["cov_scale"]
 
 
-def train(
-    data_dir,
-    out_path,
-    cfg: TrainConfig | None = None,
-    on_batch: Callable[[int, int, float], None] | None = None,
-    on_epoch: Callable[[EpochReport], None] | None = None,
-    on_load: Callable[[int, int, str], None] | None = None,
-) -> dict:
-    """Train, keep the best epoch by validation ANLL, write the checkpoint; returns the card."""
-    cfg = cfg or TrainConfig()
-    from risknet.predict.dataset import parse_seeds
+@dataclass
+class TrainingData:
+    """The training and validation scenes of a dataset folder, split by seed."""
 
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    t_start = time.perf_counter()
+    train_set: SceneSet
+    val_set: SceneSet
+    train_runs: list[dict]
+    val_runs: list[dict]
+
+
+def subset_validation(val_set: SceneSet, max_targets: int, rng) -> SceneSet:
+    """A fixed, seeded subset of whole scenes with at most ``max_targets`` targets."""
+    if val_set.n_targets <= max_targets:
+        return val_set
+    keep = rng.permutation(val_set.n_scenes)
+    counts = np.bincount(val_set.target_scene, minlength=val_set.n_scenes)
+    keep = np.sort(keep[: int(np.searchsorted(np.cumsum(counts[keep]), max_targets))])
+    return val_set.subset_scenes(keep)
+
+
+def load_training_data(data_dir, cfg: TrainConfig, rng, on_load=None) -> TrainingData:
+    """The scenes of ``cfg.train_seeds`` and ``cfg.val_seeds`` (which must not overlap)."""
     train_seeds, val_seeds = parse_seeds(cfg.train_seeds), parse_seeds(cfg.val_seeds)
     if train_seeds and val_seeds and train_seeds & val_seeds:
         raise ValueError("train and validation seeds overlap")
@@ -189,65 +202,115 @@ def train(
     val_set, val_runs = load_scenes(data_dir, val_seeds, event_stride=None, progress=on_load)
     if train_set.n_targets == 0:
         raise ValueError(f"{data_dir}: no training samples for seeds {cfg.train_seeds}")
-    if val_set.n_targets > cfg.max_val_targets:  # a fixed, seeded subset of whole scenes
-        keep = rng.permutation(val_set.n_scenes)
-        counts = np.bincount(val_set.target_scene, minlength=val_set.n_scenes)
-        keep = np.sort(keep[: int(np.searchsorted(np.cumsum(counts[keep]), cfg.max_val_targets))])
-        val_set = val_set.subset_scenes(keep)
-    load_s = time.perf_counter() - t_start
-    baseline_cov = fit_baseline_covariance(train_set)
+    val_set = subset_validation(val_set, cfg.max_val_targets, rng)
+    return TrainingData(train_set, val_set, train_runs, val_runs)
 
-    model = Predictor(cfg.model)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    batches_per_epoch = sum(1 for _ in iter_batches(train_set, cfg.batch_targets))
-    total = batches_per_epoch * cfg.epochs
-    step = 0
-    t_train = time.perf_counter()
 
-    def progress() -> float:
-        done = step / max(total, 1)
-        if deadline is not None:
-            done = max(done, (time.perf_counter() - t_train) / max(deadline - t_train, 1.0))
+@dataclass
+class Schedule:
+    """Training progress in [0, 1]: batches done / planned, or time spent / the time
+    allowed when a deadline is set and that share is larger."""
+
+    total: int
+    started: float
+    deadline: float | None
+    step: int = 0
+
+    def progress(self) -> float:
+        done = self.step / max(self.total, 1)
+        if self.deadline is not None:
+            spent = (time.perf_counter() - self.started) / max(self.deadline - self.started, 1.0)
+            done = max(done, spent)
         return min(done, 1.0)
 
+    def expired(self) -> bool:
+        return self.deadline is not None and time.perf_counter() > self.deadline
+
+
+def epoch_model_config(final: ModelConfig, cfg: TrainConfig, tight: bool) -> ModelConfig:
+    """The model's own EKF floors in the tight epochs, ``cfg.loose_floors`` before them."""
+    if tight:
+        return final
+    pos_std, vel_std, noise_std = cfg.loose_floors
+    return replace(final, initial_pos_std=pos_std, initial_vel_std=vel_std, min_noise_std=noise_std)
+
+
+def train_epoch(
+    model: Predictor,
+    opt,
+    train_set: SceneSet,
+    cfg: TrainConfig,
+    rng,
+    schedule: Schedule,
+    on_batch=None,
+):
+    """One pass over ``train_set`` in a random order: winner-takes-all while the
+    progress is below ``cfg.warmup``, the mixture NLL after it, with the cosine
+    learning rate. Returns the batch losses, whether the last batch was in the
+    warm-up and whether the deadline stopped the epoch."""
+    model.train()
+    losses = []
+    wta = schedule.progress() < cfg.warmup
+    order = rng.permutation(train_set.n_scenes)
+    for group in iter_batches(train_set, cfg.batch_targets, order):
+        bt, weight = _training_batch(train_set, group, rng, cfg)
+        pos, cov, logits = _forward(model, bt)
+        frac = schedule.progress()
+        wta = frac < cfg.warmup
+        if wta:
+            loss = winner_takes_all(pos, cov, logits, bt["future"], weight)
+        else:
+            loss = mixture_nll(pos, cov, logits, bt["future"], weight)
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * frac))
+        for g in opt.param_groups:
+            g["lr"] = max(lr, cfg.lr * 0.02)
+        _descend(model, opt, loss)
+        losses.append(float(loss.detach()))
+        schedule.step += 1
+        if on_batch is not None:
+            on_batch(schedule.step, schedule.total, losses[-1])
+        if schedule.expired():
+            return losses, wta, True
+    return losses, wta, False
+
+
+@dataclass
+class EpochsResult:
+    history: list[dict]
+    best_epoch: int
+    stopped_early: bool
+    total_batches: int
+
+
+def fit_epochs(
+    model: Predictor,
+    data: TrainingData,
+    baseline_cov: torch.Tensor,
+    cfg: TrainConfig,
+    rng,
+    deadline: float | None,
+    on_batch=None,
+    on_epoch=None,
+) -> EpochsResult:
+    """The epochs of training; leaves the model with its own EKF floors and the
+    state of the best epoch: the best validation ANLL among the NLL-phase epochs
+    with the final floors, else the last epoch."""
+    train_set, val_set = data.train_set, data.val_set
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    batches_per_epoch = sum(1 for _ in iter_batches(train_set, cfg.batch_targets))
+    schedule = Schedule(batches_per_epoch * cfg.epochs, time.perf_counter(), deadline)
     best = (math.inf, None, -1)
     history = []
-    deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
     stopped_early = False
     final = model.cfg
     tight_from = 0 if cfg.loose_floors is None else max(cfg.epochs - cfg.tight_epochs, 0)
     for epoch in range(cfg.epochs):
         tight = epoch >= tight_from
-        if tight:
-            model.cfg = final
-        else:
-            pos_std, vel_std, noise_std = cfg.loose_floors
-            model.cfg = replace(final, initial_pos_std=pos_std, initial_vel_std=vel_std,
-                                min_noise_std=noise_std)  # fmt: skip
-        model.train()
+        model.cfg = epoch_model_config(final, cfg, tight)
         t_epoch = time.perf_counter()
-        losses = []
-        order = rng.permutation(train_set.n_scenes)
-        for group in iter_batches(train_set, cfg.batch_targets, order):
-            bt, weight = _training_batch(train_set, group, rng, cfg)
-            pos, cov, logits = _forward(model, bt)
-            frac = progress()
-            wta = frac < cfg.warmup
-            if wta:
-                loss = winner_takes_all(pos, cov, logits, bt["future"], weight)
-            else:
-                loss = mixture_nll(pos, cov, logits, bt["future"], weight)
-            lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * frac))
-            for g in opt.param_groups:
-                g["lr"] = max(lr, cfg.lr * 0.02)
-            _descend(model, opt, loss)
-            losses.append(float(loss.detach()))
-            step += 1
-            if on_batch is not None:
-                on_batch(step, total, losses[-1])
-            if deadline is not None and time.perf_counter() > deadline:
-                stopped_early = True
-                break
+        losses, wta, stopped_early = train_epoch(
+            model, opt, train_set, cfg, rng, schedule, on_batch
+        )
         val = validate(model, val_set, baseline_cov)
         phase = "wta" if wta else "nll"
         report = EpochReport(
@@ -264,45 +327,83 @@ def train(
             break
     model.cfg = final
     model.load_state_dict(best[1])
-    stage, kept = [], 0
-    if cfg.calibration_batches > 0 and not stopped_early:
+    return EpochsResult(history, best[2], stopped_early, schedule.total)
 
-        def on_stage_batch(k, n, loss):
-            if on_batch is not None:
-                on_batch(total + k, total + n, loss)
 
-        stage, kept = calibrate(model, train_set, val_set, cfg, rng, on_stage_batch)
-    model.cfg = replace(model.cfg, cov_scale=fit_cov_scale(model, val_set))
-    calibrated = validate(model, val_set, baseline_cov)
-    wall = time.perf_counter() - t_start
-    card = {
+def training_card(
+    model: Predictor,
+    data_dir,
+    data: TrainingData,
+    cfg: TrainConfig,
+    fit: EpochsResult,
+    calibration: dict,
+    wall_s: float,
+    load_s: float,
+) -> dict:
+    """The model card the checkpoint carries: configuration, data, history, calibration."""
+    return {
         "model": "MTP-GO-style graph GRU encoder, attention decoder, double-integrator EKF",
         "config": cfg.model.to_dict(),
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "training": {
             **{k: v for k, v in asdict(cfg).items() if k != "model"},
-            "epochs_run": len(history),
-            "best_epoch": best[2],
-            "stopped_early": stopped_early,
-            "wall_time_s": round(wall, 1),
+            "epochs_run": len(fit.history),
+            "best_epoch": fit.best_epoch,
+            "stopped_early": fit.stopped_early,
+            "wall_time_s": round(wall_s, 1),
             "data_load_s": round(load_s, 1),
             "torch": torch.__version__,
         },
         "data": {
             "root": Path(data_dir).name,  # the folder's name: no machine path in the card
-            "train_runs": [r["run_id"] for r in train_runs],
-            "val_runs": [r["run_id"] for r in val_runs],
-            "train": describe(train_set),
-            "validation": describe(val_set),
+            "train_runs": [r["run_id"] for r in data.train_runs],
+            "val_runs": [r["run_id"] for r in data.val_runs],
+            "train": describe(data.train_set),
+            "validation": describe(data.val_set),
         },
-        "history": history,
-        "calibration": {
-            "cov_scale": model.cfg.cov_scale,
-            "val_after": calibrated,
-            "stage": stage,  # validation shares along the calibration stage
-            "stage_batch_kept": kept,
-        },
+        "history": fit.history,
+        "calibration": calibration,
         "nominal_calibration": [metrics.NOMINAL_1SIGMA, metrics.NOMINAL_2SIGMA],
     }
+
+
+def train(
+    data_dir,
+    out_path,
+    cfg: TrainConfig | None = None,
+    on_batch: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[EpochReport], None] | None = None,
+    on_load: Callable[[int, int, str], None] | None = None,
+) -> dict:
+    """Train, keep the best epoch by validation ANLL, write the checkpoint; returns the card."""
+    cfg = cfg or TrainConfig()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t_start = time.perf_counter()
+    data = load_training_data(data_dir, cfg, rng, on_load)
+    load_s = time.perf_counter() - t_start
+    baseline_cov = fit_baseline_covariance(data.train_set)
+
+    model = Predictor(cfg.model)
+    deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
+    fit = fit_epochs(model, data, baseline_cov, cfg, rng, deadline, on_batch, on_epoch)
+    stage, kept = [], 0
+    if cfg.calibration_batches > 0 and not fit.stopped_early:
+
+        def on_stage_batch(k, n, loss):
+            if on_batch is not None:
+                on_batch(fit.total_batches + k, fit.total_batches + n, loss)
+
+        stage, kept = calibrate(model, data.train_set, data.val_set, cfg, rng, on_stage_batch)
+    model.cfg = replace(model.cfg, cov_scale=fit_cov_scale(model, data.val_set))
+    calibration = {
+        "cov_scale": model.cfg.cov_scale,
+        "val_after": validate(model, data.val_set, baseline_cov),
+        "stage": stage,  # validation shares along the calibration stage
+        "stage_batch_kept": kept,
+    }
+    wall = time.perf_counter() - t_start
+    card = training_card(model, data_dir, data, cfg, fit, calibration, wall, load_s)
     checkpoint.save(out_path, model, baseline_cov, card)
     return card

@@ -1,0 +1,186 @@
+"""``risknet bench``: every performance figure of the service in one invocation.
+
+Sections (each a function in ``bridge.benchmarks``; each figure is a median,
+and every ratio compares two things measured in this same invocation,
+alternating, because these machines are shared and noisy):
+
+- ``engine``: pairs/s of the field alone and of all measures on a dense
+  1000-agent frame (about 1 M ordered pairs), compiled path and numpy
+  reference, one core;
+- ``scaling``: one step (neighbours + all measures) at highway density for
+  1k..10k agents, ``step_ms_10k_agents`` and the log-log ``scaling_exponent``;
+- ``sumo``: ``risknet run`` (all measures, Parquet, Zenoh) against bare
+  libsumo stepping with the same subscriptions and against SUMO's SSM device,
+  same scenario, demand, seed and length (``e2e_ratio_vs_bare``,
+  ``ssm_speedup``, memory);
+- ``zenoh``: publish-to-decode latency of a 10k-pair step to a subscriber in
+  another process, and the run throughput with a subscriber that sleeps in
+  its handler over the throughput with none;
+- ``campaign``: 4-run campaign wall time with 1 worker over 2 workers;
+- ``predict``: trajectory-predictor inference for a 200-agent step.
+
+``--quick`` shortens every section (under a minute on 2 cores).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+import traceback
+from collections.abc import Callable
+from datetime import UTC, datetime
+
+SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict")
+
+# Keys every full report carries (the performance issue's contract).
+REQUIRED_KEYS = (
+    "field_pairs_per_s", "all_measures_pairs_per_s", "step_ms_10k_agents", "scaling_exponent",
+    "e2e_ratio_vs_bare", "ssm_speedup", "zenoh_p50_ms", "zenoh_p99_ms", "slow_subscriber_ratio",
+    "campaign_speedup_2w",
+)  # fmt: skip
+
+
+def _machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "system": platform.platform()}  # fmt: skip
+
+
+def _engine(quick: bool) -> dict:
+    from bridge.benchmarks.engine import pairs_per_second
+
+    return pairs_per_second(n=1000, repeats=3 if quick else 7)
+
+
+def _scaling(quick: bool) -> dict:
+    from bridge.benchmarks.engine import scaling
+
+    return scaling(sizes=(1000, 2000, 5000, 10000), repeats=2 if quick else 5)
+
+
+def _sumo(quick: bool) -> dict:
+    from bridge.benchmarks.sumo import compare
+
+    # 5 alternating repeats: with 3, the median ratio moved by +-0.04 between full
+    # runs on this shared machine
+    return compare(duration=10.0 if quick else 60.0, repeats=1 if quick else 5)
+
+
+def _zenoh(quick: bool) -> dict:
+    from bridge.benchmarks import zenoh
+
+    lat = zenoh.latency(messages=40 if quick else 200)
+    thr = zenoh.throughput(seconds=1.5 if quick else 3.0, small_seconds=1.0 if quick else 2.0)
+    # The full run uses the e2e highway (~380 vehicles, ~10 s of wall time a 40 s
+    # run): on the default highway a 60 s run lasted ~2.5 s, start-up included, and
+    # the ratio swung 0.76-1.10 between invocations of the same code. Five pairs,
+    # not three: single pairs of the same code read 0.88-1.21 (six pairs, 1.016
+    # overall), and three-pair medians 0.81-1.04.
+    from bridge.benchmarks.sumo import HIGHWAY_400, param_args
+
+    slow = zenoh.slow_subscriber(
+        duration=10.0 if quick else 40.0,
+        repeats=1 if quick else 5,
+        extra_args=() if quick else tuple(param_args(HIGHWAY_400)),
+    )
+    slow.pop("runs", None)  # per-run details: too long for the report
+    return {
+        "zenoh_p50_ms": lat["handoff_to_decoded_ms"]["p50"],
+        "zenoh_p99_ms": lat["handoff_to_decoded_ms"]["p99"],
+        "slow_subscriber_ratio": slow["ratio_slow_over_none"],
+        "slow_subscriber_cpu_ratio": slow["cpu_ratio_slow_over_none"],
+        "zenoh_10k_pair_steps_per_s": thr["decoded_steps_per_s"],
+        "zenoh_small_messages_per_s": thr.get("small_received_per_s"),
+        "zenoh_latency": lat,
+        "zenoh_throughput": thr,
+        "zenoh_slow_subscriber": slow,
+    }
+
+
+def _campaign(quick: bool) -> dict:
+    from bridge.benchmarks.campaign import campaign_speedup
+
+    return campaign_speedup(duration=5.0 if quick else 60.0)
+
+
+def _predict(quick: bool) -> dict:
+    from bridge.benchmarks.predict import predict_latency
+
+    return predict_latency(repeats=5 if quick else 20)
+
+
+def flatten_for_table(report: dict) -> list[tuple[str, str]]:
+    rows = []
+    for key, value in report.items():
+        if key in ("errors", "machine", "section_wall_s") or isinstance(value, dict | list):
+            continue
+        rows.append((key, f"{value:,.3f}" if isinstance(value, float) else str(value)))
+    return rows
+
+
+_RUNNERS: dict[str, Callable[[bool], dict]] = {
+    "engine": _engine,
+    "scaling": _scaling,
+    "sumo": _sumo,
+    "zenoh": _zenoh,
+    "campaign": _campaign,
+    "predict": _predict,
+}
+
+
+def run_bench(quick: bool = False, only: tuple[str, ...] = (), on_section=None) -> dict:
+    """Run the sections (all, or ``only``) and return one flat JSON-ready report."""
+    report: dict = {
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": _machine(),
+        "quick": quick,
+        "section_wall_s": {},
+        "errors": {},
+    }
+    for name in only or SECTIONS:
+        if on_section is not None:
+            on_section(name)
+        t0 = time.perf_counter()
+        try:
+            report.update(_RUNNERS[name](quick))
+        except Exception as exc:  # a broken section must not hide the others
+            report["errors"][name] = f"{type(exc).__name__}: {exc}"
+            report["errors"][f"{name}_traceback"] = traceback.format_exc(limit=3)
+        report["section_wall_s"][name] = round(time.perf_counter() - t0, 1)
+    report["missing_keys"] = [k for k in REQUIRED_KEYS if k not in report] if not only else []
+    return report
+
+
+# Targets of the performance issue: (key, comparison, value).
+TARGETS = (
+    ("field_pairs_per_s", ">=", 30e6),
+    ("all_measures_pairs_per_s", ">=", 10e6),
+    ("step_ms_10k_agents", "<=", 100.0),
+    ("scaling_exponent", "<=", 1.2),
+    ("e2e_ratio_vs_bare", ">=", 0.8),
+    ("ssm_speedup", ">=", 3.0),
+    ("slow_subscriber_ratio", ">=", 0.95),
+    ("zenoh_p99_ms", "<=", 50.0),
+    ("predict_ms_200_agents", "<=", 50.0),
+)
+
+
+def target_rows(report: dict) -> list[tuple[str, object, str, str]]:
+    rows = []
+    for key, op, value in TARGETS:
+        got = report.get(key)
+        if got is None:
+            rows.append((key, "-", f"{op} {value:g}", "not measured"))
+            continue
+        ok = got >= value if op == ">=" else got <= value
+        rows.append((key, got, f"{op} {value:g}", "met" if ok else "MISSED"))
+    return rows

@@ -1,0 +1,325 @@
+"""Where a campaign's runs execute: one run in a worker process, a local pool of spawned
+workers that replaces the ones that die, or Ray tasks."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from bridge.campaign.spec import CampaignError
+from bridge.live.options import LiveOptions
+from bridge.sim.run import execute_run
+from bridge.sim.spec import RunSpec
+from bridge.store.layout import clear_run
+
+
+# -- running one task (in a worker process, local or Ray) ----------------------------------
+@dataclass(frozen=True)
+class RunTask:
+    """What a worker process needs for one run (picklable)."""
+
+    spec: RunSpec
+    zenoh: LiveOptions | None = None
+    env: tuple[tuple[str, str], ...] = ()
+
+
+def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> dict:
+    """Run one campaign run in this process; never raises (the error is in the result)."""
+    from bridge.sim.allocator import retain_freed_heap
+    from bridge.store.runs import this_worker
+
+    for key, value in task.env:
+        os.environ[key] = value
+    retain_freed_heap()  # as the risknet command does (bridge/sim/allocator.py)
+    spec = task.spec
+    started = time.perf_counter()
+    result: dict[str, Any] = {"run_id": spec.run_id, "worker": this_worker()}
+    bus = None
+    try:
+        clear_run(spec.out, spec.scenario, spec.run_id)
+        sinks: tuple = ()
+        if task.zenoh is not None:
+            from bridge.live.bus import open_bus
+            from bridge.live.sink import zenoh_sink_factory
+
+            bus = open_bus(task.zenoh)
+            sinks = (zenoh_sink_factory(bus, task.zenoh),)
+        on_step = None
+        if report is not None:
+
+            def on_step(sim_time: float, agents: int, pairs: int) -> None:
+                report(sim_time)
+
+        summary = execute_run(spec, on_step=on_step, sinks=sinks)
+        result.update(status=summary.status, error=None)
+    except KeyboardInterrupt:
+        result.update(status="interrupted", error="interrupted")
+    except BaseException as exc:  # a failed run must not take the campaign down
+        text = " ".join(str(exc).split())
+        result.update(status="failed", error=f"{type(exc).__name__}: {text}"[:2000])
+    finally:
+        if bus is not None:
+            with contextlib.suppress(Exception):
+                bus.close()
+    result["wall_s"] = time.perf_counter() - started
+    return result
+
+
+def _worker_main(conn) -> None:  # the loop of a spawned local worker process
+    """Run the tasks the parent sends, one SUMO session at a time, until told to stop.
+
+    After a run that did not complete the process exits, so the next run gets
+    a fresh process (libsumo's state after an error is not trusted).
+    """
+    last = [0.0]
+    current: list[str] = [""]
+
+    def report(sim_time: float) -> None:
+        now = time.monotonic()
+        if now - last[0] >= 0.25:
+            last[0] = now
+            with contextlib.suppress(OSError):
+                conn.send(("step", current[0], sim_time))
+
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):
+            return
+        if task is None:
+            return
+        current[0] = task.spec.run_id
+        result = run_task(task, report)
+        try:
+            conn.send(("done", task.spec.run_id, result))
+        except OSError:
+            return
+        if result["status"] != "completed":
+            sys.exit(1)
+
+
+def _death_reason(pid: int | None, exitcode: int | None) -> str:
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return f"worker process {pid} died: killed by {name} (exit code {exitcode})"
+    return f"worker process {pid} exited with code {exitcode} before reporting a result"
+
+
+# -- engines ------------------------------------------------------------------------------
+class EngineCallbacks:
+    """Callbacks the engines call: started(task, worker), step(run_id, sim_time),
+    finished(task, result)."""
+
+    def __init__(self, started, step, finished) -> None:
+        self.started, self.step, self.finished = started, step, finished
+
+
+@dataclass
+class _Worker:
+    proc: Any
+    conn: Any
+    task: RunTask | None = None
+    result: dict | None = None
+
+
+class _LocalPool:
+    """A pool of ``workers`` spawned processes; each runs one run at a time and is
+    reused for the next, and a process that dies is replaced by a fresh one."""
+
+    def __init__(self, tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks) -> None:
+        import multiprocessing as mp
+
+        self.ctx = mp.get_context("spawn")
+        self.pending = deque(tasks)
+        self.workers, self.cb = workers, cb
+        self.pool: dict[int, _Worker] = {}  # sentinel -> worker
+
+    def spawn(self) -> _Worker:
+        parent_end, child_end = self.ctx.Pipe(duplex=True)
+        proc = self.ctx.Process(
+            target=_worker_main, args=(child_end,), name="risknet-campaign-worker"
+        )
+        proc.start()
+        child_end.close()
+        worker = self.pool[proc.sentinel] = _Worker(proc, parent_end)
+        return worker
+
+    def assign(self, worker: _Worker) -> None:
+        if self.pending:
+            worker.task, worker.result = self.pending.popleft(), None
+            worker.conn.send(worker.task)
+            self.cb.started(worker.task, worker.proc.pid)
+        else:
+            worker.task = None
+            with contextlib.suppress(OSError):
+                worker.conn.send(None)
+
+    def drain(self, worker: _Worker) -> None:
+        """Take up what the worker sent: progress, and a finished run's result."""
+        try:
+            while worker.conn.poll():
+                kind, run_id, value = worker.conn.recv()
+                if worker.task is None or run_id != worker.task.spec.run_id:
+                    continue
+                if kind == "step":
+                    self.cb.step(run_id, value)
+                else:
+                    task, worker.task = worker.task, None
+                    self.cb.finished(task, value)
+                    if value["status"] == "completed":
+                        self.assign(worker)
+        except (EOFError, OSError):
+            pass
+
+    def _lost(self, worker: _Worker, status: str, error: str) -> None:
+        """The worker's run ended without a result of its own (it died or was stopped)."""
+        self.cb.finished(
+            worker.task,
+            {
+                "run_id": worker.task.spec.run_id,
+                "status": status,
+                "error": error,
+                "died": True,
+                "worker_pid": worker.proc.pid,
+            },
+        )
+
+    def _reap(self, sentinel: int) -> None:
+        worker = self.pool.pop(sentinel)
+        self.drain(worker)
+        worker.proc.join()
+        worker.conn.close()
+        if worker.task is not None:  # it died during a run
+            self._lost(worker, "failed", _death_reason(worker.proc.pid, worker.proc.exitcode))
+        if self.pending and len(self.pool) < self.workers:
+            self.assign(self.spawn())
+
+    def run(self) -> None:
+        from multiprocessing.connection import wait
+
+        for _ in range(min(self.workers, len(self.pending))):
+            self.spawn()
+        for worker in list(self.pool.values()):
+            self.assign(worker)
+        while self.pool:
+            by_conn = {w.conn: w for w in self.pool.values()}
+            ready = wait([*self.pool, *by_conn], timeout=0.5)
+            for obj in ready:
+                if obj in by_conn:
+                    self.drain(by_conn[obj])
+            for obj in ready:
+                if obj in self.pool:
+                    self._reap(obj)
+
+    def stop(self) -> None:
+        """Ctrl-C or an error of our own: stop the runs in flight, record them as interrupted."""
+        self.pending.clear()
+        for worker in self.pool.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(worker.proc.pid, signal.SIGINT)
+        deadline = time.monotonic() + 10
+        for worker in self.pool.values():
+            worker.proc.join(max(0.0, deadline - time.monotonic()))
+            if worker.proc.is_alive():
+                worker.proc.kill()
+                worker.proc.join()
+            self.drain(worker)
+            if worker.task is not None:
+                self._lost(worker, "interrupted", "campaign interrupted")
+
+
+def run_local(tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks) -> None:
+    """Run ``tasks`` on a pool of ``workers`` spawned local processes (:class:`_LocalPool`)."""
+    pool = _LocalPool(tasks, workers, cb)
+    try:
+        pool.run()
+    except BaseException:
+        pool.stop()
+        raise
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_ray(
+    tasks: Sequence[RunTask], workers: int | None, address: str | None, cb: EngineCallbacks
+):
+    import logging
+
+    try:
+        import ray
+    except ImportError:
+        raise CampaignError(
+            "--engine ray needs Ray: pip install 'risknet[ray]' (or pip install ray)"
+        ) from None
+    from ray.exceptions import RayError
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        options: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+        if address:
+            ray.init(address=address, **options)
+        else:
+            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+            ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, **options)
+    try:
+        if workers is None:
+            workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_task)
+        pending = deque(tasks)
+        active: dict[Any, RunTask] = {}
+        try:
+            while pending or active:
+                while pending and len(active) < workers:
+                    task = pending.popleft()
+                    active[remote.remote(task)] = task
+                    cb.started(task, None)
+                ready, _ = ray.wait(list(active), num_returns=1, timeout=0.5)
+                for ref in ready:
+                    task = active.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except RayError as exc:
+                        first = next((ln for ln in str(exc).splitlines() if ln.strip()), "")
+                        result = {
+                            "run_id": task.spec.run_id,
+                            "status": "failed",
+                            "error": f"{type(exc).__name__}: {first.strip()}"[:2000],
+                            "died": True,
+                        }
+                    cb.finished(task, result)
+        except BaseException:
+            for ref, task in active.items():
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+                cb.finished(
+                    task,
+                    {
+                        "run_id": task.spec.run_id,
+                        "status": "interrupted",
+                        "error": "campaign interrupted",
+                        "died": True,
+                    },
+                )
+            raise
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+# -- the campaign run ---------------------------------------------------------------------

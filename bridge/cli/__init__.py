@@ -1,0 +1,100 @@
+"""The ``risknet`` command: one module per command; the only place that parses
+arguments or prints with rich.
+
+Errors in user input print one line on stderr and exit with code 2, before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from bridge.cli import campaign, predict, run
+from bridge.cli.common import EXIT_USAGE, Parser, UserError
+from bridge.cli.live_args import add_subscribe_arguments
+
+
+def _command(module: str, name: str):
+    """The command ``name`` of ``bridge.cli.MODULE``, imported when it runs: building
+    the parser stays light, so --help and most input errors answer at once."""
+
+    def command(args: argparse.Namespace) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(f"bridge.cli.{module}"), name)(args)
+
+    return command
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="risknet", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+
+    p = sub.add_parser("scenarios", help="list scenario families and their parameters")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_command("info", "cmd_scenarios"))
+
+    p = sub.add_parser("bench", help="performance figures, as ratios measured in one run")
+    p.add_argument("--quick", action="store_true", help="short version, under a minute")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument(
+        "--only",
+        action="append",
+        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict"),
+        help="run only this section (repeatable)",
+    )
+    p.set_defaults(func=_command("bench", "cmd_bench"))
+
+    p = sub.add_parser("measures", help="list the risk measures and the engine parameters")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_command("info", "cmd_measures"))
+
+    p = sub.add_parser("run", help="one headless simulation, scored every step, into Parquet")
+    p.add_argument("scenario", help="scenario family: highway, intersection or roundabout")
+    run.add_run_options(p, duration=60.0)
+    p.add_argument("--run-id", help="run id (default: scenario, seed, time stamp)")
+    p.add_argument(
+        "--event",
+        action="append",
+        metavar="KIND[:P=V,...]",
+        help="inject a long-tail event, e.g. cut_in:gap=4 (see 'risknet scenarios'); repeatable",
+    )
+    p.set_defaults(func=_command("run", "cmd_run"))
+
+    p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
+    run.add_run_options(p, duration=120.0)
+    p.set_defaults(func=_command("run", "cmd_demo"), out="risknet-demo")
+
+    p = sub.add_parser("subscribe", help="live view of the runs publishing over Zenoh")
+    add_subscribe_arguments(p)
+    p.set_defaults(func=_command("subscribe", "cmd_subscribe"))
+
+    p = sub.add_parser("campaign", help="many headless runs from a TOML matrix, resumable")
+    campaign.add_campaign_arguments(p)
+    p.set_defaults(func=_command("campaign", "cmd_campaign"))
+
+    predict.add_train_arguments(sub.add_parser("train", help="train the trajectory predictor"))
+    predict.add_evaluate_arguments(
+        sub.add_parser("evaluate", help="evaluate a predictor checkpoint")
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from bridge.sim.allocator import retain_freed_heap
+
+    retain_freed_heap()  # large scenes: no page faults on every step's columns
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "demo" and args.param:
+            raise UserError("demo takes no --param; use 'risknet run FAMILY --param ...'")
+        return args.func(args)
+    except UserError as exc:
+        print(f"risknet: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("risknet: interrupted", file=sys.stderr)
+        return 130

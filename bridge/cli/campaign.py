@@ -1,0 +1,248 @@
+"""``risknet campaign``: the command, its progress bar and its summary."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from bridge.cli.common import UserError, check_writable_dir, make_console, positive_int
+from bridge.sim.spec import DEFAULT_OUT
+
+
+class _Bar:
+    """One progress bar for the whole campaign: simulated seconds of the runs to do,
+    runs done / failed / running, ETA."""
+
+    def __init__(self, console, name: str, tasks, skipped: int) -> None:
+        self.total = sum(t.spec.duration for t in tasks)
+        self.n = len(tasks)
+        self.done = self.failed = 0
+        self.sim: dict[str, float] = {}
+        self.finished_sim = 0.0
+        self.progress = None
+        if not tasks:
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.progress = Progress(
+            TextColumn("[bold]campaign {task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[done]}/{task.fields[n]} runs done"),
+            TextColumn("{task.fields[failed]} failed"),
+            TextColumn("{task.fields[running]} running"),
+            TimeRemainingColumn(),
+            console=console,
+            transient=False,
+        )
+        self.progress.start()
+        self.task = self.progress.add_task(
+            name, total=self.total or 1, done=0, failed=0, running=0, n=self.n
+        )
+
+    def _update(self) -> None:
+        if self.progress is None:
+            return
+        self.progress.update(
+            self.task,
+            completed=self.finished_sim + sum(self.sim.values()),
+            done=self.done,
+            failed=self.failed,
+            running=len(self.sim),
+        )
+
+    def started(self, task, worker) -> None:
+        self.sim[task.spec.run_id] = 0.0
+        self._update()
+
+    def step(self, run_id: str, sim_time: float) -> None:
+        if run_id in self.sim:
+            self.sim[run_id] = sim_time
+            self._update()
+
+    def finished(self, task, result: dict) -> None:
+        self.sim.pop(task.spec.run_id, None)
+        self.finished_sim += task.spec.duration
+        if result.get("status") == "completed":
+            self.done += 1
+        else:
+            self.failed += 1
+        self._update()
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+# -- the command --------------------------------------------------------------------------
+
+
+def _progress_bar(name: str):
+    def make(tasks, skipped: int) -> _Bar:
+        return _Bar(make_console(), name, tasks, skipped)
+
+    return make
+
+
+def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.toml", help="the campaign file (see README, Campaigns)")
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="runs at once (default: the file's workers, else the CPU count; "
+        "with --address: the cluster's CPUs)",
+    )
+    p.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="local: a process pool on this machine (default); ray: Ray tasks "
+        "(pip install 'risknet[ray]')",
+    )
+    p.add_argument(
+        "--out", default=None, help=f"dataset root (default: the file's out, else {DEFAULT_OUT})"
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="RAY_ADDRESS",
+        help="a Ray cluster to run on, e.g. auto or HOST:6379 (with --engine ray; "
+        "default: a local Ray instance)",
+    )
+    p.add_argument("--force", action="store_true", help="redo every run, completed or not")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and what would run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _params_label(run, defaults: Mapping) -> str:
+    changed = {k: v for k, v in run.params.items() if defaults.get(k) != v}
+    return ", ".join(f"{k}={v}" for k, v in changed.items()) or "defaults"
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    import sumo_scenarios
+    from bridge.campaign.runner import default_workers, plan, run_campaign
+    from bridge.campaign.spec import CampaignError, load_campaign
+    from bridge.campaign.workers import ray_available
+
+    if args.address and args.engine != "ray":
+        raise UserError("--address is for --engine ray")
+    try:
+        campaign = load_campaign(args.file)
+    except CampaignError as exc:
+        raise UserError(str(exc)) from None
+    root = Path(args.out or campaign.out or DEFAULT_OUT)
+    out = make_console(sys.stdout)
+    if args.dry_run:
+        todo, skipped = plan(campaign, root, args.force) if root.is_dir() else (campaign.runs, [])
+        todo_ids = {r.run_id for r in todo}
+        from rich.table import Table
+
+        title = f"campaign {campaign.name}: {len(campaign.runs)} runs"
+        table = Table(title=title, title_justify="left")
+        for col in ("run", "scenario", "params", "events", "seed", "sim s", "action"):
+            table.add_column(col)
+        for run in campaign.runs:
+            defaults = sumo_scenarios.resolve_params(run.scenario, {})
+            table.add_row(
+                run.run_id,
+                run.scenario,
+                _params_label(run, defaults),
+                run.events_label,
+                str(run.seed),
+                f"{run.duration:g}",
+                "run" if run.run_id in todo_ids else "skip (completed)",
+            )
+        out.print(table)
+        out.print(f"{len(todo)} to run, {len(skipped)} already completed in {root}")
+        return 0
+    check_writable_dir(root)
+    if args.engine == "ray" and not ray_available():
+        raise UserError("--engine ray needs Ray: pip install 'risknet[ray]' (or pip install ray)")
+    todo, skipped = plan(campaign, root, args.force) if root.is_dir() else (campaign.runs, [])
+    where = "local" if args.engine == "local" else f"Ray at {args.address or 'a local instance'}"
+    workers = args.workers or campaign.workers
+    if workers is None and not args.address:
+        workers = default_workers()
+    if not todo:
+        doing = "nothing to run"
+    elif workers:
+        n = min(workers, len(todo))
+        doing = f"{len(todo)} to run on {n} worker{'s' if n > 1 else ''} ({where})"
+    else:
+        doing = f"{len(todo)} to run on the cluster's CPUs ({where})"
+    out.print(
+        f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(skipped)} already completed, "
+        f"{doing} -> {root}"
+    )
+    try:
+        result = run_campaign(
+            campaign,
+            root,
+            workers=args.workers,
+            engine=args.engine,
+            address=args.address,
+            force=args.force,
+            progress=None if args.no_progress else _progress_bar(campaign.name),
+        )
+    except CampaignError as exc:
+        raise UserError(str(exc)) from None
+    print_summary(out, result)
+    return 1 if result.failed else 0
+
+
+def print_summary(console, result) -> None:
+    from rich.table import Table
+
+    from bridge.campaign.spec import CONFLICT_TTC_S
+
+    c = result.campaign
+    t = result.totals()
+    failed = result.failed
+    plural = "" if result.workers == 1 else "s"
+    console.print(
+        f"campaign {c.name}: {len(c.runs)} runs, {len(result.completed)} completed, "
+        f"{len(failed)} failed or unfinished; this time ran {len(result.ran)}, skipped "
+        f"{len(result.skipped)} already completed; {result.wall_s:.1f} s wall "
+        f"({result.engine}, {result.workers or 'cluster'} worker{plural})"
+    )
+    console.print(
+        f"completed runs: simulated {t['sim_time_s']:,.0f} s, agent-steps "
+        f"{t['agent_steps']:,}, pairs scored {t['pairs_scored']:,}, SUMO collisions "
+        f"{t['collisions']:,}"
+    )
+    if result.events:
+        table = Table(title="Per event kind (completed runs)", title_justify="left")
+        for col in (
+            "event",
+            "runs",
+            "fired",
+            f"conflicts (TTC<{CONFLICT_TTC_S:g}s or contact)",
+            "actor-target collisions",
+            "all collisions in runs",
+        ):
+            table.add_column(col)
+        for kind, s in result.events.items():
+            none = kind == "(none)"
+            table.add_row(
+                kind,
+                str(s["runs"]),
+                "-" if none else str(s["fired"]),
+                "-" if none else str(s["conflicts"]),
+                "-" if none else str(s["event_collisions"]),
+                str(s["collisions"]),
+            )
+        console.print(table)
+    if failed:
+        console.print("Failed or unfinished runs (rerun the same command to redo them):")
+        for run_id in failed:
+            row = result.rows.get(run_id) or {}
+            console.print(f"  {run_id}: {row.get('status', 'missing')}: {row.get('error') or ''}")
+    root = result.root
+    console.print(f"Data: {root}  (runs.parquet, agents/, pairs/, collisions/, events/)")
+    console.print(
+        'Query it: duckdb -c "SELECT run_id, scenario, events, status, collisions FROM '
+        f"read_parquet('{root}/runs.parquet') WHERE campaign = '{c.name}'\""
+    )

@@ -1,0 +1,261 @@
+"""Alert rules on pair measures, and the tracker that raises and clears them per pair."""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from bridge.live.options import (
+    DEFAULT_ALERTS,
+    ZenohConfigError,
+)
+from bridge.store.tables import (
+    Vocabulary,
+)
+from risknet.frame import KIND_LABELS, PairScores
+
+if TYPE_CHECKING:
+    pass
+
+
+_RULE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([^:\s]+)\s*(?::\s*(\S+))?\s*$")
+
+
+@dataclass(frozen=True)
+class AlertRule:
+    """Raise when ``column`` crosses ``threshold``; clear when it is back past ``clear``.
+
+    ``higher_is_riskier``: raise at ``value >= threshold`` and clear at
+    ``value < clear`` (clear <= threshold), else raise at ``value <=
+    threshold`` and clear at ``value > clear`` (clear >= threshold).
+    """
+
+    column: str
+    threshold: float
+    clear: float
+    higher_is_riskier: bool
+
+    @classmethod
+    def parse(cls, text: str, columns: Iterable[str] | None = None) -> AlertRule:
+        """``MEASURE>LEVEL[:CLEAR]`` or ``MEASURE<LEVEL[:CLEAR]``, e.g. ``field>20000:10000``.
+
+        Without ``CLEAR`` the alert clears at half the level (``>``) or at
+        1.5 times it (``<``).
+        """
+        from risknet.measures import COLUMNS
+
+        match = _RULE.match(text)
+        if not match:
+            raise ZenohConfigError(
+                f"--alert {text!r}: expected MEASURE>LEVEL[:CLEAR] or MEASURE<LEVEL[:CLEAR]"
+            )
+        name, op, level, clear = match.groups()
+        known = list(COLUMNS if columns is None else columns)
+        if name not in known:
+            raise ZenohConfigError(f"--alert {text!r}: unknown measure {name!r}; known: {known}")
+        try:
+            threshold = float(level)
+            clear_value = float(clear) if clear is not None else None
+        except ValueError:
+            raise ZenohConfigError(f"--alert {text!r}: levels must be numbers") from None
+        higher = op.startswith(">")
+        if clear_value is None:
+            clear_value = threshold * 0.5 if higher else threshold * 1.5
+        if not (math.isfinite(threshold) and math.isfinite(clear_value)):
+            raise ZenohConfigError(f"--alert {text!r}: levels must be finite")
+        if (higher and clear_value > threshold) or (not higher and clear_value < threshold):
+            raise ZenohConfigError(
+                f"--alert {text!r}: the clear level must be on the safe side of the alert level"
+            )
+        return cls(name, threshold, clear_value, higher)
+
+    def describe(self) -> str:
+        op = ">" if self.higher_is_riskier else "<"
+        return f"{self.column}{op}{self.threshold:g}:{self.clear:g}"
+
+
+def default_alert_rules(columns: Iterable[str] | None = None) -> list[AlertRule]:
+    from risknet.measures import COLUMNS
+
+    known = set(COLUMNS if columns is None else columns)
+    return [
+        AlertRule.parse(text, columns=known)
+        for text in DEFAULT_ALERTS
+        if _RULE.match(text).group(1) in known
+    ]
+
+
+@dataclass
+class _Active:
+    alert_id: int
+    since_step: int
+    since_time: float
+    peak: float
+    value: float
+    ego_id: str
+    other_id: str
+
+
+def _member(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """``np.isin`` for the short key arrays of one step: a set lookup per value, about
+    10x cheaper here than isin's sort-based general case (measured 108 us a call)."""
+    members = set(pool.tolist())
+    return np.fromiter((v in members for v in values.tolist()), dtype=bool, count=values.size)
+
+
+class AlertTracker:
+    """Hysteresis per unordered pair and rule: one conflict is one ``raised`` and one ``cleared``.
+
+    Per step the work is vectorised over the pairs (one comparison per rule,
+    then set operations on integer pair keys); Python touches only the alerts
+    that change (raised or cleared) and the ones active. A rule keeps at most
+    ``max_active`` alerts open; further crossings are counted as suppressed.
+    """
+
+    def __init__(self, rules: Sequence[AlertRule], run_id: str, max_active: int = 1000) -> None:
+        self.rules = list(rules)
+        self.run_id = run_id
+        self.max_active = max_active
+        self.active: dict[str, dict[int, _Active]] = {r.column: {} for r in self.rules}
+        self._ids = Vocabulary()  # stable codes of the agent ids (pair keys are built from them)
+        self._next_id = 1
+        self.raised = 0
+        self.cleared = 0
+        self.suppressed = 0
+
+    @property
+    def open_alerts(self) -> int:
+        return sum(len(a) for a in self.active.values())
+
+    def update(self, scores: PairScores) -> list[dict]:
+        frame, pairs = scores.frame, scores.pairs
+        messages: list[dict] = []
+        present: set | None = None
+        for rule in self.rules:
+            values = scores.measures.get(rule.column)
+            active = self.active[rule.column]
+            if values is None:
+                continue
+            higher = rule.higher_is_riskier
+            hot = values >= rule.clear if higher else values <= rule.clear
+            rows = np.flatnonzero(hot)
+            if rows.size == 0 and not active:
+                continue
+            ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
+            cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
+            keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
+            hot_values = values[rows]
+            # One row per unordered pair: the riskier of its two orders.
+            order = np.lexsort((-hot_values if higher else hot_values, keys))
+            sorted_keys = keys[order]
+            first = np.ones(sorted_keys.size, dtype=bool)
+            first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+            pick = order[first]
+            keys, rows, hot_values = keys[pick], rows[pick], hot_values[pick]
+            if active:
+                open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
+                still = _member(open_keys, keys)
+                for k in open_keys[~still].tolist():
+                    if present is None:
+                        present = set(frame.agent_id.tolist())
+                    messages.append(self._cleared(rule, active.pop(k), frame, present, k))
+                is_open = _member(keys, open_keys[still])
+                for k, value in zip(
+                    keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True
+                ):
+                    state = active[k]
+                    state.value = value
+                    if (value > state.peak) if higher else (value < state.peak):
+                        state.peak = value
+                new = ~is_open
+            else:
+                new = np.ones(keys.size, dtype=bool)
+            past = hot_values >= rule.threshold if higher else hot_values <= rule.threshold
+            new &= past
+            candidates = np.flatnonzero(new)
+            room = self.max_active - len(active)
+            if candidates.size > room:
+                self.suppressed += candidates.size - max(room, 0)
+                candidates = candidates[
+                    np.argsort(-hot_values[candidates] if higher else hot_values[candidates])
+                ][: max(room, 0)]
+            for idx in candidates.tolist():
+                row, value = int(rows[idx]), float(hot_values[idx])
+                i, j = int(pairs.i[row]), int(pairs.j[row])
+                state = _Active(
+                    self._next_id,
+                    frame.step,
+                    frame.time,
+                    value,
+                    value,
+                    str(frame.agent_id[i]),
+                    str(frame.agent_id[j]),
+                )
+                self._next_id += 1
+                active[int(keys[idx])] = state
+                self.raised += 1
+                messages.append(self._raised(rule, state, frame, scores, row))
+        return messages
+
+    def _base(self, event: str, rule: AlertRule, state: _Active, frame) -> dict:
+        return {
+            "run_id": self.run_id,
+            "event": event,
+            "alert_id": state.alert_id,
+            "measure": rule.column,
+            "rule": rule.describe(),
+            "threshold": rule.threshold,
+            "clear_at": rule.clear,
+            "step": frame.step,
+            "time": round(frame.time, 6),
+            "ego_id": state.ego_id,
+            "other_id": state.other_id,
+        }
+
+    def _raised(self, rule, state, frame, scores, row) -> dict:
+        pairs = scores.pairs
+        i, j = int(pairs.i[row]), int(pairs.j[row])
+        message = self._base("raised", rule, state, frame)
+        message["value"] = _finite(state.value)
+        message["ego_kind"] = KIND_LABELS[int(frame.kind[i])]
+        message["other_kind"] = KIND_LABELS[int(frame.kind[j])]
+        for name in ("distance",):
+            if name in scores.measures:
+                message[name] = _finite(float(scores.measures[name][row]))
+        return message
+
+    def _cleared(self, rule, state, frame, present, pair_key, reason: str | None = None) -> dict:
+        self.cleared += 1
+        if reason is None:
+            lo, hi = self._ids.word(pair_key >> 32), self._ids.word(pair_key & 0xFFFFFFFF)
+            reason = "below" if lo in present and hi in present else "gone"
+        message = self._base("cleared", rule, state, frame)
+        message.update(
+            reason=reason,
+            peak=_finite(state.peak),
+            last_value=_finite(state.value),
+            since_step=state.since_step,
+            since_time=round(state.since_time, 6),
+            duration_s=round(frame.time - state.since_time, 6),
+        )
+        return message
+
+    def finish(self, frame) -> list[dict]:
+        """Clear every alert still open when the run ends."""
+        out = []
+        for rule in self.rules:
+            active = self.active[rule.column]
+            for k, state in list(active.items()):
+                out.append(self._cleared(rule, state, frame, None, k, "run ended"))
+            active.clear()
+        return out
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no NaN or infinity: they become null."""
+    return value if math.isfinite(value) else None

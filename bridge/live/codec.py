@@ -1,0 +1,70 @@
+"""Steps as Arrow tables for the live topics, and the Arrow IPC stream codec."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+import pyarrow as pa
+
+from bridge.store.tables import (
+    AGENTS_SCHEMA,
+    KIND_DICTIONARY,
+    agents_columns,
+    build_table,
+    coded_pairs_columns,
+)
+from risknet.frame import PairScores
+
+
+def column_metadata(names: Iterable[str]) -> dict[str, dict]:
+    """Unit and direction of each registered measure column, for the schema metadata."""
+    from risknet.measures import COLUMNS
+
+    return {
+        name: {
+            "unit": COLUMNS[name].unit,
+            "higher_is_riskier": COLUMNS[name].higher_is_riskier,
+            "description": COLUMNS[name].description,
+        }
+        for name in names
+        if name in COLUMNS
+    }
+
+
+def pairs_arrow(scores: PairScores, schema: pa.Schema) -> pa.Table:
+    """The step's pairs as an Arrow table of ``schema`` (the Parquet schema), equal to
+    ``build_table([pairs_columns(scores)], schema)``, built as the Parquet sink builds
+    it: ids and kinds as integer codes into dictionaries, no per-pair strings."""
+    # A frame's ids are unique: the codes are its row numbers, the dictionary its ids.
+    ids = pa.array(scores.frame.agent_id, type=pa.string())
+    columns = coded_pairs_columns(scores)
+    dictionaries = {"ego_id": ids, "other_id": ids}
+    dictionaries.update(ego_kind=KIND_DICTIONARY, other_kind=KIND_DICTIONARY)
+    return build_table([columns], schema, dictionaries)
+
+
+def agents_arrow(scores: PairScores, schema: pa.Schema = AGENTS_SCHEMA) -> pa.Table:
+    """The step's agents as an Arrow table of ``schema`` (the Parquet schema), equal to
+    ``build_table([agents_columns(scores)], schema)``: ids and kinds as codes, lanes
+    and leaders dictionary-encoded by Arrow."""
+    frame = scores.frame
+    ids = pa.array(frame.agent_id, type=pa.string())
+    columns = agents_columns(scores, strings=False)
+    columns.update(agent_id=np.arange(frame.n, dtype=np.int32), kind=frame.kind.astype(np.int32))
+    columns.update(lane=frame.lane, leader_id=frame.leader_id)
+    return build_table([columns], schema, {"agent_id": ids, "kind": KIND_DICTIONARY})
+
+
+def encode_ipc(table: pa.Table, metadata: dict[str, str] | None = None) -> bytes:
+    """One Arrow IPC stream (schema + one record batch) as bytes."""
+    if metadata:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def decode_ipc(payload: bytes | memoryview) -> pa.Table:
+    return pa.ipc.open_stream(pa.py_buffer(payload)).read_all()

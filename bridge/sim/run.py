@@ -1,0 +1,450 @@
+"""One headless run: build the scenario, step SUMO, score every step, feed the sinks.
+
+The step loop is the one place where work between steps happens: ``hooks``
+run before every step (event injectors today; external commands and
+forecasts later) and every sink receives every step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import secrets
+import shutil
+import time as wallclock
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+import sumo_scenarios
+from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
+from bridge.sim.finisher import StepFinisher
+from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
+from bridge.sim.spec import RunSpec
+from bridge.store.layout import INPUTS_DIR
+from bridge.store.runs import RunRecord, upsert_run
+from bridge.store.sinks import ParquetSink, Sink
+from risknet.engine import score_frame
+from risknet.frame import AgentKind, PairScores
+
+
+class StepHook(Protocol):
+    """Work between steps (event injectors, later external commands and forecasts).
+
+    ``before_step`` may act on SUMO through ``session.sumo`` (the libsumo module;
+    removing a vehicle or person there also drops the session's subscription, which
+    libsumo needs, see ``bridge.sim.session._UnsubscribeOnRemove``).
+
+    ``lockstep`` (default True when a hook does not say): the hook needs each
+    step's scores (its ``after_step``) before the next ``before_step``, so steps are
+    scored on the stepping thread. A hook that does not act on SUMO sets it False
+    and the run scores on its second thread while SUMO steps (see ``execute_run``).
+    """
+
+    lockstep: bool
+
+    def before_step(self, session: SumoSession, step: int) -> None: ...
+
+    def after_step(self, state: StepState, scores: PairScores) -> None: ...
+
+    def close(self, status: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a sink or hook factory gets to know about the run it serves."""
+
+    run_id: str
+    spec: RunSpec
+    params: dict  # resolved scenario parameters
+    built: sumo_scenarios.BuiltScenario
+    root: Path
+
+
+SinkFactory = Callable[[RunContext], Sink]
+HookFactory = Callable[[RunContext], StepHook]
+
+
+@dataclass
+class TopPair:
+    field: float
+    time: float
+    ego_id: str
+    other_id: str
+    ego_kind: str
+    other_kind: str
+    distance: float
+    rel_speed: float
+
+
+@dataclass
+class RunSummary:
+    run_id: str
+    scenario: str
+    status: str
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    agents_by_kind: dict[str, int]
+    agent_steps: int
+    pairs_scored: int
+    collisions: int
+    max_agents_per_step: int
+    top_pairs: list[TopPair]
+    out: Path
+    # [s] wall time by phase: "sumo" (SUMO's step), "state" (its results read into a
+    # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
+    # summary's running figures), "finish" (after the last step: closing, encounters),
+    # "waiting for the finisher" (the stepping thread, when the second thread lagged)
+    phase_time_s: dict[str, float] = field(default_factory=dict)
+    # the phases that ran on the second thread, overlapping SUMO's steps (for most
+    # steps: ``background_steps`` of them; see bridge.sim.finisher for when it is used)
+    background_phases: tuple[str, ...] = ()
+    background_steps: int = 0
+
+    @property
+    def agents(self) -> int:
+        return sum(self.agents_by_kind.values())
+
+
+def new_run_id(scenario: str, seed: int) -> str:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+    return f"{scenario}-s{seed}-{stamp}-{secrets.token_hex(3)}"
+
+
+class _TopPairs:
+    """The highest-field encounters of a run, one entry per unordered pair (vectorised per step)."""
+
+    def __init__(self, keep: int = 10) -> None:
+        self.keep = keep
+        self.best: dict[tuple[str, str], TopPair] = {}
+
+    def update(self, scores) -> None:
+        values = scores.measures["field"]
+        if values.size == 0:
+            return
+        # Only pairs above the current k-th best can enter: usually none, so
+        # the per-pair bookkeeping below runs on a handful of rows at most.
+        if len(self.best) >= self.keep:
+            floor = sorted(t.field for t in self.best.values())[-self.keep]
+            candidates = np.flatnonzero(values > floor)
+        else:
+            candidates = np.arange(values.size)
+        if candidates.size == 0:
+            return
+        if candidates.size > 2 * self.keep:
+            top = np.argpartition(-values[candidates], 2 * self.keep - 1)[: 2 * self.keep]
+            candidates = candidates[top]
+        frame, pairs = scores.frame, scores.pairs
+        for idx in candidates[np.argsort(-values[candidates])]:
+            i, j = int(pairs.i[idx]), int(pairs.j[idx])
+            ego, other = str(frame.agent_id[i]), str(frame.agent_id[j])
+            key = (min(ego, other), max(ego, other))
+            value = float(values[idx])
+            if key in self.best and self.best[key].field >= value:
+                continue
+            self.best[key] = TopPair(
+                field=value,
+                time=frame.time,
+                ego_id=ego,
+                other_id=other,
+                ego_kind=AgentKind(int(frame.kind[i])).label,
+                other_kind=AgentKind(int(frame.kind[j])).label,
+                distance=float(scores.measures["distance"][idx]),
+                rel_speed=float(np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])),
+            )
+        if len(self.best) > 5 * self.keep:
+            self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].field)[: self.keep])
+
+    def result(self) -> list[TopPair]:
+        return sorted(self.best.values(), key=lambda t: -t.field)[: self.keep]
+
+
+class _Tally:
+    """The summary's running figures and the wall time by phase, updated once per step."""
+
+    def __init__(self, sinks: Sequence[Sink]) -> None:
+        self.steps = self.agent_steps = self.pairs_scored = self.collisions = 0
+        self.max_agents = 0
+        self.max_field = 0.0
+        self.top = _TopPairs()
+        self.phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
+        for sink in sinks:
+            self.phase.setdefault(type(sink).__name__, 0.0)
+
+    def record(self, state: StepState, scores: PairScores, sinks: Sequence[Sink]) -> None:
+        """Feed the sinks with one step, then count it."""
+        t0 = wallclock.perf_counter()
+        for sink in sinks:
+            sink.write(state, scores)
+            t1 = wallclock.perf_counter()
+            self.phase[type(sink).__name__] += t1 - t0
+            t0 = t1
+        self.top.update(scores)
+        self.steps += 1
+        self.agent_steps += state.frame.n
+        self.pairs_scored += scores.pairs.size
+        self.collisions += len(state.collisions)
+        self.max_agents = max(self.max_agents, state.frame.n)
+        if scores.pairs.size:
+            self.max_field = max(self.max_field, float(scores.measures["field"].max()))
+        self.phase["bookkeeping"] += wallclock.perf_counter() - t0
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return ""
+
+
+def first_record(spec: RunSpec, run_id: str, params: dict, events, status="running"):
+    """The row a run starts with in ``runs.parquet`` (what its spec says); also the row
+    a campaign writes for a run whose worker died before it could write its own."""
+    return RunRecord(
+        run_id=run_id,
+        scenario=spec.scenario,
+        params=json.dumps(params, sort_keys=True),
+        seed=spec.seed,
+        events=events_json(tuple(events)),
+        duration_s=spec.duration,
+        step_length_s=spec.step_length,
+        status=status,
+        started_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        sumo_args=" ".join(spec.sumo_args),
+        campaign=spec.campaign,
+    )
+
+
+def execute_run(
+    spec: RunSpec,
+    *,
+    hooks: Sequence[HookFactory] = (),
+    sinks: Sequence[SinkFactory] = (),
+    on_step: Callable[[float, int, int], None] | None = None,
+) -> RunSummary:
+    """Run one simulation to ``spec.duration`` and return its summary.
+
+    ``hooks`` and ``sinks`` are factories called with the :class:`RunContext`
+    once the scenario is built; the Parquet sink is always first.
+    ``on_step(sim_time, agents, pairs)`` is called after each step (progress).
+    The run's row in ``runs.parquet`` is kept up to date whatever happens.
+    """
+    run = _Run(spec, hooks, on_step)
+    run.start(sinks)
+    return run.loop()
+
+
+class _Run:
+    """One run from its prepared inputs to its final row: the state that the step
+    loop, the finishing of each step and the wrap-up share."""
+
+    def __init__(self, spec: RunSpec, hooks: Sequence[HookFactory], on_step) -> None:
+        self.spec = spec
+        self.on_step = on_step
+        self.params = sumo_scenarios.resolve_params(spec.scenario, spec.params)
+        # EventError before any write
+        events = resolve_events(spec.scenario, self.params, spec.events)
+        if not any(isinstance(h, EventHookFactory) for h in hooks):
+            hooks = [*hooks, event_hook(events)]  # writes the events table, empty without events
+        elif events:
+            raise ValueError("events given twice: in RunSpec.events and as an event hook")
+        self.hook_factories = hooks
+        self.run_id = spec.run_id or new_run_id(spec.scenario, spec.seed)
+        self.root = Path(spec.out)
+        self.inputs = self.root / INPUTS_DIR / self.run_id
+        self.inputs.mkdir(parents=True, exist_ok=True)
+        self.built = sumo_scenarios.build(
+            spec.scenario, self.params, spec.seed, spec.duration, self.inputs
+        )
+        self.started = wallclock.perf_counter()
+        self.record = first_record(spec, self.run_id, self.params, events)
+        self.record.net_hash = self.built.net_hash
+        self.record.engine_config = json.dumps(spec.engine.to_dict(), sort_keys=True)
+        self.record.sumo_version = _version("eclipse-sumo")
+        self.record.risknet_version = _version("risknet")
+        self.status, self.error = "failed", None
+
+    def start(self, sink_factories: Sequence[SinkFactory]) -> None:
+        """Start SUMO, then the sinks and hooks; the run's first row is written last."""
+        spec, built = self.spec, self.built
+        command = build_sumo_command(
+            net_file=str(built.net_file),
+            route_files=tuple(str(p) for p in built.route_files),
+            additional_files=tuple(str(p) for p in built.additional_files),
+            scenario_options=tuple(built.sumo_options),
+            step_length=spec.step_length,
+            seed=spec.seed,
+            duration=spec.duration,
+            extra_args=spec.sumo_args,
+        )
+        self.session = SumoSession(
+            command, log_path=self.inputs / "sumo.log", release_gil=spec.release_gil
+        )
+        try:
+            self.session.start()
+        except SumoError:
+            # A refused start leaves nothing behind: no inputs, no empty folders.
+            shutil.rmtree(self.inputs, ignore_errors=True)
+            for folder in (self.root / INPUTS_DIR, self.root):
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
+        context = RunContext(
+            run_id=self.run_id, spec=spec, params=self.params, built=built, root=self.root
+        )
+        self.sinks: list[Sink] = []
+        self.hooks: list[StepHook] = []
+        try:
+            self.parquet = ParquetSink(
+                self.root, spec.scenario, self.run_id, spec.step_length, spec.flush_steps
+            )
+            self.sinks.append(self.parquet)
+            self.sinks.extend(factory(context) for factory in sink_factories)
+            self.hooks.extend(factory(context) for factory in self.hook_factories)
+        except BaseException:
+            for sink in self.sinks:
+                sink.close("failed")
+            self.session.close()
+            raise
+        upsert_run(self.root, self.record)
+        self.tally = _Tally(self.sinks)
+        # With SUMO's step off the GIL, a second thread finishes each step (scores it
+        # unless a hook needs the scores before the next step, then the sinks and the
+        # tally) while SUMO computes the next one. Results are the same either way.
+        self.lockstep = any(getattr(hook, "lockstep", True) for hook in self.hooks)
+        self.finisher = StepFinisher(self._finish_step, background=self.session.releases_gil)
+        self.session.on_fatal.append(self._on_sumo_failure)
+
+    def _score(self, state: StepState) -> tuple[StepState, PairScores]:
+        t0 = wallclock.perf_counter()
+        scores = score_frame(state.frame, self.spec.engine)
+        t1 = wallclock.perf_counter()
+        for hook in self.hooks:
+            # a hook may hand back the state with its collisions annotated (events)
+            state = hook.after_step(state, scores) or state
+        self.tally.phase["engine"] += t1 - t0
+        self.tally.phase["hooks"] += wallclock.perf_counter() - t1
+        return state, scores
+
+    def _finish_step(self, state: StepState, scores: PairScores | None) -> None:
+        if scores is None:
+            state, scores = self._score(state)
+        self.tally.record(state, scores, self.sinks)
+        if self.on_step is not None:
+            self.on_step(state.frame.time, state.frame.n, scores.pairs.size)
+
+    def _on_sumo_failure(self, message: str) -> None:
+        # SUMO failed inside a GIL-free step: the process exits after this, so the
+        # run is wrapped up here, as the ``finally`` of ``loop`` would (bridge.sim.nogil_step).
+        self.status, self.error = "failed", f"SumoError: {message}"
+        self.finisher.close(raise_error=False)
+        self._wrap_up()
+
+    def loop(self) -> RunSummary:
+        """Step to the spec's duration; wrap up whatever happens."""
+        session, finisher = self.session, self.finisher
+        try:
+            step = 0
+            while session.time + 0.5 * session.step_length < self.spec.duration:
+                for hook in self.hooks:
+                    hook.before_step(session, step)
+                state = session.step()
+                step += 1
+                done = self._score(state) if self.lockstep else (state, None)
+                finisher.submit(*done, session.last_sumo_cpu_s)
+            finisher.close()
+            self.status = "completed"
+        except KeyboardInterrupt:
+            self.status, self.error = "interrupted", "interrupted by the user"
+            raise
+        except BaseException as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            finisher.close(raise_error=False)
+            session.close()
+            by_kind = self._wrap_up()
+        return self._summary(by_kind)
+
+    def _wrap_up(self) -> dict[str, int]:
+        """Close everything, write the run's final row (from either exit path); the
+        agents that departed, by kind."""
+        session, tally, record = self.session, self.tally, self.record
+        sim_time = session.last_time
+        t1 = wallclock.perf_counter()
+        for hook in self.hooks:
+            hook.close(self.status)
+        for sink in self.sinks:
+            sink.close(self.status)
+        if self.status == "completed":
+            # PET needs whole trajectories: computed once the run's agents are on disk.
+            record.encounters = self.parquet.write_encounters()
+        tally.phase["finish"] = wallclock.perf_counter() - t1
+        tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
+        if session.releases_gil:
+            tally.phase["waiting for the finisher"] = self.finisher.wait_s
+        by_kind = {
+            k.label: session.departed_by_kind[int(k)]
+            for k in AgentKind
+            if session.departed_by_kind[int(k)]
+        }
+        record.status = self.status
+        record.error = self.error
+        record.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
+        record.wall_time_s = wallclock.perf_counter() - self.started
+        record.sim_time_s = sim_time
+        record.steps = tally.steps
+        record.agents = sum(by_kind.values())
+        record.agents_by_kind = json.dumps(by_kind, sort_keys=True)
+        record.agent_steps = tally.agent_steps
+        record.pairs_scored = tally.pairs_scored
+        record.collisions = tally.collisions
+        record.teleports = session.teleports
+        record.max_field = tally.max_field
+        upsert_run(self.root, record)
+        return by_kind
+
+    def _summary(self, by_kind: dict[str, int]) -> RunSummary:
+        tally, finisher = self.tally, self.finisher
+        background = (
+            *(() if self.lockstep else ("engine", "hooks")),
+            *(type(sink).__name__ for sink in self.sinks),
+            "bookkeeping",
+        )
+        return RunSummary(
+            run_id=self.run_id,
+            scenario=self.spec.scenario,
+            status=self.status,
+            steps=tally.steps,
+            sim_time_s=self.record.sim_time_s,
+            wall_time_s=self.record.wall_time_s,
+            agents_by_kind=by_kind,
+            agent_steps=tally.agent_steps,
+            pairs_scored=tally.pairs_scored,
+            collisions=tally.collisions,
+            max_agents_per_step=tally.max_agents,
+            top_pairs=tally.top.result(),
+            out=self.root,
+            phase_time_s=tally.phase,
+            background_phases=background if 2 * finisher.background_steps > tally.steps else (),
+            background_steps=finisher.background_steps,
+        )
+
+
+__all__ = [
+    "HookFactory",
+    "RunContext",
+    "RunSpec",
+    "RunSummary",
+    "SinkFactory",
+    "StepHook",
+    "TopPair",
+    "execute_run",
+    "new_run_id",
+]

@@ -1,0 +1,78 @@
+"""Every setting of one run, typed, with its defaults written once.
+
+Light on purpose (the engine's and the scenarios' modules are imported only when
+a spec is made), so that the command line can build its parser from these
+defaults without loading the simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from bridge.store.layout import DEFAULT_FLUSH_STEPS
+
+if TYPE_CHECKING:
+    from risknet.config import EngineConfig
+
+
+def _default_engine() -> EngineConfig:
+    from risknet.config import EngineConfig
+
+    return EngineConfig()
+
+
+DEFAULT_OUT = "risknet-data"
+DEFAULT_DURATION_S = 60.0
+DEFAULT_STEP_LENGTH_S = 0.1
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Every setting of one run; the command line and campaign files fill it in."""
+
+    scenario: str
+    params: dict = field(default_factory=dict)
+    seed: int = 1
+    duration: float = DEFAULT_DURATION_S  # [s] simulated, at most sumo_scenarios.MAX_DURATION_S
+    step_length: float = DEFAULT_STEP_LENGTH_S  # [s]
+    out: Path = Path(DEFAULT_OUT)
+    sumo_args: tuple[str, ...] = ()
+    engine: EngineConfig = field(default_factory=_default_engine)
+    run_id: str | None = None
+    # injected long-tail events (bridge.events: EventSpec or "KIND:p=v" strings)
+    events: tuple = ()
+    campaign: str | None = None  # the campaign this run belongs to (bridge.campaign)
+    # steps per Parquet row group; a killed run loses at most one part file (4 groups)
+    flush_steps: int = DEFAULT_FLUSH_STEPS
+    # SUMO's step without the GIL where libsumo allows it (bridge.sim.nogil_step);
+    # False: the SWIG wrapper's call, which holds the GIL (and raises SumoError in
+    # this process instead of ending it when SUMO fails inside a step)
+    release_gil: bool = True
+
+    def __post_init__(self) -> None:
+        import sumo_scenarios
+
+        try:
+            sumo_scenarios.check_duration(self.duration)
+        except sumo_scenarios.ScenarioError as exc:
+            raise ValueError(str(exc)) from None
+        if not (math.isfinite(self.step_length) and 0 < self.step_length <= 10):
+            raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if isinstance(self.flush_steps, bool) or not (
+            isinstance(self.flush_steps, int) and self.flush_steps > 0
+        ):
+            raise ValueError(f"flush_steps must be a positive integer, got {self.flush_steps!r}")
+
+
+__all__ = [
+    "DEFAULT_DURATION_S",
+    "DEFAULT_FLUSH_STEPS",
+    "DEFAULT_OUT",
+    "DEFAULT_STEP_LENGTH_S",
+    "RunSpec",
+]

@@ -1,0 +1,488 @@
+"""Encounters: per pair of agents, the stretch of time they interact, with PET.
+
+Encounters are grouped while the run steps (``EncounterTracker``, fed by the
+Parquet sink with the step's coded pairs: a few sorted-array operations per
+step, no read-back of the pairs table). Post-encroachment time is a property
+of an encounter, not of a step, so it is computed once the run's agents are
+on disk (``post_encroachment_times``, one compiled pass over a grid of the
+trajectories). Both go into their own table::
+
+    ROOT/encounters/scenario=S/run=R/part-00000.parquet
+
+An *encounter* is an unordered pair of agents scored in consecutive steps;
+a pause of more than ``EncounterParams.gap_s`` without being scored starts a
+new one. Per encounter: start and end time, steps, and the extremes of the
+step measures over both orders of the pair (minimum distance, TTC, 2-D TTC
+and RSS margins, maximum field and DRAC).
+
+``pet`` [s] is measured on the sampled trajectories: the smallest time
+difference |t_a - t_b| between a position of agent a and a position of agent
+b whose centres lie within half the sum of the two widths, i.e. the two
+footprints touch the same spot of road at times t_a and t_b. Only time
+differences up to ``pet_max_s`` count (larger ones are no conflict), and only
+around the encounter (its window widened by ``pet_max_s``). NaN where the two
+paths never touch; 0 where the agents occupy the same spot at the same time
+(a collision). The resolution is the step length.
+
+``find_encounters`` and ``post_encroachment_times_reference`` (a KD-tree over
+(x, y, scaled time) and a pandas join) compute the same from stored tables;
+they are the definition the tests hold the fast path to, and
+``write_encounters`` recomputes a stored run's table with them. The run-time
+path exists because that read-back is slow at the end of a run: about 20x the
+run-time path's cost on a 380-vehicle highway run (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from numba import njit
+
+from bridge.store.layout import partition_dir, write_parquet_atomic
+from risknet.frame import KIND_LABELS
+
+ENCOUNTERS_SCHEMA = pa.schema(
+    [
+        ("encounter_id", pa.int32()),
+        ("agent_a", pa.string()),
+        ("agent_b", pa.string()),
+        ("kind_a", pa.string()),
+        ("kind_b", pa.string()),
+        ("start_time", pa.float64()),
+        ("end_time", pa.float64()),
+        ("steps", pa.int32()),
+        ("min_distance", pa.float32()),
+        ("min_ttc", pa.float32()),
+        ("min_ttc_2d", pa.float32()),
+        ("max_field", pa.float32()),
+        ("max_drac", pa.float32()),
+        ("min_rss_lon_margin", pa.float32()),
+        ("min_rss_lat_margin", pa.float32()),
+        ("pet", pa.float32()),
+    ]
+)
+
+_PAIR_COLUMNS = ["step", "time", "ego_id", "other_id", "ego_kind", "other_kind", "distance",
+                 "ttc", "ttc_2d", "field", "drac", "rss_lon_margin", "rss_lat_margin"]  # fmt: skip
+# the extremes an encounter keeps of each step measure (both groupers use these)
+_MIN_COLUMNS = ("distance", "ttc", "ttc_2d", "rss_lon_margin", "rss_lat_margin")
+_MAX_COLUMNS = ("field", "drac")
+_AGG_NAMES = {"distance": "min_distance", "ttc": "min_ttc", "ttc_2d": "min_ttc_2d",
+              "rss_lon_margin": "min_rss_lon_margin", "rss_lat_margin": "min_rss_lat_margin",
+              "field": "max_field", "drac": "max_drac"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class EncounterParams:
+    gap_s: float = 2.0
+    """[s] a pair not scored for longer than this starts a new encounter."""
+    pet_max_s: float = 10.0
+    """[s] largest post-encroachment time that counts as a conflict."""
+
+
+def _read(root: Path, table: str, scenario: str, run_id: str, columns: list[str]) -> pa.Table:
+    folder = partition_dir(root, table, scenario, run_id)
+    files = sorted(folder.glob("part-*.parquet"))
+    if not files:
+        return pa.schema([]).empty_table()
+    return pa.concat_tables(pq.read_table(f, columns=columns) for f in files).unify_dictionaries()
+
+
+def _codes(column: pa.ChunkedArray, vocabulary: np.ndarray) -> np.ndarray:
+    """Integer codes into ``vocabulary`` of a (dictionary-encoded) string column."""
+    column = column.combine_chunks()
+    if not pa.types.is_dictionary(column.type):
+        column = column.dictionary_encode()
+    words = column.dictionary.to_numpy(zero_copy_only=False).astype(str)
+    mapping = pd.Index(vocabulary).get_indexer(words)
+    if (mapping < 0).any():
+        raise ValueError(f"ids missing from the vocabulary: {words[mapping < 0][:3].tolist()}")
+    return mapping[column.indices.to_numpy(zero_copy_only=False)].astype(np.int64)
+
+
+def _words(column: pa.ChunkedArray) -> np.ndarray:
+    column = column.combine_chunks()
+    if pa.types.is_dictionary(column.type):
+        column = column.dictionary
+    return np.unique(column.to_numpy(zero_copy_only=False).astype(str))
+
+
+def _floats(table: pa.Table, name: str) -> np.ndarray:
+    return table.column(name).to_numpy().astype(np.float64)
+
+
+def find_encounters(
+    pairs: pa.Table, vocabulary: np.ndarray, step_length: float, p: EncounterParams
+) -> pd.DataFrame:
+    """Group scored pairs (both orders) into encounters of unordered agent pairs."""
+    if pairs.num_rows == 0:
+        return pd.DataFrame({name: [] for name in ENCOUNTERS_SCHEMA.names if name != "pet"})
+    ego = _codes(pairs.column("ego_id"), vocabulary)
+    other = _codes(pairs.column("other_id"), vocabulary)
+    kinds = np.array(KIND_LABELS)
+    ego_kind = _codes(pairs.column("ego_kind"), kinds)
+    other_kind = _codes(pairs.column("other_kind"), kinds)
+    a, b = np.minimum(ego, other), np.maximum(ego, other)
+    kind_a = np.where(ego <= other, ego_kind, other_kind)
+    kind_b = np.where(ego <= other, other_kind, ego_kind)
+    time = _floats(pairs, "time")
+    step = pairs.column("step").to_numpy()
+    order = np.lexsort((time, b, a))
+    a, b, time, step = a[order], b[order], time[order], step[order]
+    same_pair = (a[1:] == a[:-1]) & (b[1:] == b[:-1])
+    close = np.diff(time) <= p.gap_s + 0.5 * step_length
+    starts = np.flatnonzero(np.concatenate([[True], ~(same_pair & close)]))
+    new_step = np.concatenate([[True], (step[1:] != step[:-1]) | ~same_pair])
+
+    def reduce(name: str, ufunc) -> np.ndarray:
+        return ufunc.reduceat(_floats(pairs, name)[order], starts)
+
+    return pd.DataFrame({
+        "encounter_id": np.arange(starts.size, dtype=np.int32),
+        "agent_a": vocabulary[a[starts]],
+        "agent_b": vocabulary[b[starts]],
+        "kind_a": kinds[kind_a[order][starts]],
+        "kind_b": kinds[kind_b[order][starts]],
+        "start_time": time[starts],
+        "end_time": np.maximum.reduceat(time, starts),
+        "steps": np.add.reduceat(new_step.astype(np.int64), starts).astype(np.int32),
+        **{_AGG_NAMES[c]: reduce(c, np.fmin) for c in _MIN_COLUMNS},
+        **{_AGG_NAMES[c]: reduce(c, np.fmax) for c in _MAX_COLUMNS},
+        "_a": a[starts],
+        "_b": b[starts],
+    })  # fmt: skip
+
+
+def post_encroachment_times_reference(
+    agents: pa.Table, vocabulary: np.ndarray, encounters: pd.DataFrame, p: EncounterParams
+) -> np.ndarray:
+    """PET [s] per encounter row (NaN where the paths never touch within pet_max_s).
+
+    The reference: a KD-tree over (x, y, scaled time) and a pandas join; the
+    compiled ``post_encroachment_times`` must give the same values."""
+    from scipy.spatial import cKDTree
+
+    pet = np.full(len(encounters), np.nan)
+    if agents.num_rows == 0 or encounters.empty:
+        return pet
+    x, y = _floats(agents, "x"), _floats(agents, "y")
+    t, width = _floats(agents, "time"), _floats(agents, "width")
+    ids = _codes(agents.column("agent_id"), vocabulary)
+    reach = float(width.max())  # the largest half-sum of two widths
+    # Chebyshev distance on (x, y, t * scale): |dx|, |dy| <= reach and |dt| <= pet_max.
+    scale = reach / p.pet_max_s
+    tree = cKDTree(np.column_stack([x, y, t * scale]))
+    cand = tree.query_pairs(reach, p=np.inf, output_type="ndarray")
+    if cand.size == 0:
+        return pet
+    u, v = cand[:, 0], cand[:, 1]
+    keep = ids[u] != ids[v]
+    u, v = u[keep], v[keep]
+    touch = np.hypot(x[u] - x[v], y[u] - y[v]) <= 0.5 * (width[u] + width[v])
+    u, v = u[touch], v[touch]
+    if u.size == 0:
+        return pet
+    cands = pd.DataFrame({
+        "_a": np.minimum(ids[u], ids[v]),
+        "_b": np.maximum(ids[u], ids[v]),
+        "t_first": np.minimum(t[u], t[v]),
+        "t_last": np.maximum(t[u], t[v]),
+    })  # fmt: skip
+    windows = encounters[["encounter_id", "_a", "_b", "start_time", "end_time"]]
+    joined = cands.merge(windows, on=["_a", "_b"])
+    inside = (joined.t_last >= joined.start_time - p.pet_max_s) & (
+        joined.t_first <= joined.end_time + p.pet_max_s
+    )
+    joined = joined[inside]
+    best = (joined.t_last - joined.t_first).groupby(joined.encounter_id).min()
+    pet[best.index.to_numpy()] = best.to_numpy()
+    return pet
+
+
+# -- PET, compiled -----------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _pet_kernel(
+    cell_keys, cell_start, neighbour_offsets, t, x, y, w, agent, n_agents,
+    enc_keys, enc_start, enc_end, pet_max, pet,
+):  # fmt: skip
+    """For every point p and every earlier-or-simultaneous point q of another agent in
+    the 3 x 3 cells around p's cell (points sorted by cell, then time) with
+    |t_p - t_q| <= pet_max whose footprints touch, lower ``pet`` of the encounters of
+    that pair whose window (widened by pet_max) holds the two times."""
+    n_cells = cell_keys.shape[0]
+    for c in range(n_cells):
+        for off in neighbour_offsets:
+            nk = cell_keys[c] + off
+            k = np.searchsorted(cell_keys, nk)
+            if k >= n_cells or cell_keys[k] != nk:
+                continue
+            q_lo, q_hi = cell_start[k], cell_start[k + 1]
+            for ip in range(cell_start[c], cell_start[c + 1]):
+                tp = t[ip]
+                # the neighbour cell's points are in time order: start at tp - pet_max
+                q0 = q_lo + np.searchsorted(t[q_lo:q_hi], tp - pet_max - 1e-9)
+                for iq in range(q0, q_hi):
+                    tq = t[iq]
+                    if tq > tp:
+                        break
+                    if agent[iq] == agent[ip]:
+                        continue
+                    dx = x[ip] - x[iq]
+                    dy = y[ip] - y[iq]
+                    half = 0.5 * (w[ip] + w[iq])
+                    if dx * dx + dy * dy > half * half:
+                        continue
+                    a = min(agent[ip], agent[iq])
+                    b = max(agent[ip], agent[iq])
+                    key = a * n_agents + b
+                    e = np.searchsorted(enc_keys, key)
+                    while e < enc_keys.shape[0] and enc_keys[e] == key:
+                        if tp >= enc_start[e] - pet_max and tq <= enc_end[e] + pet_max:
+                            if tp - tq < pet[e]:
+                                pet[e] = tp - tq
+                        e += 1
+
+
+def post_encroachment_times(
+    agents: pa.Table, vocabulary: np.ndarray, encounters: pd.DataFrame, p: EncounterParams
+) -> np.ndarray:
+    """PET [s] per encounter row (NaN where the paths never touch within pet_max_s).
+
+    ``encounters`` needs the columns ``_a``, ``_b`` (codes into ``vocabulary``),
+    ``start_time`` and ``end_time``. Points go into square cells as wide as the
+    widest agent, so touching footprints are always in neighbouring cells."""
+    pet = np.full(len(encounters), np.inf)
+    if agents.num_rows == 0 or encounters.empty:
+        return np.full(len(encounters), np.nan)
+    x, y = _floats(agents, "x"), _floats(agents, "y")
+    t, width = _floats(agents, "time"), _floats(agents, "width")
+    ids = _codes(agents.column("agent_id"), vocabulary)
+    cell = max(float(width.max()), 1e-3)
+    cx = np.floor((x - x.min()) / cell).astype(np.int64) + 1
+    cy = np.floor((y - y.min()) / cell).astype(np.int64) + 1
+    ny = int(cy.max()) + 2  # a free row on both sides: neighbour keys never wrap
+    keys = cx * ny + cy
+    order = np.lexsort((t, keys))
+    keys = keys[order]
+    cell_keys, cell_first = np.unique(keys, return_index=True)
+    cell_start = np.append(cell_first, keys.size).astype(np.int64)
+    offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+    n_agents = np.int64(max(len(vocabulary), 1))
+    ea, eb = encounters["_a"].to_numpy(np.int64), encounters["_b"].to_numpy(np.int64)
+    enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
+    enc_order = np.argsort(enc_keys, kind="stable")
+    pet_sorted = pet[enc_order]
+    _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
+                ids[order], n_agents, enc_keys[enc_order],
+                encounters["start_time"].to_numpy(np.float64)[enc_order],
+                encounters["end_time"].to_numpy(np.float64)[enc_order],
+                float(p.pet_max_s), pet_sorted)  # fmt: skip
+    pet[enc_order] = pet_sorted
+    pet[np.isinf(pet)] = np.nan
+    return pet
+
+
+# -- grouping while the run steps ---------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds, s_vals,
+                n_min, time, gap):  # fmt: skip
+    """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
+    ``order[k]`` of ``s_kinds [2, m]`` and ``s_vals [columns, m]`` holding key k;
+    several rows per key: both orders of a pair) into the open encounters (sorted).
+
+    Returns the new open encounters (sorted) and the mask of the old ones that
+    closed (not seen now and not for more than ``gap``)."""
+    n, m = o_keys.shape[0], s_keys.shape[0]
+    n_cols = s_vals.shape[0]
+    cap = n + m
+    keys = np.empty(cap, np.int64)
+    times = np.empty((cap, 2))
+    steps = np.empty(cap, np.int64)
+    kinds = np.empty((cap, 2), np.int64)
+    agg = np.empty((cap, n_cols))
+    closed = np.zeros(n, np.bool_)
+    out = 0
+    io = 0
+    js = 0
+    while io < n or js < m:
+        if js < m and (io >= n or s_keys[js] < o_keys[io]):
+            take_step, take_open = True, False
+        elif io < n and (js >= m or o_keys[io] < s_keys[js]):
+            take_step, take_open = False, True
+        else:
+            take_step, take_open = True, True
+            if time - o_times[io, 1] > gap:  # seen again, but after a pause: a new one
+                closed[io] = True
+                io += 1
+                take_open = False
+        if take_open and not take_step:
+            if time - o_times[io, 1] > gap:
+                closed[io] = True
+            else:
+                keys[out] = o_keys[io]
+                times[out] = o_times[io]
+                steps[out] = o_steps[io]
+                kinds[out] = o_kinds[io]
+                agg[out] = o_agg[io]
+                out += 1
+            io += 1
+            continue
+        key = s_keys[js]
+        if take_open:
+            keys[out] = key
+            times[out, 0] = o_times[io, 0]
+            steps[out] = o_steps[io] + 1
+            kinds[out] = o_kinds[io]
+            agg[out] = o_agg[io]
+            io += 1
+        else:
+            keys[out] = key
+            times[out, 0] = time
+            steps[out] = 1
+            kinds[out, 0] = s_kinds[0, order[js]]
+            kinds[out, 1] = s_kinds[1, order[js]]
+            for c in range(n_cols):
+                agg[out, c] = np.nan
+        times[out, 1] = time
+        while js < m and s_keys[js] == key:
+            row = order[js]
+            for c in range(n_cols):
+                v = s_vals[c, row]
+                cur = agg[out, c]
+                if c < n_min:
+                    if math.isnan(cur) or v < cur:
+                        agg[out, c] = v
+                elif math.isnan(cur) or v > cur:
+                    agg[out, c] = v
+            js += 1
+        out += 1
+    return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], closed
+
+
+class EncounterTracker:
+    """Groups the scored pairs into encounters step by step (what ``find_encounters``
+    does on a stored pairs table, with the same result; a test holds it to that).
+
+    Per step: the pairs' unordered keys are sorted, then one compiled merge pass
+    reduces them (both orders of a pair fold into one encounter), extends or
+    opens encounters, and closes those not seen for more than ``gap_s``. Memory
+    holds the open encounters and one row per closed one, not the pairs."""
+
+    _N_MIN = len(_MIN_COLUMNS)
+
+    def __init__(self, step_length: float, params: EncounterParams | None = None) -> None:
+        self.params = params or EncounterParams()
+        self._gap = self.params.gap_s + 0.5 * step_length
+        self._keys = np.empty(0, np.int64)  # open encounters, sorted by key
+        self._times = np.empty((0, 2))  # start, last time seen
+        self._steps = np.empty(0, np.int64)
+        self._kinds = np.empty((0, 2), np.int64)  # kind of the lower / higher code
+        self._agg = np.empty((0, len(_AGG_NAMES)))  # the min columns, then the max ones
+        self._closed: list[tuple] = []
+
+    def update(self, time: float, ego, other, ego_kind, other_kind, measures) -> None:
+        """One step: id codes and kinds of the pairs (any order, both orders allowed)
+        and their measure columns (a missing measure counts as NaN)."""
+        ego, other = np.asarray(ego, np.int64), np.asarray(other, np.int64)
+        lower = ego <= other
+        key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
+        order = np.argsort(key, kind="stable")
+        nan = np.full(len(ego), np.nan, np.float32)
+        vals = np.stack(
+            [np.asarray(measures.get(c, nan), np.float32) for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)]
+        )
+        kinds = np.stack([np.where(lower, ego_kind, other_kind),
+                          np.where(lower, other_kind, ego_kind)]).astype(np.int64)  # fmt: skip
+        *state, closed = _track_step(*self._state(), key[order], order, kinds, vals,
+                                     self._N_MIN, float(time), self._gap)  # fmt: skip
+        if closed.any():
+            self._closed.append(tuple(v[closed] for v in self._state()))
+        self._keys, self._times, self._steps, self._kinds, self._agg = state
+
+    def _state(self):
+        return self._keys, self._times, self._steps, self._kinds, self._agg
+
+    def result(self, vocabulary: np.ndarray) -> pd.DataFrame:
+        """All encounters as ``find_encounters`` returns them, ``vocabulary`` holding the
+        id of every code: ``agent_a`` < ``agent_b`` as strings, encounter ids in the
+        order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the codes."""
+        parts = [*self._closed, self._state()]
+        keys, times, steps, kinds, agg = (np.concatenate(v) for v in zip(*parts, strict=True))
+        lo, hi = keys >> 32, keys & 0xFFFFFFFF
+        vocabulary = np.asarray(vocabulary, dtype=object)
+        swap = vocabulary[lo] > vocabulary[hi] if keys.size else np.zeros(0, bool)
+        a, b = np.where(swap, hi, lo), np.where(swap, lo, hi)
+        kind_a = np.where(swap, kinds[:, 1], kinds[:, 0])
+        kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
+        names = [_AGG_NAMES[c] for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)]
+        labels = np.array(KIND_LABELS)
+        df = pd.DataFrame({
+            "agent_a": vocabulary[a].astype(str),
+            "agent_b": vocabulary[b].astype(str),
+            "kind_a": labels[kind_a],
+            "kind_b": labels[kind_b],
+            "start_time": times[:, 0],
+            "end_time": times[:, 1],
+            "steps": steps.astype(np.int32),
+            **{name: agg[:, k] for k, name in enumerate(names)},
+            "_a": a,
+            "_b": b,
+        })  # fmt: skip
+        df = df.sort_values(["agent_a", "agent_b", "start_time"], kind="stable")
+        df.insert(0, "encounter_id", np.arange(len(df), dtype=np.int32))
+        return df.reset_index(drop=True)
+
+
+def _write_table(root: Path, scenario: str, run_id: str, encounters: pd.DataFrame) -> int:
+    table = pa.Table.from_pandas(
+        encounters[ENCOUNTERS_SCHEMA.names], schema=ENCOUNTERS_SCHEMA, preserve_index=False
+    )
+    folder = partition_dir(root, "encounters", scenario, run_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_parquet_atomic(table, folder / "part-00000.parquet")
+    return table.num_rows
+
+
+_AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width"]
+
+
+def write_tracked_encounters(
+    root: str | Path, scenario: str, run_id: str, tracker: EncounterTracker, vocabulary
+) -> int:
+    """The run-time path: the tracker's encounters, PET from the stored agents."""
+    root = Path(root)
+    encounters = tracker.result(np.asarray(vocabulary, dtype=object))
+    agents = _read(root, "agents", scenario, run_id, _AGENT_COLUMNS)
+    encounters["pet"] = post_encroachment_times(
+        agents, np.asarray(vocabulary, dtype=object), encounters, tracker.params
+    )
+    return _write_table(root, scenario, run_id, encounters)
+
+
+def write_encounters(
+    root: str | Path,
+    scenario: str,
+    run_id: str,
+    step_length: float,
+    params: EncounterParams | None = None,
+) -> int:
+    """Recompute a stored run's encounters from its pairs and agents (the reference
+    path: KD-tree PET); return how many."""
+    p = params or EncounterParams()
+    root = Path(root)
+    pairs = _read(root, "pairs", scenario, run_id, _PAIR_COLUMNS)
+    agents = _read(root, "agents", scenario, run_id, _AGENT_COLUMNS)
+    vocabulary = _words(agents.column("agent_id")) if agents.num_rows else np.array([], str)
+    encounters = find_encounters(pairs, vocabulary, step_length, p)
+    encounters["pet"] = post_encroachment_times_reference(agents, vocabulary, encounters, p)
+    return _write_table(root, scenario, run_id, encounters)

@@ -1,0 +1,69 @@
+"""Where a dataset's files live, and how they are written so that readers never see
+half a file.
+
+    ROOT/runs.parquet                            one row per run
+    ROOT/TABLE/scenario=S/run=R/part-K.parquet   hive partitions: agents, pairs,
+                                                 collisions, events, encounters
+    ROOT/_inputs/R/                              the run's generated demand, SUMO log
+
+A file is written under a dot-prefixed temporary name and renamed once complete:
+pyarrow.dataset skips dot files, DuckDB's and polars' ``**/*.parquet`` globs skip
+``*.tmp``, so even a run killed with SIGKILL leaves a dataset that reads back.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+#: steps buffered per row group: a part file holds 4 of them, so a killed run
+#: loses at most 4x this many steps (the part being written)
+DEFAULT_FLUSH_STEPS = 200
+
+RUNS_FILE = "runs.parquet"
+INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs skip it
+
+
+def partition_dir(root: str | Path, table: str, scenario: str, run_id: str) -> Path:
+    """The hive partition of one run in one table: ROOT/TABLE/scenario=S/run=R."""
+    return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"
+
+
+def temporary_path(final: Path) -> Path:
+    """The name a file is written under before it is renamed to ``final``."""
+    return final.with_name(f".{final.name}.tmp")
+
+
+def write_parquet_atomic(table: pa.Table, final: Path) -> None:
+    """Write ``table`` to ``final`` (zstd), visible to readers only once complete."""
+    import pyarrow.parquet as pq
+
+    tmp = temporary_path(final)
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, final)
+
+
+def clear_run(root: str | Path, scenario: str, run_id: str) -> list[Path]:
+    """Remove what an earlier attempt of ``run_id`` left: its partition in every table
+    and its ``_inputs`` folder (the Parquet sink refuses an existing partition)."""
+    root = Path(root)
+    removed = []
+    if not root.is_dir():
+        return removed
+    for table in sorted(root.iterdir()):
+        if not table.is_dir() or table.name.startswith("."):
+            continue
+        target = (
+            table / run_id
+            if table.name == INPUTS_DIR
+            else partition_dir(root, table.name, scenario, run_id)
+        )
+        if target.exists():
+            shutil.rmtree(target)
+            removed.append(target)
+    return removed

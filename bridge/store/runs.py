@@ -1,0 +1,129 @@
+"""``ROOT/runs.parquet``: one row per run, updated in place under a file lock.
+
+A run's row is written with status ``running`` before its first step and
+rewritten when it ends (``completed``, ``failed`` with the error text, or
+``interrupted``). A run killed outright keeps ``running`` with no end time, so
+readers can tell it did not complete. Every update rewrites the small file
+under a temp name and renames it, holding ``ROOT/.runs.lock`` so that
+processes finishing at the same time do not lose each other's rows.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import socket
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bridge.store.layout import RUNS_FILE, write_parquet_atomic
+
+STATUSES = ("running", "completed", "failed", "interrupted")
+
+
+@dataclass
+class RunRecord:
+    run_id: str
+    scenario: str
+    params: str  # JSON of the resolved scenario parameters
+    seed: int
+    events: str  # JSON list of injected events (empty until events exist)
+    duration_s: float
+    step_length_s: float
+    status: str
+    started_at: str  # ISO 8601, UTC
+    finished_at: str | None = None
+    wall_time_s: float | None = None
+    sim_time_s: float | None = None
+    steps: int | None = None
+    agents: int | None = None  # distinct agents that took part
+    agents_by_kind: str | None = None  # JSON {kind: count}
+    agent_steps: int | None = None
+    pairs_scored: int | None = None
+    collisions: int | None = None
+    encounters: int | None = None  # rows of the run's encounters table
+    teleports: int | None = None
+    max_field: float | None = None
+    error: str | None = None
+    sumo_args: str = ""
+    engine_config: str = "{}"  # JSON of EngineConfig
+    net_hash: str = ""
+    sumo_version: str = ""
+    risknet_version: str = ""
+    campaign: str | None = None  # name of the campaign the run belongs to (bridge.campaign)
+    worker: str = field(default_factory=lambda: this_worker())  # "host:pid" of the run's process
+
+
+RUNS_SCHEMA = pa.schema(
+    [
+        ("run_id", pa.string()),
+        ("scenario", pa.string()),
+        ("params", pa.string()),
+        ("seed", pa.int64()),
+        ("events", pa.string()),
+        ("duration_s", pa.float64()),
+        ("step_length_s", pa.float64()),
+        ("status", pa.string()),
+        ("started_at", pa.string()),
+        ("finished_at", pa.string()),
+        ("wall_time_s", pa.float64()),
+        ("sim_time_s", pa.float64()),
+        ("steps", pa.int64()),
+        ("agents", pa.int64()),
+        ("agents_by_kind", pa.string()),
+        ("agent_steps", pa.int64()),
+        ("pairs_scored", pa.int64()),
+        ("collisions", pa.int64()),
+        ("encounters", pa.int64()),
+        ("teleports", pa.int64()),
+        ("max_field", pa.float64()),
+        ("error", pa.string()),
+        ("sumo_args", pa.string()),
+        ("engine_config", pa.string()),
+        ("net_hash", pa.string()),
+        ("sumo_version", pa.string()),
+        ("risknet_version", pa.string()),
+        ("campaign", pa.string()),
+        ("worker", pa.string()),
+    ]
+)
+assert RUNS_SCHEMA.names == [f.name for f in fields(RunRecord)]
+
+
+def this_worker() -> str:
+    """``host:pid`` of this process: which worker of a campaign or a cluster ran a run."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@contextmanager
+def _locked(root: Path):
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".runs.lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def read_runs(root: str | Path) -> pa.Table:
+    path = Path(root) / RUNS_FILE
+    if not path.exists():
+        return RUNS_SCHEMA.empty_table()
+    return pq.read_table(path)
+
+
+def upsert_run(root: str | Path, record: RunRecord) -> None:
+    """Insert the run's row, or replace the row with the same run_id."""
+    if record.status not in STATUSES:
+        raise ValueError(f"unknown run status {record.status!r}")
+    root = Path(root)
+    with _locked(root):
+        rows = [r for r in read_runs(root).to_pylist() if r["run_id"] != record.run_id]
+        rows.append(asdict(record))
+        table = pa.Table.from_pylist(rows, schema=RUNS_SCHEMA)
+        write_parquet_atomic(table, root / RUNS_FILE)

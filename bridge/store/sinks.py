@@ -1,0 +1,301 @@
+"""Sinks receive every step of a run. The Parquet sink is the durable record.
+
+Layout under the dataset root (hive partitions)::
+
+    ROOT/agents/scenario=S/run=R/part-00000.parquet
+    ROOT/pairs/scenario=S/run=R/part-00000.parquet
+    ROOT/collisions/scenario=S/run=R/part-00000.parquet
+
+Crash safety: a part file is written as ``.part-K.parquet.tmp`` and renamed
+to ``part-K.parquet`` only once its footer is written. Readers skip
+dot-prefixed files (pyarrow.dataset) and ``*.tmp`` (DuckDB's and polars'
+``**/*.parquet`` globs), so a run killed with SIGKILL leaves a dataset that
+reads back, missing at most the part being written. Steps are buffered and
+written as one row group per flush (few, large row groups; zstd), on a
+background thread (:class:`BackgroundWriter`) so that writing overlaps
+stepping.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bridge.store.encounters import EncounterTracker, write_tracked_encounters
+from bridge.store.layout import (
+    DEFAULT_FLUSH_STEPS,
+    partition_dir,
+    temporary_path,
+    write_parquet_atomic,
+)
+from bridge.store.tables import (
+    AGENTS_SCHEMA,
+    COLLISIONS_SCHEMA,
+    KIND_DICTIONARY,
+    Vocabulary,
+    build_table,
+    coded_agents_columns,
+    coded_pairs_columns,
+    collisions_columns,
+    pairs_schema,
+)
+from risknet.frame import PairScores
+from risknet.measures import COLUMNS
+
+if TYPE_CHECKING:
+    from bridge.sim.session import StepState
+
+TABLES = ("agents", "pairs", "collisions")
+
+
+class Sink(Protocol):
+    def write(self, state: StepState, scores: PairScores) -> None: ...
+    def close(self, status: str) -> None: ...
+
+
+class BackgroundWriter:
+    """One thread that runs a sink's Parquet work (Arrow conversion, compression, renames).
+
+    pyarrow releases the GIL while it converts and compresses, so on a
+    machine with a second core the writing overlaps SUMO's stepping instead of
+    adding to it. Tasks run in submission order; at most ``max_pending`` wait,
+    after which the stepping thread blocks (back-pressure: nothing is dropped).
+    The first error is raised again in the stepping thread at the next submit
+    or at ``drain``.
+    """
+
+    def __init__(self, max_pending: int = 2) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
+        self._pending: list = []
+        self.max_pending = max_pending
+
+    def submit(self, fn, *args) -> None:
+        self._reap(block=len(self._pending) >= self.max_pending)
+        self._pending.append(self._pool.submit(fn, *args))
+
+    def _reap(self, block: bool) -> None:
+        while self._pending and (block or self._pending[0].done()):
+            self._pending.pop(0).result()  # re-raises a failed write here
+            block = False
+
+    def drain(self) -> None:
+        while self._pending:
+            self._pending.pop(0).result()
+
+    def shutdown(self) -> None:
+        try:
+            self.drain()
+        finally:
+            self._pool.shutdown(wait=True)
+
+
+class _Inline:
+    """The same interface, running each task at once (for a writer used on its own)."""
+
+    def submit(self, fn, *args) -> None:
+        fn(*args)
+
+    def drain(self) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+class PartWriter:
+    """Buffered writer of one table's part files in one partition folder.
+
+    ``append`` only buffers numpy columns; every ``flush_steps`` steps (or
+    ``flush_rows`` rows) the buffer becomes one row group, converted and
+    written by ``executor`` (a :class:`BackgroundWriter`, or inline).
+    ``on_group(chunks)``, if given, sees each group's per-step chunks first, on
+    the same thread (in step order).
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        schema: pa.Schema,
+        *,
+        flush_rows: int = 250_000,
+        flush_steps: int = DEFAULT_FLUSH_STEPS,
+        row_groups_per_part: int = 4,
+        dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
+        executor: BackgroundWriter | _Inline | None = None,
+        on_group: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
+    ) -> None:
+        self.folder = folder
+        self.on_group = on_group
+        self.schema = schema
+        self.dictionaries = dictionaries or dict
+        self.executor = executor or _Inline()
+        self.flush_rows = flush_rows
+        self.flush_steps = flush_steps
+        self.row_groups_per_part = row_groups_per_part
+        # Parquet's own dictionary encoding only where values repeat (ids,
+        # kinds, lanes): trying it on every float column costs more than the
+        # compression itself and makes the files larger.
+        self._dictionary_columns = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+        self._buffer: list[dict[str, np.ndarray]] = []
+        self._buffered_rows = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._part = 0
+        self._groups_in_part = 0
+        self.rows_written = 0
+        self.files: list[Path] = []
+
+    def _paths(self) -> tuple[Path, Path]:
+        name = f"part-{self._part:05d}.parquet"
+        final = self.folder / name
+        return temporary_path(final), final
+
+    def append(self, columns: dict[str, np.ndarray]) -> None:
+        """Buffer one step's columns (numpy); Arrow conversion happens per flush."""
+        self._buffer.append(columns)
+        self._buffered_rows += len(columns["step"])
+        if self._buffered_rows >= self.flush_rows or len(self._buffer) >= self.flush_steps:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._buffer:
+            return
+        chunks, self._buffer, self._buffered_rows = self._buffer, [], 0
+        # The dictionaries are snapshotted here: the vocabularies keep growing.
+        self.executor.submit(self._write_group, chunks, self.dictionaries())
+
+    def _write_group(self, chunks, dictionaries) -> None:
+        if self.on_group is not None:
+            self.on_group(chunks)
+        table = build_table(chunks, self.schema, dictionaries)
+        if table.num_rows == 0:
+            return
+        if self._writer is None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp, _ = self._paths()
+            self._writer = pq.ParquetWriter(
+                tmp, self.schema, compression="zstd", use_dictionary=self._dictionary_columns
+            )
+        self._writer.write_table(table, row_group_size=table.num_rows)
+        self.rows_written += table.num_rows
+        self._groups_in_part += 1
+        if self._groups_in_part >= self.row_groups_per_part:
+            self._finish_part()
+
+    def _finish_part(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.close()
+        self._writer = None
+        tmp, final = self._paths()
+        os.replace(tmp, final)
+        self.files.append(final)
+        self._part += 1
+        self._groups_in_part = 0
+
+    def _close_now(self) -> None:
+        self._finish_part()
+        if not self.files:
+            # An empty part keeps the schema visible to readers of this run.
+            self.folder.mkdir(parents=True, exist_ok=True)
+            final = self._paths()[1]
+            write_parquet_atomic(self.schema.empty_table(), final)
+            self.files.append(final)
+
+    def close(self) -> None:
+        self.flush()
+        self.executor.submit(self._close_now)
+        self.executor.drain()
+
+
+class ParquetSink:
+    """Writes agents, pairs and collisions of one run into the dataset root."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        scenario: str,
+        run_id: str,
+        step_length: float,
+        flush_steps: int = DEFAULT_FLUSH_STEPS,
+    ) -> None:
+        self.root = Path(root)
+        self.scenario, self.run_id = scenario, run_id
+        # The encounters are grouped as the pairs go by (no read-back of pairs/), on
+        # the writer's thread, from the same per-step chunks the pairs table gets.
+        self.encounters = EncounterTracker(step_length)
+        measure_columns = list(COLUMNS)
+        schemas = {
+            "agents": AGENTS_SCHEMA,
+            "pairs": pairs_schema(measure_columns),
+            "collisions": COLLISIONS_SCHEMA,
+        }
+        for table in TABLES:
+            if partition_dir(self.root, table, scenario, run_id).exists():
+                raise FileExistsError(f"run {run_id} already has data under {self.root / table}")
+        self._ids, self._lanes = Vocabulary(), Vocabulary()
+        self._executor = BackgroundWriter()
+        coded = {
+            "agents": lambda: {
+                "agent_id": self._ids.dictionary(),
+                "leader_id": self._ids.dictionary(),
+                "kind": KIND_DICTIONARY,
+                "lane": self._lanes.dictionary(),
+            },
+            "pairs": lambda: {
+                "ego_id": self._ids.dictionary(),
+                "other_id": self._ids.dictionary(),
+                "ego_kind": KIND_DICTIONARY,
+                "other_kind": KIND_DICTIONARY,
+            },
+            "collisions": dict,
+        }
+        self.writers = {
+            table: PartWriter(
+                partition_dir(self.root, table, scenario, run_id),
+                schema,
+                dictionaries=coded[table],
+                executor=self._executor,
+                on_group=self._track if table == "pairs" else None,
+                flush_steps=flush_steps,
+            )
+            for table, schema in schemas.items()
+        }
+        self._closed = False
+
+    def write(self, state: StepState, scores: PairScores) -> None:
+        agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
+        self.writers["agents"].append(agents)
+        self.writers["pairs"].append(coded_pairs_columns(scores, id_codes))
+        if state.collisions:
+            self.writers["collisions"].append(collisions_columns(state.collisions))
+
+    def _track(self, chunks: list[dict[str, np.ndarray]]) -> None:
+        for c in chunks:
+            if len(c["time"]):
+                self.encounters.update(
+                    c["time"][0], c["ego_id"], c["other_id"], c["ego_kind"], c["other_kind"], c
+                )
+
+    def write_encounters(self) -> int:
+        """After ``close``: the run's encounters table (PET from the agents on disk)."""
+        return write_tracked_encounters(
+            self.root, self.scenario, self.run_id, self.encounters, self._ids.words()
+        )
+
+    def close(self, status: str = "completed") -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            for writer in self.writers.values():
+                writer.close()
+        finally:
+            self._executor.shutdown()

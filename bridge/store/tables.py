@@ -1,0 +1,243 @@
+"""Arrow tables for one step: the schema shared by the Parquet dataset and Zenoh.
+
+Columns (``scenario`` and ``run`` are hive partition keys, not columns):
+
+- ``agents``: step, time, agent_id, kind (name), the Frame's kinematic
+  columns, lane, lane_pos, speed_limit, leader_id, leader_gap, and ``field_total``, the ego's sum of
+  the field over its pairs (eq. 11).
+- ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
+  float32 column per registered measure column (``field``, ``energy``,
+  ``alpha_lon``, ``alpha_lat``, ``distance``, ``ttc``, ...), in registry order.
+- ``collisions``: SUMO's collisions, on the step each one starts.
+
+Ids, kinds and lanes are dictionary-encoded strings: few distinct values,
+many rows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+import pyarrow as pa
+
+from risknet.frame import KIND_LABELS, PairScores
+
+_DICT = pa.dictionary(pa.int32(), pa.string())
+
+AGENT_FLOAT_COLUMNS = (
+    "x", "y", "vx", "vy", "heading", "speed", "accel", "length", "width", "mass",
+)  # fmt: skip
+
+AGENTS_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("time", pa.float64()),
+        ("agent_id", _DICT),
+        ("kind", _DICT),
+        *[(name, pa.float64()) for name in AGENT_FLOAT_COLUMNS],
+        ("lane", _DICT),
+        ("lane_pos", pa.float64()),
+        ("speed_limit", pa.float64()),
+        ("leader_id", _DICT),
+        ("leader_gap", pa.float64()),
+        ("field_total", pa.float64()),
+    ]
+)
+
+COLLISIONS_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("time", pa.float64()),
+        ("collider", pa.string()),
+        ("victim", pa.string()),
+        ("collider_type", pa.string()),
+        ("victim_type", pa.string()),
+        ("collider_speed", pa.float64()),
+        ("victim_speed", pa.float64()),
+        ("type", pa.string()),
+        ("lane", pa.string()),
+        ("pos", pa.float64()),
+        # the injected event that caused it, null if none (bridge.events.injector)
+        ("event_id", pa.string()),
+    ]
+)
+
+
+def pairs_schema(measure_columns: Iterable[str]) -> pa.Schema:
+    return pa.schema(
+        [
+            ("step", pa.int32()),
+            ("time", pa.float64()),
+            ("ego_id", _DICT),
+            ("other_id", _DICT),
+            ("ego_kind", _DICT),
+            ("other_kind", _DICT),
+            # float32: 7 significant digits are plenty for risk values and halve
+            # the size of the largest table.
+            *[(name, pa.float32()) for name in measure_columns],
+        ]
+    )
+
+
+def _is_dictionary(field: pa.Field) -> bool:
+    return pa.types.is_dictionary(field.type)
+
+
+class Vocabulary:
+    """Stable int32 codes for the strings one writer sees (agent ids, lanes).
+
+    A sink codes each step's N ids once (one dict lookup per agent) and the
+    pairs' ego/other columns become integer gathers; the Arrow dictionary
+    array is built once per flush from the codes and this vocabulary.
+    """
+
+    def __init__(self) -> None:
+        self._index: dict[str, int] = {}
+        self._words: list[str] = []  # the word of each code
+
+    def codes(self, values: np.ndarray) -> np.ndarray:
+        index = self._index
+        try:  # the usual step: every word known (about 2x faster than the loop below)
+            return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
+        except KeyError:
+            pass
+        out = np.empty(len(values), dtype=np.int32)
+        for n, word in enumerate(values):
+            code = index.get(word)
+            if code is None:  # a new word gets the next code
+                code = index[word] = len(self._words)
+                self._words.append(word)
+            out[n] = code
+        return out
+
+    def word(self, code: int) -> str:
+        return self._words[code]
+
+    def dictionary(self) -> pa.Array:
+        return pa.array(self._words, type=pa.string())
+
+    def words(self) -> np.ndarray:
+        """Every word seen, at the index of its code."""
+        return np.array(self._words, dtype=object)
+
+
+KIND_DICTIONARY = pa.array(KIND_LABELS, type=pa.string())
+
+
+def build_table(
+    chunks: list[dict[str, np.ndarray]],
+    schema: pa.Schema,
+    dictionaries: dict[str, pa.Array] | None = None,
+) -> pa.Table:
+    """Concatenate per-step column chunks (numpy) into one Arrow table of ``schema``.
+
+    Sinks keep plain numpy chunks per step and convert once per flush: the
+    Arrow conversion costs far more per call than per row, so doing it once
+    for hundreds of steps is what keeps the sink cheap next to SUMO. A
+    dictionary column named in ``dictionaries`` holds int32 codes into that
+    dictionary; any other dictionary column holds strings and is encoded here.
+    """
+    dictionaries = dictionaries or {}
+    columns = []
+    for field in schema:
+        if len(chunks) == 1:  # a live step: no copy
+            values = chunks[0][field.name]
+        else:
+            values = np.concatenate([chunk[field.name] for chunk in chunks]) if chunks else []
+        if field.name in dictionaries:
+            codes = pa.array(np.asarray(values, dtype=np.int32), type=pa.int32())
+            array = pa.DictionaryArray.from_arrays(codes, dictionaries[field.name])
+        elif _is_dictionary(field):
+            array = pa.array(values, type=pa.string()).dictionary_encode()
+            if array.type != field.type:
+                array = array.cast(field.type)
+        else:
+            array = pa.array(values, type=field.type)
+        columns.append(array)
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+_KIND_NAMES = np.array(KIND_LABELS, dtype=object)
+
+
+def coded_agents_columns(scores: PairScores, ids: Vocabulary, lanes: Vocabulary):
+    """Agents columns with ids, kinds and lanes as codes; also returns the id codes."""
+    frame = scores.frame
+    columns = agents_columns(scores, strings=False)
+    id_codes = ids.codes(frame.agent_id)
+    columns["agent_id"] = id_codes
+    columns["kind"] = frame.kind.astype(np.int32)
+    columns["lane"] = lanes.codes(frame.lane)
+    columns["leader_id"] = ids.codes(frame.leader_id)
+    return columns, id_codes
+
+
+def coded_pairs_columns(
+    scores: PairScores, id_codes: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """Pairs columns with ids and kinds as codes (integer gathers, no strings);
+    ``id_codes`` None: the codes are the frame's row numbers."""
+    frame, pairs = scores.frame, scores.pairs
+    columns = pairs_columns(scores, strings=False)
+    kind = frame.kind.astype(np.int32)
+    columns["ego_id"] = pairs.i if id_codes is None else id_codes[pairs.i]
+    columns["other_id"] = pairs.j if id_codes is None else id_codes[pairs.j]
+    columns["ego_kind"] = kind[pairs.i]
+    columns["other_kind"] = kind[pairs.j]
+    return columns
+
+
+def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
+    """The step's agents as numpy columns of AGENTS_SCHEMA (cheap: no Arrow yet).
+
+    ``strings=False`` leaves out the string columns (the caller codes them).
+    """
+    frame = scores.frame
+    n = frame.n
+    columns = {
+        "step": np.full(n, frame.step, dtype=np.int32),
+        "time": np.full(n, frame.time, dtype=np.float64),
+    }
+    if strings:
+        columns["agent_id"] = frame.agent_id
+        columns["kind"] = _KIND_NAMES[frame.kind]
+        columns["lane"] = frame.lane
+        columns["leader_id"] = frame.leader_id
+    for name in AGENT_FLOAT_COLUMNS:
+        columns[name] = getattr(frame, name)
+    columns["lane_pos"] = frame.lane_pos
+    columns["speed_limit"] = frame.speed_limit
+    columns["leader_gap"] = frame.leader_gap
+    columns["field_total"] = scores.ego_totals("field")
+    return columns
+
+
+def pairs_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
+    """The step's scored pairs as numpy columns of ``pairs_schema(...)``."""
+    frame, pairs = scores.frame, scores.pairs
+    p = pairs.size
+    columns = {
+        "step": np.full(p, frame.step, dtype=np.int32),
+        "time": np.full(p, frame.time, dtype=np.float64),
+    }
+    if strings:
+        kinds = _KIND_NAMES[frame.kind]
+        columns["ego_id"] = frame.agent_id[pairs.i]
+        columns["other_id"] = frame.agent_id[pairs.j]
+        columns["ego_kind"] = kinds[pairs.i]
+        columns["other_kind"] = kinds[pairs.j]
+    for name, values in scores.measures.items():
+        columns[name] = values.astype(np.float32, copy=False)
+    return columns
+
+
+def collisions_columns(collisions) -> dict[str, np.ndarray]:
+    names = COLLISIONS_SCHEMA.names
+    return {
+        name: np.array(
+            [getattr(c, name) for c in collisions],
+            dtype=object if COLLISIONS_SCHEMA.field(name).type == pa.string() else None,
+        )
+        for name in names
+    }

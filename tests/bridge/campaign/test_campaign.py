@@ -1,0 +1,320 @@
+"""Campaigns: the TOML file, resumable runs on real worker processes, SIGKILL, Ray."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from bridge.campaign.spec import CampaignError, load_campaign
+from bridge.cli import main
+from tests.helpers import SUMO_FAILS_AT_3S, read_table, risknet
+
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "demo-campaign.toml"
+
+# Four short highway runs: 2 seeds x (no event, a hard brake), 10 simulated s, light demand.
+FOUR_RUNS = """\
+name = "t4"
+duration = 10
+seeds = [1, 2]
+
+[[matrix]]
+scenario = "highway"
+params = { demand = 1500 }
+events = [[], ["hard_brake"]]
+"""
+
+
+def _write(tmp_path, text, name="c.toml"):
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _rows(root):
+    return {r["run_id"]: r for r in pq.read_table(root / "runs.parquet").to_pylist()}
+
+
+# -- the file -----------------------------------------------------------------------------
+def test_example_expands_to_the_matrix():
+    campaign = load_campaign(EXAMPLE)
+    assert campaign.name == "demo"
+    # highway: 4 event lists x 3 seeds; roundabout: 2 x 3
+    assert len(campaign.runs) == 18
+    by_family = {}
+    for run in campaign.runs:
+        by_family.setdefault(run.scenario, []).append(run)
+        assert run.duration == 120.0
+        assert run.run_id.startswith(f"{run.scenario}-s{run.seed}-")
+    assert len(by_family["highway"]) == 12 and len(by_family["roundabout"]) == 6
+    assert {r.params["lanes"] for r in by_family["highway"]} == {3}
+    kinds = {tuple(e.kind for e in r.events) for r in by_family["highway"]}
+    assert kinds == {(), ("cut_in",), ("rear_cut_in",), ("hard_brake",)}
+    assert len({r.run_id for r in campaign.runs}) == 18
+    # deterministic ids: the same file gives the same runs (resume depends on it)
+    assert [r.run_id for r in load_campaign(EXAMPLE).runs] == [r.run_id for r in campaign.runs]
+
+
+def test_param_lists_sweep_and_ids_follow_the_inputs(tmp_path):
+    text = (
+        'name = "sweep"\nduration = 30\nseeds = { start = 5, count = 2 }\n\n'
+        '[[matrix]]\nscenario = "highway"\nparams = { lanes = [2, 3], demand = 1200 }\n'
+        'events = [[], ["cut_in:gap=4", { kind = "hard_brake", decel = 6.0 }]]\n'
+    )
+    runs = load_campaign(_write(tmp_path, text)).runs
+    assert len(runs) == 2 * 2 * 2
+    assert {(r.params["lanes"], r.seed) for r in runs} == {(2, 5), (2, 6), (3, 5), (3, 6)}
+    with_events = [r for r in runs if r.events]
+    assert {e.kind for r in with_events for e in r.events} == {"cut_in", "hard_brake"}
+    assert all(dict(r.events[0].params)["gap"] == 4.0 for r in with_events)
+    assert all(dict(r.events[1].params)["decel"] == 6.0 for r in with_events)
+    # another campaign name or duration gives other ids
+    longer = text.replace("duration = 30", "duration = 31")
+    other = load_campaign(_write(tmp_path, longer, "o.toml"))
+    assert not {r.run_id for r in runs} & {r.run_id for r in other.runs}
+
+
+BAD = [
+    # (file text, line, text expected in the message)
+    ('name = "x"\nseeds = 1 2\n[[matrix]]\n', 2, "not valid TOML"),
+    ('name = "x"\nseeds = [1]\nseed = 3\n[[matrix]]\nscenario = "highway"\n', 3, "seed: unknown"),
+    ('name = "x"\nduration = "9"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n', 2, "duration"),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nduration = 1e9\n',
+        5,
+        "matrix[0].duration: expected simulated seconds in (0, 86400]",
+    ),
+    ('name = "x"\nseeds = [1, -2]\n[[matrix]]\nscenario = "highway"\n', 2, "seeds[1]"),
+    ('name = "x"\n[[matrix]]\nscenario = "highway"\n', 1, 'missing key "seeds"'),
+    ('name = "x"\nseeds = [1]\n', 1, "no [[matrix]]"),
+    ('name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "motorway"\n', 4, "unknown scenario family"),
+    (
+        'name = "x"\nseeds = [1]\n\n[[matrix]]\nscenario = "highway"\n\n'
+        '[[matrix]]\nscenario = "roundabout"\nradius = 30\n',
+        9,
+        "matrix[1].radius: unknown key",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nparams = { lanez = 3 }\n',
+        5,
+        "matrix[0].params.lanez",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nparams = { lanes = [2, 9] }\n',
+        5,
+        "matrix[0].params.lanes[1]",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nevents = [[], ["cut_inn"]]\n',
+        5,
+        "unknown event kind 'cut_inn'",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "roundabout"\n\nevents = [["cut_in"]]\n',
+        6,
+        "matrix[0].events[0][0]: event 'cut_in' does not fit the roundabout",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nevents = ["cut_in"]\n',
+        5,
+        "list of event lists",
+    ),
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n'
+        'events = [["hard_brake:decel=99"]]\n',
+        5,
+        "decel",
+    ),
+]
+
+
+@pytest.mark.parametrize(("text", "line", "expected"), BAD)
+def test_malformed_campaign_files_exit_2_before_anything_runs(
+    tmp_path, capsys, text, line, expected
+):
+    path = _write(tmp_path, text)
+    out = tmp_path / "data"
+    assert main(["campaign", str(path), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"risknet: error: {path}:{line}: "), err
+    assert expected in err, err
+    assert not out.exists()
+    with pytest.raises(CampaignError):
+        load_campaign(path)
+
+
+def test_missing_file_and_bad_options_exit_2(tmp_path, capsys):
+    assert main(["campaign", str(tmp_path / "nope.toml")]) == 2
+    assert "no such campaign file" in capsys.readouterr().err
+    assert main(["campaign", str(EXAMPLE), "--workers", "0"]) == 2
+    assert main(["campaign", str(EXAMPLE), "--address", "auto"]) == 2
+    assert "--engine ray" in capsys.readouterr().err
+
+
+# -- real runs ----------------------------------------------------------------------------
+@pytest.mark.sumo
+def test_two_workers_complete_four_runs_and_a_rerun_does_nothing(tmp_path, capsys):
+    path = _write(tmp_path, FOUR_RUNS)
+    root = tmp_path / "data"
+    planned = load_campaign(path).runs
+    proc = risknet("campaign", path, "--workers", "2", "--out", root, "--no-progress")
+    assert "4 to run on 2 workers" in proc.stdout
+    rows = _rows(root)
+    assert set(rows) == {r.run_id for r in planned}
+    for run in planned:
+        row = rows[run.run_id]
+        assert row["status"] == "completed", row
+        assert row["campaign"] == "t4"
+        assert row["seed"] == run.seed and row["duration_s"] == 10.0
+        assert row["steps"] == 100 and row["sim_time_s"] == pytest.approx(10.0)
+        assert row["agent_steps"] > 0 and row["pairs_scored"] > 0
+        assert json.loads(row["params"])["demand"] == 1500.0
+        assert [e["kind"] for e in json.loads(row["events"])] == [e.kind for e in run.events]
+        assert row["error"] is None and row["finished_at"]
+    # two worker processes shared the four runs
+    assert len({r["worker"] for r in rows.values()}) == 2
+    agents = read_table(root, "agents")
+    assert set(agents.column("run").to_pylist()) == set(rows)
+    events = read_table(root, "events")
+    assert len(events) == 2 and set(events.column("kind").to_pylist()) == {"hard_brake"}
+    assert "campaign t4: 4 runs, 4 completed, 0 failed" in proc.stdout
+    assert "hard_brake" in proc.stdout and str(root) in proc.stdout
+
+    # nothing to run: in this process (no worker is started)
+    assert main(["campaign", str(path), "--workers", "2", "--out", str(root)]) == 0
+    assert "4 already completed, nothing to run" in capsys.readouterr().out
+    assert _rows(root) == rows  # not one row touched
+    assert main(["campaign", str(path), "--out", str(root), "--dry-run", "--force"]) == 0
+    assert "4 to run, 0 already completed" in capsys.readouterr().out
+
+
+def _wait_for_running_row(root, proc, timeout=120):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the campaign ended before any run was seen running"
+        try:
+            rows = pq.read_table(root / "runs.parquet").to_pylist()
+        except (FileNotFoundError, OSError):
+            rows = []
+        for row in rows:
+            if row["status"] == "running":
+                return row
+        time.sleep(0.02)
+    raise AssertionError("no run reached status running")
+
+
+@pytest.mark.sumo
+def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_path):
+    path = _write(tmp_path, FOUR_RUNS.replace("duration = 10", "duration = 20"))
+    root = tmp_path / "data"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", "2"]
+        + ["--out", root, "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        victim = _wait_for_running_row(root, proc)
+        pid = int(victim["worker"].rsplit(":", 1)[1])
+        assert pid != proc.pid
+        os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    rows = _rows(root)
+    assert len(rows) == 4
+    killed = rows[victim["run_id"]]
+    assert killed["status"] == "failed"
+    assert "SIGKILL" in killed["error"] and str(pid) in killed["error"]
+    assert killed["finished_at"]
+    others = {k: r for k, r in rows.items() if k != victim["run_id"]}
+    assert all(r["status"] == "completed" for r in others.values())
+    assert "1 failed" in out and victim["run_id"] in out
+    read_table(root, "agents")  # what the killed run left still reads
+
+    resumed = risknet("campaign", path, "--workers", "2", "--out", root, "--no-progress")
+    assert "3 already completed, 1 to run" in resumed.stdout
+    after = _rows(root)
+    assert after[victim["run_id"]]["status"] == "completed"
+    assert after[victim["run_id"]]["error"] is None
+    assert {k: after[k] for k in others} == others  # the completed ones were skipped
+    agents = read_table(root, "agents").select(["run", "step", "agent_id"]).to_pylist()
+    mine = [(a["step"], a["agent_id"]) for a in agents if a["run"] == victim["run_id"]]
+    assert len({step for step, _ in mine}) == 200
+    assert len(mine) == len(set(mine))  # redone from scratch: no step written twice
+
+
+@pytest.mark.sumo
+def test_a_run_that_raises_is_recorded_failed_and_the_exit_code_says_so(tmp_path):
+    text = FOUR_RUNS.replace("seeds = [1, 2]", "seeds = [1]").replace(
+        'events = [[], ["hard_brake"]]', ""
+    )
+    # SUMO refuses the option: the run raises before its first step
+    path = _write(tmp_path, 'sumo_args = "--no-such-option"\n' + text)
+    root = tmp_path / "data"
+    proc = risknet("campaign", path, "--out", root, "--no-progress", check=False)
+    assert proc.returncode == 1, proc.stderr
+    (row,) = _rows(root).values()
+    assert row["status"] == "failed"
+    assert "no-such-option" in row["error"]
+    assert "0 completed, 1 failed" in proc.stdout
+
+
+@pytest.mark.sumo
+def test_a_sumo_error_inside_a_step_keeps_its_message_when_the_worker_exits(tmp_path):
+    text = FOUR_RUNS.replace("seeds = [1, 2]", "seeds = [1]").replace(
+        'events = [[], ["hard_brake"]]', ""
+    )
+    # SUMO fails inside its (GIL-free) step at t = 3 s; the worker process exits 2
+    path = _write(tmp_path, f'sumo_args = "{SUMO_FAILS_AT_3S}"\n' + text)
+    root = tmp_path / "data"
+    proc = risknet("campaign", path, "--out", root, "--no-progress", check=False)
+    assert proc.returncode == 1, proc.stderr
+    (row,) = _rows(root).values()
+    assert row["status"] == "failed" and row["steps"] == 30
+    assert row["error"].startswith(
+        "SumoError: SUMO step failed: Could not build output file '/nonexistent-dir/state.xml'"
+    ), row["error"]
+    assert "exited with code 2" in row["error"]
+    assert "0 completed, 1 failed" in proc.stdout
+    assert read_table(root, "agents").num_rows == row["agent_steps"]
+
+
+@pytest.mark.sumo
+@pytest.mark.ray
+def test_ray_engine_on_a_local_instance(tmp_path, capsys):
+    pytest.importorskip("ray")
+    path = _write(tmp_path, FOUR_RUNS.replace('events = [[], ["hard_brake"]]', ""))
+    root = tmp_path / "data"
+    proc = risknet(
+        "campaign",
+        path,
+        "--engine",
+        "ray",
+        "--workers",
+        "2",
+        "--out",
+        root,
+        "--no-progress",
+        env={"RAY_AUTH_MODE": "disabled"},
+        timeout=300,
+    )
+    rows = _rows(root)
+    assert len(rows) == 2 and all(r["status"] == "completed" for r in rows.values())
+    assert all(r["campaign"] == "t4" for r in rows.values())
+    assert "ray, 2 workers" in proc.stdout
+    # max_calls=1: every run in a fresh worker process, none in the driver
+    workers = {r["worker"] for r in rows.values()}
+    assert len(workers) == 2
+    # resume needs no Ray instance when nothing is left to run
+    assert main(["campaign", str(path), "--engine", "ray", "--out", str(root)]) == 0
+    assert "nothing to run" in capsys.readouterr().out

@@ -1,0 +1,151 @@
+"""Bad input: one line on stderr, exit code 2, nothing written."""
+
+import re
+
+import pytest
+from helpers import risknet
+
+from bridge.benchmarks.sumo import HIGHWAY_400, param_args
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "motorway"], "unknown scenario"),
+        (["run", "highway", "--param", "lane=2"], "unknown parameter"),
+        (["run", "highway", "--param", "lanes=7"], "lanes"),
+        (["run", "highway", "--param", "lanes"], "KEY=VALUE"),
+        (["run", "highway", "--duration", "-5"], "duration"),
+        (["run", "highway", "--duration", "nan"], "duration"),
+        # refused before any demand is drawn (it would be ~10^9 vehicles)
+        (["run", "highway", "--duration", "1e9"], "expected simulated seconds in (0, 86400]"),
+        (["run", "highway", "--step-length", "0"], "step length"),
+        (["run", "highway", "--seed", "x"], "--seed"),
+        (["run"], "scenario"),
+        (["bogus"], "invalid choice"),
+    ],
+)
+def test_bad_input(tmp_path, args, message):
+    out = tmp_path / "out"
+    proc = (
+        risknet(*args, "--out", out, check=False)
+        if args[0] == "run" and len(args) > 1
+        else risknet(*args, check=False)
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert message in lines[0] and lines[0].startswith("risknet: error:")
+    assert not out.exists()
+
+
+def test_unwritable_out(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    proc = risknet("run", "highway", "--out", blocker / "sub", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "not a folder" in proc.stderr
+    proc = risknet("run", "highway", "--out", "/proc/risknet-out", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "cannot write" in proc.stderr
+
+
+def test_bad_engine_config(tmp_path):
+    cfg = tmp_path / "engine.toml"
+    cfg.write_text("[field]\nbeta = -3\n")
+    proc = risknet("run", "highway", "--config", cfg, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "beta" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    cfg.write_text("[field\n")
+    proc = risknet("run", "highway", "--config", cfg, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "TOML" in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.sumo
+def test_option_sumo_rejects(tmp_path):
+    out = tmp_path / "out"
+    proc = risknet(
+        "run",
+        "highway",
+        "--out",
+        out,
+        "--no-progress",
+        "--sumo-args",
+        "--no-such-option 1",
+        check=False,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no-such-option" in lines[0], proc.stderr
+    assert not out.exists()
+
+
+def test_scenarios_lists_families_with_defaults():
+    proc = risknet("scenarios")
+    for family in ("highway", "intersection", "roundabout"):
+        assert family in proc.stdout
+    import json
+
+    listing = json.loads(risknet("scenarios", "--json").stdout)
+    assert listing["highway"]["params"]["lanes"]["default"] in (2, 3)
+    assert "radius" in listing["roundabout"]["params"]
+
+
+def test_measures_lists_units_directions_and_parameters():
+    import json
+
+    listing = json.loads(risknet("measures", "--json").stdout)
+    columns = listing["columns"]
+    for name in ("field", "ttc", "ttc_2d", "thw", "drac", "rss_lon_margin", "drf"):
+        assert columns[name]["unit"]
+    assert columns["ttc"]["higher_is_riskier"] is False
+    assert columns["field"]["higher_is_riskier"] is True
+    assert listing["parameters"]["rss"]["response_time_s"] == 1.0
+    assert "ttc_2d" in risknet("measures").stdout
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("rss.bogus=1", "unknown key"),
+        ("nope.x=1", "unknown section"),
+        ("beta=1", "SECTION.KEY"),
+        ("field.angle=sideways", "angle"),
+        ("drf.t_la_s=-1", "t_la_s"),
+        # the key, the value and the type expected, like --param
+        ("field.beta=abc", "field.beta: bad value 'abc'; expected a finite number"),
+        ("field.beta=true", "field.beta: bad value True; expected a finite number"),
+        ("field.angle=3", "field.angle: bad value 3; expected a string"),
+        ('field.k_by_kind={car="x"}', "field.k_by_kind.car: bad value 'x'"),
+        ("neighbors.radius_m=inf", "neighbors.radius_m: bad value inf"),
+    ],
+)
+def test_bad_set_override(tmp_path, override, message):
+    proc = risknet("run", "highway", "--set", override, "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and message in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("swig_step", [False, True])
+def test_profile_shows_where_the_time_went(tmp_path, swig_step):
+    # the e2e highway: SUMO's steps (~15 ms) are far above the second thread's
+    # threshold (bridge/sim/finisher.py); the default highway's early ones are near it
+    proc = risknet("run", "highway", "--duration", 5, "--out", tmp_path / "d", "--no-progress",
+                   "--no-zenoh", "--profile", *param_args(HIGHWAY_400),
+                   env={"RISKNET_SWIG_STEP": "1" if swig_step else "0"})  # fmt: skip
+    out = proc.stdout
+    for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):
+        assert phase in out, out
+    rows = dict(re.findall(r"│ ([A-Za-z (),.0-9]+?) +│ +[0-9.]+ │ +([0-9.]+)% │", out))
+    serial = {name: float(v) for name, v in rows.items() if "(2nd thread)" not in name}
+    # the stepping thread's rows add up to the wall time less what came after the last step
+    assert 75.0 <= sum(serial.values()) <= 100.5, rows
+    if swig_step:  # everything on one thread, as before SUMO's step released the GIL
+        assert len(rows) == 7 and len(serial) == 7, rows
+    else:  # no events: scoring, sinks and the tally run on the second thread
+        background = {"engine", "hooks", "bookkeeping", "ParquetSink"}
+        assert {f"{name} (2nd thread)" for name in background} <= rows.keys(), rows
+        assert "waiting for the finisher" in serial, rows

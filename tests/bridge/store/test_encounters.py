@@ -1,0 +1,140 @@
+"""Encounters and post-encroachment time on hand-made trajectories."""
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from bridge.store.encounters import (
+    EncounterParams,
+    EncounterTracker,
+    find_encounters,
+    post_encroachment_times,
+    post_encroachment_times_reference,
+)
+from risknet.frame import KIND_LABELS
+
+# the compiled PET used by runs, and the KD-tree definition it must equal
+PETS = pytest.mark.parametrize(
+    "pet_of", [post_encroachment_times, post_encroachment_times_reference]
+)
+
+
+def tracked_encounters(pairs, vocabulary, step_length, params):
+    """``find_encounters`` done the run-time way: the pairs fed step by step to a tracker
+    (codes in first-seen order, B before A, so they do not sort like the ids)."""
+    codes = {"B": 0, "A": 1}
+    rows = pairs.to_pandas()
+    tracker = EncounterTracker(step_length, params)
+    kinds = {k: i for i, k in enumerate(KIND_LABELS)}
+    for _, step in rows.groupby("step", sort=True):
+        tracker.update(
+            float(step.time.iloc[0]),
+            step.ego_id.map(codes).to_numpy(),
+            step.other_id.map(codes).to_numpy(),
+            step.ego_kind.map(kinds).to_numpy(),
+            step.other_kind.map(kinds).to_numpy(),
+            {c: step[c].to_numpy(np.float32) for c in MEASURES},
+        )
+    return tracker.result(np.array(["B", "A"], dtype=object))
+
+
+MEASURES = ("distance", "ttc", "ttc_2d", "field", "drac", "rss_lon_margin", "rss_lat_margin")
+GROUPERS = pytest.mark.parametrize("group", [find_encounters, tracked_encounters])
+
+
+def crossing_agents():
+    # A drives east along y = 0 at 10 m/s from x = -20 (centre at x = 0 at t = 2 s);
+    # B drives north along x = 0 at 10 m/s from y = -35 (at y = 0 at t = 3.5 s).
+    # Both 1.8 m wide, sampled every 0.1 s for 6 s.
+    t = np.round(np.arange(0, 61) * 0.1, 10)
+    n = t.size
+    return pa.table({
+        "time": np.concatenate([t, t]),
+        "agent_id": ["A"] * n + ["B"] * n,
+        "x": np.concatenate([10 * t - 20, np.zeros(n)]),
+        "y": np.concatenate([np.zeros(n), 10 * t - 35]),
+        "width": np.full(2 * n, 1.8),
+    })  # fmt: skip
+
+
+def pairs_for(windows, ids=("A", "B")):
+    """Pairs rows (both orders) for every step inside the given (start, end) windows."""
+    rows = []
+    for start, end in windows:
+        for k in range(int(round(start * 10)), int(round(end * 10)) + 1):
+            for ego, other in (ids, ids[::-1]):
+                rows.append(
+                    dict(
+                        step=k,
+                        time=k / 10,
+                        ego_id=ego,
+                        other_id=other,
+                        ego_kind="car",
+                        other_kind="bicycle" if ego == "A" else "car",
+                        distance=10.0,
+                        ttc=np.nan,
+                        ttc_2d=4.0 - k / 100,
+                        field=k * 1.0,
+                        drac=np.nan,
+                        rss_lon_margin=1.0,
+                        rss_lat_margin=-k / 10,
+                    )
+                )
+    return pa.Table.from_pylist(rows)
+
+
+@PETS
+def test_pet_of_a_crossing(pet_of):
+    agents = crossing_agents()
+    vocab = np.array(["A", "B"])
+    enc = find_encounters(pairs_for([(0.0, 6.0)]), vocab, 0.1, EncounterParams())
+    assert len(enc) == 1
+    # Footprints are discs of the widths: they touch the same spot when the
+    # centres are within 1.8 m. Sampled at 1 m steps (10 m/s x 0.1 s), the
+    # closest such positions in time are A at (1, 0) at t = 2.1 s and B at
+    # (0, -1) at t = 3.4 s: PET = 1.3 s (the centre-line gap would be 1.5 s).
+    pet = pet_of(agents, vocab, enc, EncounterParams())
+    assert pet == pytest.approx([1.3])
+
+
+@PETS
+def test_pet_is_nan_when_paths_never_touch_and_zero_for_a_collision(pet_of):
+    agents = crossing_agents()
+    table = agents.to_pydict()
+    # Make B drive beside A, 5 m to its left: the paths never come within 1.8 m.
+    n = len(table["x"]) // 2
+    table["x"] = table["x"][:n] * 2
+    table["y"] = table["y"][:n] + [5.0] * n
+    far = pa.table(table)
+    vocab = np.array(["A", "B"])
+    enc = find_encounters(pairs_for([(0.0, 6.0)]), vocab, 0.1, EncounterParams())
+    assert np.isnan(pet_of(far, vocab, enc, EncounterParams())).all()
+    # Start B 0.5 s earlier: both centres at the origin at t = 2 s.
+    table = agents.to_pydict()
+    table["y"] = table["y"][:n] + [y + 15.0 for y in table["y"][n:]]
+    crash = pa.table(table)
+    assert pet_of(crash, vocab, enc, EncounterParams()) == pytest.approx([0.0])
+
+
+@GROUPERS
+def test_encounter_grouping_and_extremes(group):
+    pairs = pairs_for([(0.0, 1.0), (5.0, 5.5)])  # a 4 s pause: two encounters
+    enc = group(pairs, np.array(["A", "B"]), 0.1, EncounterParams(gap_s=2.0))
+    assert len(enc) == 2
+    first, second = enc.iloc[0], enc.iloc[1]
+    assert (first.start_time, first.end_time, first.steps) == (0.0, 1.0, 11)
+    assert (second.start_time, second.end_time, second.steps) == (5.0, 5.5, 6)
+    assert second.max_field == pytest.approx(55.0)
+    assert second.min_ttc_2d == pytest.approx(4.0 - 0.55)
+    assert np.isnan(first.min_ttc)  # never a follower pair
+    assert second.min_rss_lat_margin == pytest.approx(-5.5)
+    assert (first.agent_a, first.agent_b) == ("A", "B")
+    assert {first.kind_a, first.kind_b} == {"car", "bicycle"}
+    merged = group(pairs, np.array(["A", "B"]), 0.1, EncounterParams(gap_s=5.0))
+    assert len(merged) == 1
+    # a pause of just over gap_s + half a step splits; one just under does not
+    split = group(pairs_for([(0.0, 1.0), (3.1, 3.5)]), np.array(["A", "B"]), 0.1,
+                  EncounterParams(gap_s=2.0))  # fmt: skip
+    joined = group(pairs_for([(0.0, 1.0), (3.0, 3.5)]), np.array(["A", "B"]), 0.1,
+                   EncounterParams(gap_s=2.0))  # fmt: skip
+    assert (len(split), len(joined)) == (2, 1)
