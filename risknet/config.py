@@ -15,6 +15,11 @@ A TOML file has one table per model; every key is optional::
 
     [drf]
     t_la_s = 3.0
+
+    [forecast]
+    ego = "cv"
+    omega = "decay"
+    tau_s = 1.5
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from risknet.baselines.drf import DRFParams
 from risknet.baselines.rss import RSSParams
 from risknet.field import FieldParams
 from risknet.neighbors import NeighborParams
+from risknet.probabilistic import ForecastParams
 
 
 class ConfigError(ValueError):
@@ -44,12 +50,19 @@ class EngineConfig:
     field: FieldParams = default(default_factory=FieldParams)
     rss: RSSParams = default(default_factory=RSSParams)
     drf: DRFParams = default(default_factory=DRFParams)
+    forecast: ForecastParams = default(default_factory=ForecastParams)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-_CLASSES = {"neighbors": NeighborParams, "field": FieldParams, "rss": RSSParams, "drf": DRFParams}
+_CLASSES = {
+    "neighbors": NeighborParams,
+    "field": FieldParams,
+    "rss": RSSParams,
+    "drf": DRFParams,
+    "forecast": ForecastParams,
+}
 
 
 def _is_number(value: object) -> bool:

@@ -22,7 +22,15 @@ from risknet.measure_types import Column, Measure
 if TYPE_CHECKING:
     from risknet.config import EngineConfig
 
-__all__ = ["ALL_MEASURES", "COLUMNS", "MEASURES", "Column", "Measure", "register"]
+__all__ = [
+    "ALL_MEASURES",
+    "COLUMNS",
+    "FORECAST_COLUMNS",
+    "MEASURES",
+    "Column",
+    "Measure",
+    "register",
+]
 
 
 def field_measures(frame: Frame, pairs: PairIndex, config: EngineConfig) -> dict[str, np.ndarray]:
@@ -78,3 +86,25 @@ def register(measure: Measure) -> Measure:
 for _measure in ALL_MEASURES:
     register(_measure)
 del _measure
+
+RISK_FORECAST = Column(
+    "risk_forecast",
+    "N/kg",
+    True,
+    "expected RiskNet field over the forecast horizon, R_ij of eq. (29) "
+    "(risknet.probabilistic); null on steps without a forecast",
+)
+RISK_FORECAST_CLOSING = Column(
+    "risk_forecast_closing",
+    "N/kg",
+    True,
+    "the forecast risk with the closing component of the relative velocity only "
+    "(risknet.probabilistic); null on steps without a forecast",
+)
+#: Columns that are not computed by ``score_frame`` at every step but added to a
+#: step's scores by the run's forecast (``bridge.sim.forecast``); they follow the
+#: measures' columns in the ``pairs`` table and are null where no forecast was made.
+FORECAST_COLUMNS: tuple[Column, ...] = (RISK_FORECAST, RISK_FORECAST_CLOSING)
+for _column in FORECAST_COLUMNS:
+    COLUMNS[_column.name] = _column
+del _column

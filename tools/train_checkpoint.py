@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from bridge.cli.predict import print_tables  # noqa: E402
 from risknet.predict.evaluate import evaluate_dataset  # noqa: E402
+from risknet.predict.forecast import BASELINE_COV_NAME, save_baseline_covariances  # noqa: E402
 from risknet.predict.model import ModelConfig  # noqa: E402
 from risknet.predict.train import TrainConfig, train  # noqa: E402
 
@@ -86,7 +87,9 @@ def main() -> int:
 
     model, baseline_cov, _ = checkpoint.load(args.out)
     checkpoint.save(args.out, model, baseline_cov, card)
-    print(f"wrote {args.out} and {card_path}")
+    cov_path = Path(args.out).with_name(BASELINE_COV_NAME)
+    save_baseline_covariances(cov_path, baseline_cov.numpy())  # the torch-free cv / ca forecasts
+    print(f"wrote {args.out}, {card_path} and {cov_path}")
     return 0
 
 

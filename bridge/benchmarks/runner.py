@@ -17,7 +17,9 @@ alternating, because these machines are shared and noisy):
   another process, and the run throughput with a subscriber that sleeps in
   its handler over the throughput with none;
 - ``campaign``: 4-run campaign wall time with 1 worker over 2 workers;
-- ``predict``: trajectory-predictor inference for a 200-agent step.
+- ``predict``: trajectory-predictor inference for a 200-agent step;
+- ``forecast``: runs with risk forecasting (learned, cv) against bare stepping on
+  the ~380-vehicle highway, and one forecast step of 1,000 agents.
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -31,7 +33,7 @@ import traceback
 from collections.abc import Callable
 from datetime import UTC, datetime
 
-SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict")
+SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast")
 
 # Keys every full report carries (the performance issue's contract).
 REQUIRED_KEYS = (
@@ -127,6 +129,15 @@ def flatten_for_table(report: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def _forecast(quick: bool) -> dict:
+    from bridge.benchmarks.forecast import forecast_runs, forecast_step_ms
+
+    return {
+        **forecast_runs(duration=10.0 if quick else 60.0, repeats=1 if quick else 3),
+        **forecast_step_ms(repeats=2 if quick else 5),
+    }
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -134,6 +145,7 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "zenoh": _zenoh,
     "campaign": _campaign,
     "predict": _predict,
+    "forecast": _forecast,
 }
 
 
@@ -171,6 +183,9 @@ TARGETS = (
     ("slow_subscriber_ratio", ">=", 0.95),
     ("zenoh_p99_ms", "<=", 50.0),
     ("predict_ms_200_agents", "<=", 50.0),
+    ("forecast_learned_ratio_vs_bare", ">=", 0.5),
+    ("forecast_cv_ratio_vs_bare", ">=", 0.75),
+    ("forecast_step_ms_1000_agents", "<=", 150.0),
 )
 
 

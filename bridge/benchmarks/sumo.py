@@ -73,7 +73,7 @@ def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> d
     return {"wall_s": time.perf_counter() - t0, "agent_steps": agent_steps, "steps": steps}
 
 
-def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True) -> dict:
+def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True, forecast=None):
     import pyarrow.parquet as pq
 
     # Imports are not run cost: ``bare`` imports libsumo and the stepper before its
@@ -90,7 +90,8 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=T
     out = Path(tmp) / "data"
     t0 = time.perf_counter()
     spec = RunSpec(family, params=dict(params), seed=seed, duration=duration,
-                   step_length=step_length, out=out, release_gil=release_gil)  # fmt: skip
+                   step_length=step_length, out=out, release_gil=release_gil,
+                   forecast=forecast)  # fmt: skip
     bus = None
     try:
         if zenoh:
@@ -115,8 +116,10 @@ def _child(mode, family, params, seed, duration, step_length, zenoh, release_gil
     import io
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
-        if mode == "full":
-            result = _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil)
+        if mode == "full" or mode.startswith("forecast_"):
+            forecast = mode.removeprefix("forecast_") if mode != "full" else None
+            result = _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil,
+                           forecast)  # fmt: skip
         else:
             extra = (*SSM_ARGS, "--device.ssm.file", str(Path(tmp) / "ssm.xml"))
             result = _stepping(family, params, seed, duration, step_length,
@@ -135,7 +138,8 @@ def measure(
     zenoh: bool = True,
     release_gil: bool = True,
 ) -> dict:
-    """One run of ``mode`` in a fresh spawned process (``release_gil``: RunSpec's)."""
+    """One run of ``mode`` (bare, ssm, full, forecast_learned, forecast_cv, forecast_ca) in
+    a fresh spawned process (``release_gil``: RunSpec's)."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     proc = ctx.Process(target=_child, args=(mode, family, dict(params or {}), seed, duration,

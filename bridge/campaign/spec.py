@@ -16,7 +16,7 @@ from typing import Any
 
 import sumo_scenarios
 from bridge.live.options import LiveOptions, ZenohConfigError
-from bridge.sim.spec import DEFAULT_DURATION_S, DEFAULT_STEP_LENGTH_S, RunSpec
+from bridge.sim.spec import DEFAULT_DURATION_S, DEFAULT_STEP_LENGTH_S, FORECAST_MODELS, RunSpec
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 
 #: a fired event "made a conflict" when its actor-target TTC fell below this, or they touched
@@ -36,6 +36,7 @@ TOP_KEYS = {
     "config": "engine parameter file, relative to the campaign file (string)",
     "engine": "engine parameters, the same tables as a --config file",
     "flush_steps": "steps per Parquet row group (integer > 0, default 200)",
+    "forecast": 'risk forecasting in every run: "learned", "cv" or "ca" (default: none)',
     "zenoh": "publish over Zenoh: false (default), true, or {connect = [ENDPOINT, ...]}",
 }
 MATRIX_KEYS = {
@@ -172,6 +173,7 @@ class Campaign:
     engine: Any = None  # risknet.config.EngineConfig
     flush_steps: int = DEFAULT_FLUSH_STEPS
     zenoh: Any = None  # bridge.live.LiveOptions, or None: Zenoh off
+    forecast: str | None = None  # RunSpec.forecast of every run
     duplicates: int = 0  # matrix points that expanded to a run already planned
 
     def spec(self, run: PlannedRun, root: Path) -> RunSpec:
@@ -188,6 +190,7 @@ class Campaign:
             events=run.events,
             campaign=self.name,
             flush_steps=self.flush_steps,
+            forecast=self.forecast,
         )
 
 
@@ -347,6 +350,7 @@ class _Settings:
     sumo_args: tuple[str, ...]
     engine: Any  # EngineConfig
     zenoh: Any  # LiveOptions or None
+    forecast: str | None
 
 
 def _positive_int_or_none(data: dict, key: str, default=None):
@@ -389,6 +393,12 @@ def _engine(data: dict, source: Path):
     return EngineConfig()
 
 
+def _forecast(value: object) -> str | None:
+    if value is not None and value not in FORECAST_MODELS:
+        raise _Bad(("forecast",), f"expected one of {', '.join(FORECAST_MODELS)}, got {value!r}")
+    return value
+
+
 def _settings(data: dict, source: Path) -> _Settings:
     _check_keys(data, TOP_KEYS, (), "the campaign file")
     name = data.get("name")
@@ -417,6 +427,7 @@ def _settings(data: dict, source: Path) -> _Settings:
         sumo_args=_sumo_args(data.get("sumo_args", "")),
         engine=_engine(data, source),
         zenoh=_zenoh(data.get("zenoh", False), ("zenoh",)),
+        forecast=_forecast(data.get("forecast")),
     )
 
 
@@ -502,6 +513,10 @@ def _parse(data: dict, source: Path) -> Campaign:
     if not isinstance(matrix, list) or not matrix or not all(isinstance(m, dict) for m in matrix):
         raise _Bad(("matrix",), "expected one or more [[matrix]] tables")
     engine_dict = top.engine.to_dict()
+    if top.forecast is None:  # run ids of campaigns without forecasts stay as they were
+        engine_dict.pop("forecast", None)
+    else:
+        engine_dict["forecast_model"] = top.forecast
     runs: list[PlannedRun] = []
     seen: set[str] = set()
     duplicates = 0
@@ -523,6 +538,7 @@ def _parse(data: dict, source: Path) -> Campaign:
         engine=top.engine,
         flush_steps=top.flush_steps,
         zenoh=top.zenoh,
+        forecast=top.forecast,
         duplicates=duplicates,
     )
 

@@ -11,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from bridge.cli import campaign, predict, run
+from bridge.cli import campaign, predict, riskmap, run
 from bridge.cli.common import EXIT_USAGE, Parser, UserError
 from bridge.cli.live_args import add_subscribe_arguments
 
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--only",
         action="append",
-        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict"),
+        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast"),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=_command("bench", "cmd_bench"))
@@ -65,7 +65,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
     run.add_run_options(p, duration=120.0)
-    p.set_defaults(func=_command("run", "cmd_demo"), out="risknet-demo")
+    p.add_argument(
+        "--no-forecast", dest="forecast", action="store_false", help="no risk forecasting"
+    )
+    # the demo forecasts (constant velocity: quick; --forecast-model learned for the
+    # predictor) unless told not to
+    p.set_defaults(
+        func=_command("run", "cmd_demo"), out="risknet-demo", forecast=True, forecast_model="cv"
+    )
 
     p = sub.add_parser("subscribe", help="live view of the runs publishing over Zenoh")
     add_subscribe_arguments(p)
@@ -75,10 +82,20 @@ def build_parser() -> argparse.ArgumentParser:
     campaign.add_campaign_arguments(p)
     p.set_defaults(func=_command("campaign", "cmd_campaign"))
 
+    from bridge.cli import report  # argument definitions only: light to import
+
+    p = sub.add_parser("report", help="which measure warns first, with how many false alarms")
+    report.add_report_arguments(p)
+    p.set_defaults(func=_command("report", "cmd_report"))
+
     predict.add_train_arguments(sub.add_parser("train", help="train the trajectory predictor"))
     predict.add_evaluate_arguments(
         sub.add_parser("evaluate", help="evaluate a predictor checkpoint")
     )
+
+    p = sub.add_parser("riskmap", help="the forecast risk map of one ego at one moment of a run")
+    riskmap.add_riskmap_arguments(p)
+    p.set_defaults(func=_command("riskmap", "cmd_riskmap"))
     return parser
 
 

@@ -16,7 +16,7 @@ from bridge.cli.common import (
     positive_int,
 )
 from bridge.cli.live_args import add_publish_options, live_options_from_args
-from bridge.sim.spec import DEFAULT_OUT, DEFAULT_STEP_LENGTH_S
+from bridge.sim.spec import DEFAULT_OUT, DEFAULT_STEP_LENGTH_S, FORECAST_MODELS
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 
 #: ``RISKNET_SWIG_STEP=1``: step SUMO through the SWIG wrapper (``RunSpec.release_gil``
@@ -49,6 +49,13 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         events = resolve_events(scenario, params, getattr(args, "event", None) or [])
     except EventError as exc:
         raise UserError(str(exc)) from None
+    if args.forecast and args.forecast_checkpoint:  # refused before any output starts
+        from risknet.predict.checkpoint import CheckpointError, load
+
+        try:
+            load(args.forecast_checkpoint)
+        except CheckpointError as exc:
+            raise UserError(f"--forecast-checkpoint: {exc}") from None
     try:
         return RunSpec(
             scenario=scenario,
@@ -63,6 +70,9 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
             events=events,
             flush_steps=args.flush_steps,
             release_gil=os.environ.get(SWIG_STEP_ENV) != "1",
+            forecast=args.forecast_model if args.forecast else None,
+            forecast_checkpoint=args.forecast_checkpoint,
+            store_forecasts=args.store_forecasts,
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None
@@ -73,6 +83,7 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=()):
 
     from bridge.sim.run import execute_run
     from bridge.sim.session import SumoError
+    from bridge.sim.spec import ForecastError
 
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -89,6 +100,8 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=()):
 
         try:
             return execute_run(spec, on_step=on_step, sinks=sinks)
+        except ForecastError as exc:  # e.g. a --forecast-checkpoint that does not load
+            raise UserError(str(exc)) from None
         except SumoError as exc:
             raise UserError(str(exc)) from None
 
@@ -123,31 +136,11 @@ def _print_summary(console, summaries) -> None:
             str(s.collisions),
         )
     console.print(runs)
-    top = Table(title="Top-risk pairs (highest RiskNet field per pair)", title_justify="left")
-    for col in (
-        "scenario",
-        "t [s]",
-        "ego",
-        "other",
-        "kinds",
-        "field [N]",
-        "dist [m]",
-        "|dv| [m/s]",
-    ):
-        top.add_column(col)
-    for s in summaries:
-        for t in s.top_pairs[:5]:
-            top.add_row(
-                s.scenario,
-                f"{t.time:.1f}",
-                t.ego_id,
-                t.other_id,
-                f"{t.ego_kind}/{t.other_kind}",
-                f"{t.field:,.0f}",
-                f"{t.distance:.1f}",
-                f"{t.rel_speed:.1f}",
-            )
-    console.print(top)
+    title = "Top-risk pairs (highest RiskNet field per pair)"
+    console.print(_top_table(summaries, "top_pairs", title, "field [N]"))
+    if any(s.top_forecast_pairs for s in summaries):
+        title = "Top forecast-risk pairs (highest risk_forecast per pair, eq. 29)"
+        console.print(_top_table(summaries, "top_forecast_pairs", title, "risk_forecast"))
     root = summaries[0].out.resolve() if summaries else None
     console.print(f"Data: {root}  (runs.parquet, agents/, pairs/, collisions/)")
     console.print(
@@ -155,6 +148,27 @@ def _print_summary(console, summaries) -> None:
         f"print(ds.dataset('{root}/pairs', partitioning='hive').to_table().to_pandas()"
         ".nlargest(5, 'field'))\""
     )
+
+
+def _top_table(summaries, which: str, title: str, value: str):
+    from rich.table import Table
+
+    top = Table(title=title, title_justify="left")
+    for col in ("scenario", "t [s]", "ego", "other", "kinds", value, "dist [m]", "|dv| [m/s]"):
+        top.add_column(col)
+    for s in summaries:
+        for t in getattr(s, which)[:5]:
+            top.add_row(
+                s.scenario,
+                f"{t.time:.1f}",
+                t.ego_id,
+                t.other_id,
+                f"{t.ego_kind}/{t.other_kind}",
+                f"{t.value:,.0f}" if t.value >= 100 else f"{t.value:.3g}",
+                f"{t.distance:.1f}",
+                f"{t.rel_speed:.1f}",
+            )
+    return top
 
 
 def _open_live(args: argparse.Namespace):
@@ -320,5 +334,29 @@ def add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         "--profile",
         action="store_true",
         help="after the summary, where the wall time went: ms per step by phase",
+    )
+    g = p.add_argument_group("risk forecasting (paper eq. 26-30)")
+    g.add_argument(
+        "--forecast",
+        action="store_true",
+        help="forecast every agent every 0.2 s and score pairs.risk_forecast / "
+        "agents.risk_forecast (parameters: --set forecast.KEY=VALUE)",
+    )
+    g.add_argument(
+        "--forecast-model",
+        choices=FORECAST_MODELS,
+        default="learned",
+        help="learned: the trajectory predictor (default); cv / ca: constant "
+        "velocity / acceleration with fitted covariances",
+    )
+    g.add_argument(
+        "--forecast-checkpoint",
+        metavar="FILE.pt",
+        help="a predictor checkpoint for --forecast-model learned (default: the shipped one)",
+    )
+    g.add_argument(
+        "--store-forecasts",
+        action="store_true",
+        help="also write the forecasts table: every agent's modes at every forecast time",
     )
     add_publish_options(p)

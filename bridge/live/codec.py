@@ -9,10 +9,12 @@ import pyarrow as pa
 
 from bridge.store.tables import (
     AGENTS_SCHEMA,
+    FORECASTS_SCHEMA,
     KIND_DICTIONARY,
     agents_columns,
     build_table,
     coded_pairs_columns,
+    forecast_rows,
 )
 from risknet.frame import PairScores
 
@@ -54,6 +56,17 @@ def agents_arrow(scores: PairScores, schema: pa.Schema = AGENTS_SCHEMA) -> pa.Ta
     columns.update(agent_id=np.arange(frame.n, dtype=np.int32), kind=frame.kind.astype(np.int32))
     columns.update(lane=frame.lane, leader_id=frame.leader_id)
     return build_table([columns], schema, {"agent_id": ids, "kind": KIND_DICTIONARY})
+
+
+def forecast_arrow(scores: PairScores, forecast) -> pa.Table:
+    """A step's forecast (``risknet.probabilistic.ModeForecast``) for the ``forecast``
+    topic: the ``forecasts`` table's rows (agent x mode x horizon step) and each
+    agent's R_i (``risk_forecast``, eq. 30) on its rows."""
+    columns = forecast_rows(scores.frame, forecast)
+    per_agent = scores.ego_totals("risk_forecast")[forecast.index]
+    columns["risk_forecast"] = np.repeat(per_agent, forecast.modes * forecast.steps)
+    schema = FORECASTS_SCHEMA.append(pa.field("risk_forecast", pa.float64()))
+    return build_table([columns], schema)
 
 
 def encode_ipc(table: pa.Table, metadata: dict[str, str] | None = None) -> bytes:

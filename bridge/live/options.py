@@ -50,7 +50,8 @@ def default_endpoint() -> str:
     return f"tcp/127.0.0.1:{default_port()}"
 
 
-TABLE_TOPICS = ("pairs", "agents")  # published as Arrow IPC, one message per step
+# published as Arrow IPC: pairs and agents every step, forecast on forecast steps
+TABLE_TOPICS = ("pairs", "agents", "forecast")
 STATE_TABLES = ("pairs", "agents")  # what the state queryable answers with
 
 

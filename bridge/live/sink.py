@@ -46,6 +46,7 @@ from bridge.live.codec import (
     agents_arrow,
     column_metadata,
     encode_ipc,
+    forecast_arrow,
     pairs_arrow,
 )
 from bridge.live.options import (
@@ -76,6 +77,7 @@ BUDGET_BURST_S = 0.05
 class _Step:
     scores: PairScores
     t_step: float  # wall clock (time.time) at hand-off
+    forecast: object | None = None  # the step's ModeForecast (bridge.sim.forecast)
 
 
 class ZenohSink:
@@ -155,7 +157,11 @@ class ZenohSink:
 
         arrow, as_json = zenoh.Encoding(ARROW_STREAM), zenoh.Encoding(JSON)
         drop = zenoh.CongestionControl.DROP
-        topics = (("pairs", arrow), ("agents", arrow), ("alerts", as_json), ("status", as_json))
+        topics = (
+            *((topic, arrow) for topic in TABLE_TOPICS),
+            ("alerts", as_json),
+            ("status", as_json),
+        )
         self._publishers = {
             topic: self.session.declare_publisher(
                 key(self.run_id, topic), encoding=enc, congestion_control=drop
@@ -186,7 +192,7 @@ class ZenohSink:
     # -- stepping thread -------------------------------------------------------
     def write(self, state: StepState, scores: PairScores) -> None:
         t0 = wallclock.thread_time()  # CPU: wall time here mostly measures other load
-        item = _Step(scores, wallclock.time())
+        item = _Step(scores, wallclock.time(), state.forecast)
         alerts = self.tracker.update(scores) if self.tracker.rules else []
         frame = scores.frame
         self.steps += 1
@@ -273,6 +279,8 @@ class ZenohSink:
     def _publish_step(self, step: _Step) -> None:
         frame = step.scores.frame
         for topic in TABLE_TOPICS:
+            if topic == "forecast" and step.forecast is None:
+                continue
             if not self._matching.get(topic, True):
                 self.skipped[topic] += 1
                 continue
@@ -280,7 +288,7 @@ class ZenohSink:
                 self.over_budget[topic] += 1
                 continue
             t0 = wallclock.thread_time()
-            payload = self._encode(topic, step.scores)
+            payload = self._encode(topic, step.scores, step.forecast)
             t1 = wallclock.thread_time()
             attachment = {"step": frame.step, "time": frame.time, "t_step": step.t_step}
             self._put(topic, payload, attachment)
@@ -300,12 +308,14 @@ class ZenohSink:
         self._budget_clock = now
         return self._allowance > 0
 
-    def _encode(self, table: str, scores: PairScores) -> bytes:
+    def _encode(self, table: str, scores: PairScores, forecast=None) -> bytes:
         frame = scores.frame
         if table == "pairs":
             arrow = pairs_arrow(scores, self.schemas["pairs"])
-        else:
+        elif table == "agents":
             arrow = agents_arrow(scores, self.schemas["agents"])
+        else:
+            arrow = forecast_arrow(scores, forecast)
         metadata = {
             "risknet.run_id": self.run_id,
             "risknet.table": table,

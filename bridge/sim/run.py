@@ -72,7 +72,7 @@ HookFactory = Callable[[RunContext], StepHook]
 
 @dataclass
 class TopPair:
-    field: float
+    value: float  # of the measure ranked (field, or risk_forecast)
     time: float
     ego_id: str
     other_id: str
@@ -95,7 +95,7 @@ class RunSummary:
     pairs_scored: int
     collisions: int
     max_agents_per_step: int
-    top_pairs: list[TopPair]
+    top_pairs: list[TopPair]  # by field
     out: Path
     # [s] wall time by phase: "sumo" (SUMO's step), "state" (its results read into a
     # Frame), "engine", "hooks", one entry per sink class, "bookkeeping" (the
@@ -106,6 +106,7 @@ class RunSummary:
     # steps: ``background_steps`` of them; see bridge.sim.finisher for when it is used)
     background_phases: tuple[str, ...] = ()
     background_steps: int = 0
+    top_forecast_pairs: list[TopPair] = field(default_factory=list)  # by risk_forecast
 
     @property
     def agents(self) -> int:
@@ -118,20 +119,22 @@ def new_run_id(scenario: str, seed: int) -> str:
 
 
 class _TopPairs:
-    """The highest-field encounters of a run, one entry per unordered pair (vectorised per step)."""
+    """The encounters of a run with the highest ``measure``, one entry per unordered pair
+    (vectorised per step)."""
 
-    def __init__(self, keep: int = 10) -> None:
-        self.keep = keep
+    def __init__(self, measure: str = "field", keep: int = 10) -> None:
+        self.measure, self.keep = measure, keep
         self.best: dict[tuple[str, str], TopPair] = {}
 
     def update(self, scores) -> None:
-        values = scores.measures["field"]
-        if values.size == 0:
+        values = scores.measures.get(self.measure)
+        if values is None or values.size == 0:
             return
+        values = np.nan_to_num(values, nan=-np.inf)
         # Only pairs above the current k-th best can enter: usually none, so
         # the per-pair bookkeeping below runs on a handful of rows at most.
         if len(self.best) >= self.keep:
-            floor = sorted(t.field for t in self.best.values())[-self.keep]
+            floor = sorted(t.value for t in self.best.values())[-self.keep]
             candidates = np.flatnonzero(values > floor)
         else:
             candidates = np.arange(values.size)
@@ -146,10 +149,10 @@ class _TopPairs:
             ego, other = str(frame.agent_id[i]), str(frame.agent_id[j])
             key = (min(ego, other), max(ego, other))
             value = float(values[idx])
-            if key in self.best and self.best[key].field >= value:
+            if key in self.best and self.best[key].value >= value:
                 continue
             self.best[key] = TopPair(
-                field=value,
+                value=value,
                 time=frame.time,
                 ego_id=ego,
                 other_id=other,
@@ -159,10 +162,10 @@ class _TopPairs:
                 rel_speed=float(np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])),
             )
         if len(self.best) > 5 * self.keep:
-            self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].field)[: self.keep])
+            self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].value)[: self.keep])
 
     def result(self) -> list[TopPair]:
-        return sorted(self.best.values(), key=lambda t: -t.field)[: self.keep]
+        return sorted(self.best.values(), key=lambda t: -t.value)[: self.keep]
 
 
 class _Tally:
@@ -172,7 +175,8 @@ class _Tally:
         self.steps = self.agent_steps = self.pairs_scored = self.collisions = 0
         self.max_agents = 0
         self.max_field = 0.0
-        self.top = _TopPairs()
+        self.top = _TopPairs("field")
+        self.top_forecast = _TopPairs("risk_forecast")
         self.phase: dict[str, float] = {"engine": 0.0, "hooks": 0.0, "bookkeeping": 0.0}
         for sink in sinks:
             self.phase.setdefault(type(sink).__name__, 0.0)
@@ -186,6 +190,7 @@ class _Tally:
             self.phase[type(sink).__name__] += t1 - t0
             t0 = t1
         self.top.update(scores)
+        self.top_forecast.update(scores)
         self.steps += 1
         self.agent_steps += state.frame.n
         self.pairs_scored += scores.pairs.size
@@ -254,6 +259,11 @@ class _Run:
             hooks = [*hooks, event_hook(events)]  # writes the events table, empty without events
         elif events:
             raise ValueError("events given twice: in RunSpec.events and as an event hook")
+        if spec.forecast is not None:  # a checkpoint that does not load: before any write
+            from bridge.sim.forecast import Forecaster, ForecastHookFactory
+
+            forecaster = Forecaster(spec.forecast, spec.scenario, spec.forecast_checkpoint)
+            hooks = [*hooks, ForecastHookFactory(forecaster, spec.store_forecasts)]
         self.hook_factories = hooks
         self.run_id = spec.run_id or new_run_id(spec.scenario, spec.seed)
         self.root = Path(spec.out)
@@ -430,6 +440,7 @@ class _Run:
             collisions=tally.collisions,
             max_agents_per_step=tally.max_agents,
             top_pairs=tally.top.result(),
+            top_forecast_pairs=tally.top_forecast.result(),
             out=self.root,
             phase_time_s=tally.phase,
             background_phases=background if 2 * finisher.background_steps > tally.steps else (),

@@ -103,6 +103,9 @@ class Collision:
 class StepState:
     frame: Frame
     collisions: tuple[Collision, ...]
+    # the step's forecast (risknet.probabilistic.ModeForecast), on forecast steps of a
+    # run with RunSpec.forecast (bridge.sim.forecast); None otherwise
+    forecast: object | None = None
 
 
 def build_sumo_command(

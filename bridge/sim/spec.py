@@ -25,6 +25,13 @@ def _default_engine() -> EngineConfig:
 
 
 DEFAULT_OUT = "risknet-data"
+FORECAST_MODELS = ("learned", "cv", "ca")  # bridge.sim.forecast
+
+
+class ForecastError(ValueError):
+    """The run's forecast cannot be made (a checkpoint that does not load); one line."""
+
+
 DEFAULT_DURATION_S = 60.0
 DEFAULT_STEP_LENGTH_S = 0.1
 
@@ -47,6 +54,11 @@ class RunSpec:
     campaign: str | None = None  # the campaign this run belongs to (bridge.campaign)
     # steps per Parquet row group; a killed run loses at most one part file (4 groups)
     flush_steps: int = DEFAULT_FLUSH_STEPS
+    # risk forecasting (bridge.sim.forecast): "learned" (the shipped predictor, or the
+    # checkpoint ``forecast_checkpoint``), "cv" or "ca"; None: no forecast
+    forecast: str | None = None
+    forecast_checkpoint: str | None = None
+    store_forecasts: bool = False  # also write the forecasts table (every mode)
     # SUMO's step without the GIL where libsumo allows it (bridge.sim.nogil_step);
     # False: the SWIG wrapper's call, which holds the GIL (and raises SumoError in
     # this process instead of ending it when SUMO fails inside a step)
@@ -63,6 +75,17 @@ class RunSpec:
             raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.forecast is not None:
+            if self.forecast not in FORECAST_MODELS:
+                raise ValueError(
+                    f"forecast model {self.forecast!r}; allowed: {', '.join(FORECAST_MODELS)}"
+                )
+            if abs(0.2 / self.step_length - round(0.2 / self.step_length)) > 1e-6:
+                raise ValueError(
+                    f"forecasting needs a step length that divides 0.2 s, got {self.step_length}"
+                )
+        elif self.store_forecasts:
+            raise ValueError("store_forecasts needs a forecast model")
         if isinstance(self.flush_steps, bool) or not (
             isinstance(self.flush_steps, int) and self.flush_steps > 0
         ):

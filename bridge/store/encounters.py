@@ -13,7 +13,16 @@ An *encounter* is an unordered pair of agents scored in consecutive steps;
 a pause of more than ``EncounterParams.gap_s`` without being scored starts a
 new one. Per encounter: start and end time, steps, and the extremes of the
 step measures over both orders of the pair (minimum distance, TTC, 2-D TTC
-and RSS margins, maximum field and DRAC).
+and RSS margins, maximum field and DRAC), and ``conflict_type``.
+
+``conflict_type`` follows FHWA SSAM's convention (docs/references.md): the
+angle between the two agents' headings at the encounter's most critical step
+(the first step of its minimum 2-D TTC; where that is never finite, of its
+minimum distance) classifies it as ``rear-end`` (below 30 deg), ``crossing``
+(above 85 deg) or ``lane-change`` (in between). Both groupers only find the
+critical time; the headings come from the stored agents table
+(``conflict_types``), which PET reads anyway, so the pairs table and its
+per-step chunks carry no headings.
 
 ``pet`` [s] is measured on the sampled trajectories: the smallest time
 difference |t_a - t_b| between a position of agent a and a position of agent
@@ -65,6 +74,7 @@ ENCOUNTERS_SCHEMA = pa.schema(
         ("min_rss_lon_margin", pa.float32()),
         ("min_rss_lat_margin", pa.float32()),
         ("pet", pa.float32()),
+        ("conflict_type", pa.string()),  # rear-end | lane-change | crossing (SSAM's angles)
     ]
 )
 
@@ -76,6 +86,13 @@ _MAX_COLUMNS = ("field", "drac")
 _AGG_NAMES = {"distance": "min_distance", "ttc": "min_ttc", "ttc_2d": "min_ttc_2d",
               "rss_lon_margin": "min_rss_lon_margin", "rss_lat_margin": "min_rss_lat_margin",
               "field": "max_field", "drac": "max_drac"}  # fmt: skip
+# the minima whose time an encounter keeps: its critical step is the first step of the
+# minimum 2-D TTC, else (never finite) of the minimum distance
+_ARG_COLUMNS = ("ttc_2d", "distance")
+#: SSAM's conflict-angle limits [deg]: rear-end below the first, crossing above the second
+REAR_END_MAX_DEG = 30.0
+CROSSING_MIN_DEG = 85.0
+CONFLICT_TYPES = ("rear-end", "lane-change", "crossing")
 
 
 @dataclass(frozen=True)
@@ -122,7 +139,8 @@ def find_encounters(
 ) -> pd.DataFrame:
     """Group scored pairs (both orders) into encounters of unordered agent pairs."""
     if pairs.num_rows == 0:
-        return pd.DataFrame({name: [] for name in ENCOUNTERS_SCHEMA.names if name != "pet"})
+        names = [n for n in ENCOUNTERS_SCHEMA.names if n not in ("pet", "conflict_type")]
+        return pd.DataFrame({name: [] for name in [*names, "_a", "_b", "_critical_time"]})
     ego = _codes(pairs.column("ego_id"), vocabulary)
     other = _codes(pairs.column("other_id"), vocabulary)
     kinds = np.array(KIND_LABELS)
@@ -143,6 +161,18 @@ def find_encounters(
     def reduce(name: str, ufunc) -> np.ndarray:
         return ufunc.reduceat(_floats(pairs, name)[order], starts)
 
+    def first_time_of_min(name: str) -> np.ndarray:
+        values = _floats(pairs, name)[order]
+        lowest = np.fmin.reduceat(values, starts)
+        group = np.repeat(np.arange(starts.size), np.diff(np.append(starts, values.size)))
+        at_min = np.where(values == lowest[group], time, np.inf)  # NaN equals nothing
+        first = np.minimum.reduceat(at_min, starts)
+        return np.where(np.isinf(first), np.nan, first)
+
+    min_ttc_2d = reduce("ttc_2d", np.fmin)
+    critical = np.where(
+        np.isfinite(min_ttc_2d), first_time_of_min("ttc_2d"), first_time_of_min("distance")
+    )
     return pd.DataFrame({
         "encounter_id": np.arange(starts.size, dtype=np.int32),
         "agent_a": vocabulary[a[starts]],
@@ -156,7 +186,58 @@ def find_encounters(
         **{_AGG_NAMES[c]: reduce(c, np.fmax) for c in _MAX_COLUMNS},
         "_a": a[starts],
         "_b": b[starts],
+        "_critical_time": critical,
     })  # fmt: skip
+
+
+def conflict_angles_deg(heading_a: np.ndarray, heading_b: np.ndarray) -> np.ndarray:
+    """The angle [deg, 0..180] between two headings [rad]."""
+    diff = np.mod(np.asarray(heading_a) - np.asarray(heading_b) + np.pi, 2 * np.pi) - np.pi
+    return np.degrees(np.abs(diff))
+
+
+def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
+    """SSAM's conflict types from conflict angles [deg] (None where the angle is NaN)."""
+    angle_deg = np.asarray(angle_deg, dtype=np.float64)
+    out = np.full(angle_deg.shape, None, dtype=object)
+    out[angle_deg < REAR_END_MAX_DEG] = "rear-end"
+    out[(angle_deg >= REAR_END_MAX_DEG) & (angle_deg <= CROSSING_MIN_DEG)] = "lane-change"
+    out[angle_deg > CROSSING_MIN_DEG] = "crossing"
+    return out
+
+
+def conflict_types(
+    agents: pa.Table, vocabulary: np.ndarray, encounters: pd.DataFrame
+) -> np.ndarray:
+    """Per encounter row, its SSAM conflict type from the two agents' headings in
+    ``agents`` at ``_critical_time`` (None where either agent has no row then).
+
+    ``encounters`` needs ``_a``, ``_b`` (codes into ``vocabulary``) and
+    ``_critical_time``; the times are those of the pairs rows, written from the
+    same frame as the agents rows, so they match exactly."""
+    n = len(encounters)
+    if n == 0 or agents.num_rows == 0:
+        return np.full(n, None, dtype=object)
+    ids = _codes(agents.column("agent_id"), vocabulary)
+    times = _floats(agents, "time")
+    heading = _floats(agents, "heading")
+    grid = np.unique(times)
+    keys = ids * grid.size + np.searchsorted(grid, times)
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    critical = encounters["_critical_time"].to_numpy(np.float64)
+    slot = np.minimum(np.searchsorted(grid, critical), grid.size - 1)
+    on_grid = grid[slot] == critical
+
+    def heading_of(codes: np.ndarray) -> np.ndarray:
+        key = codes.astype(np.int64) * grid.size + slot
+        pos = np.minimum(np.searchsorted(keys, key), keys.size - 1)
+        found = on_grid & (keys[pos] == key)
+        return np.where(found, heading[order][pos], np.nan)
+
+    ha = heading_of(encounters["_a"].to_numpy(np.int64))
+    hb = heading_of(encounters["_b"].to_numpy(np.int64))
+    return classify_conflict_angles(conflict_angles_deg(ha, hb))
 
 
 def post_encroachment_times_reference(
@@ -294,22 +375,25 @@ def post_encroachment_times(
 
 
 @njit(cache=True, nogil=True)
-def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds, s_vals,
-                n_min, time, gap):  # fmt: skip
+def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
+                s_vals, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
     ``order[k]`` of ``s_kinds [2, m]`` and ``s_vals [columns, m]`` holding key k;
     several rows per key: both orders of a pair) into the open encounters (sorted).
+    ``o_arg[:, k]`` is the first time the minimum of column ``arg_cols[k]`` was seen.
 
     Returns the new open encounters (sorted) and the mask of the old ones that
     closed (not seen now and not for more than ``gap``)."""
     n, m = o_keys.shape[0], s_keys.shape[0]
     n_cols = s_vals.shape[0]
+    n_arg = arg_cols.shape[0]
     cap = n + m
     keys = np.empty(cap, np.int64)
     times = np.empty((cap, 2))
     steps = np.empty(cap, np.int64)
     kinds = np.empty((cap, 2), np.int64)
     agg = np.empty((cap, n_cols))
+    arg = np.empty((cap, n_arg))
     closed = np.zeros(n, np.bool_)
     out = 0
     io = 0
@@ -334,6 +418,7 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds
                 steps[out] = o_steps[io]
                 kinds[out] = o_kinds[io]
                 agg[out] = o_agg[io]
+                arg[out] = o_arg[io]
                 out += 1
             io += 1
             continue
@@ -344,6 +429,7 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds
             steps[out] = o_steps[io] + 1
             kinds[out] = o_kinds[io]
             agg[out] = o_agg[io]
+            arg[out] = o_arg[io]
             io += 1
         else:
             keys[out] = key
@@ -353,6 +439,8 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds
             kinds[out, 1] = s_kinds[1, order[js]]
             for c in range(n_cols):
                 agg[out, c] = np.nan
+            for k in range(n_arg):
+                arg[out, k] = np.nan
         times[out, 1] = time
         while js < m and s_keys[js] == key:
             row = order[js]
@@ -362,11 +450,15 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, s_keys, order, s_kinds
                 if c < n_min:
                     if math.isnan(cur) or v < cur:
                         agg[out, c] = v
+                        if not math.isnan(v):  # a new minimum: remember when
+                            for k in range(n_arg):
+                                if arg_cols[k] == c:
+                                    arg[out, k] = time
                 elif math.isnan(cur) or v > cur:
                     agg[out, c] = v
             js += 1
         out += 1
-    return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], closed
+    return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
 
 class EncounterTracker:
@@ -379,6 +471,7 @@ class EncounterTracker:
     holds the open encounters and one row per closed one, not the pairs."""
 
     _N_MIN = len(_MIN_COLUMNS)
+    _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
 
     def __init__(self, step_length: float, params: EncounterParams | None = None) -> None:
         self.params = params or EncounterParams()
@@ -388,6 +481,7 @@ class EncounterTracker:
         self._steps = np.empty(0, np.int64)
         self._kinds = np.empty((0, 2), np.int64)  # kind of the lower / higher code
         self._agg = np.empty((0, len(_AGG_NAMES)))  # the min columns, then the max ones
+        self._arg = np.empty((0, len(_ARG_COLUMNS)))  # first time of each _ARG_COLUMNS minimum
         self._closed: list[tuple] = []
 
     def update(self, time: float, ego, other, ego_kind, other_kind, measures) -> None:
@@ -404,20 +498,21 @@ class EncounterTracker:
         kinds = np.stack([np.where(lower, ego_kind, other_kind),
                           np.where(lower, other_kind, ego_kind)]).astype(np.int64)  # fmt: skip
         *state, closed = _track_step(*self._state(), key[order], order, kinds, vals,
-                                     self._N_MIN, float(time), self._gap)  # fmt: skip
+                                     self._N_MIN, self._ARG_COLS, float(time),
+                                     self._gap)  # fmt: skip
         if closed.any():
             self._closed.append(tuple(v[closed] for v in self._state()))
-        self._keys, self._times, self._steps, self._kinds, self._agg = state
+        self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = state
 
     def _state(self):
-        return self._keys, self._times, self._steps, self._kinds, self._agg
+        return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg
 
     def result(self, vocabulary: np.ndarray) -> pd.DataFrame:
         """All encounters as ``find_encounters`` returns them, ``vocabulary`` holding the
         id of every code: ``agent_a`` < ``agent_b`` as strings, encounter ids in the
         order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the codes."""
         parts = [*self._closed, self._state()]
-        keys, times, steps, kinds, agg = (np.concatenate(v) for v in zip(*parts, strict=True))
+        keys, times, steps, kinds, agg, arg = (np.concatenate(v) for v in zip(*parts, strict=True))
         lo, hi = keys >> 32, keys & 0xFFFFFFFF
         vocabulary = np.asarray(vocabulary, dtype=object)
         swap = vocabulary[lo] > vocabulary[hi] if keys.size else np.zeros(0, bool)
@@ -426,6 +521,8 @@ class EncounterTracker:
         kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
         names = [_AGG_NAMES[c] for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)]
         labels = np.array(KIND_LABELS)
+        min_ttc_2d = agg[:, _MIN_COLUMNS.index("ttc_2d")]
+        critical = np.where(np.isfinite(min_ttc_2d), arg[:, 0], arg[:, 1])
         df = pd.DataFrame({
             "agent_a": vocabulary[a].astype(str),
             "agent_b": vocabulary[b].astype(str),
@@ -437,6 +534,7 @@ class EncounterTracker:
             **{name: agg[:, k] for k, name in enumerate(names)},
             "_a": a,
             "_b": b,
+            "_critical_time": critical,
         })  # fmt: skip
         df = df.sort_values(["agent_a", "agent_b", "start_time"], kind="stable")
         df.insert(0, "encounter_id", np.arange(len(df), dtype=np.int32))
@@ -453,7 +551,7 @@ def _write_table(root: Path, scenario: str, run_id: str, encounters: pd.DataFram
     return table.num_rows
 
 
-_AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width"]
+_AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width", "heading"]
 
 
 def write_tracked_encounters(
@@ -463,9 +561,9 @@ def write_tracked_encounters(
     root = Path(root)
     encounters = tracker.result(np.asarray(vocabulary, dtype=object))
     agents = _read(root, "agents", scenario, run_id, _AGENT_COLUMNS)
-    encounters["pet"] = post_encroachment_times(
-        agents, np.asarray(vocabulary, dtype=object), encounters, tracker.params
-    )
+    vocabulary = np.asarray(vocabulary, dtype=object)
+    encounters["pet"] = post_encroachment_times(agents, vocabulary, encounters, tracker.params)
+    encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
     return _write_table(root, scenario, run_id, encounters)
 
 
@@ -485,4 +583,5 @@ def write_encounters(
     vocabulary = _words(agents.column("agent_id")) if agents.num_rows else np.array([], str)
     encounters = find_encounters(pairs, vocabulary, step_length, p)
     encounters["pet"] = post_encroachment_times_reference(agents, vocabulary, encounters, p)
+    encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
     return _write_table(root, scenario, run_id, encounters)

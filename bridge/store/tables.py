@@ -7,8 +7,13 @@ Columns (``scenario`` and ``run`` are hive partition keys, not columns):
   the field over its pairs (eq. 11).
 - ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
   float32 column per registered measure column (``field``, ``energy``,
-  ``alpha_lon``, ``alpha_lat``, ``distance``, ``ttc``, ...), in registry order.
+  ``alpha_lon``, ``alpha_lat``, ``distance``, ``ttc``, ...), in registry order,
+  then ``risk_forecast`` (null on steps without a forecast).
+- ``agents`` also carries ``risk_forecast``, the ego's R_i of eq. (30), null on
+  steps without a forecast.
 - ``collisions``: SUMO's collisions, on the step each one starts.
+- ``forecasts`` (runs with ``--store-forecasts``): every forecast's modes, one row
+  per forecast time x agent x mode x horizon step.
 
 Ids, kinds and lanes are dictionary-encoded strings: few distinct values,
 many rows.
@@ -22,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 
 from risknet.frame import KIND_LABELS, PairScores
+from risknet.measures import FORECAST_COLUMNS
 
 _DICT = pa.dictionary(pa.int32(), pa.string())
 
@@ -42,8 +48,32 @@ AGENTS_SCHEMA = pa.schema(
         ("leader_id", _DICT),
         ("leader_gap", pa.float64()),
         ("field_total", pa.float64()),
+        # each agent's R_i of every forecast column (eq. 30), null without a forecast
+        *[(column.name, pa.float64()) for column in FORECAST_COLUMNS],
     ]
 )
+
+#: ``forecasts``: one row per forecast time x agent x mode x horizon step
+FORECASTS_SCHEMA = pa.schema(
+    [
+        ("step", pa.int32()),
+        ("time", pa.float64()),  # [s] forecast time t
+        ("agent_id", _DICT),
+        ("mode", pa.int8()),
+        ("prob", pa.float32()),
+        ("k", pa.int8()),  # horizon step, 1..H
+        ("t_ahead", pa.float32()),  # [s] k * 0.2
+        ("x", pa.float64()),  # [m] mode mean at t + t_ahead
+        ("y", pa.float64()),
+        ("sxx", pa.float32()),  # [m^2] covariance
+        ("sxy", pa.float32()),
+        ("syy", pa.float32()),
+    ]
+)
+
+
+#: columns whose NaN means "not computed at this step": written as null
+NULL_WHEN_NAN = frozenset(column.name for column in FORECAST_COLUMNS)
 
 COLLISIONS_SCHEMA = pa.schema(
     [
@@ -153,7 +183,7 @@ def build_table(
             if array.type != field.type:
                 array = array.cast(field.type)
         else:
-            array = pa.array(values, type=field.type)
+            array = pa.array(values, type=field.type, from_pandas=field.name in NULL_WHEN_NAN)
         columns.append(array)
     return pa.Table.from_arrays(columns, schema=schema)
 
@@ -210,6 +240,11 @@ def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.nda
     columns["speed_limit"] = frame.speed_limit
     columns["leader_gap"] = frame.leader_gap
     columns["field_total"] = scores.ego_totals("field")
+    for column in FORECAST_COLUMNS:
+        if column.name in scores.measures:
+            columns[column.name] = scores.ego_totals(column.name)
+        else:
+            columns[column.name] = np.full(n, np.nan)
     return columns
 
 
@@ -229,6 +264,9 @@ def pairs_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndar
         columns["other_kind"] = kinds[pairs.j]
     for name, values in scores.measures.items():
         columns[name] = values.astype(np.float32, copy=False)
+    for column in FORECAST_COLUMNS:  # filled only on forecast steps
+        if column.name not in columns:
+            columns[column.name] = np.full(p, np.nan, dtype=np.float32)
     return columns
 
 
@@ -240,4 +278,27 @@ def collisions_columns(collisions) -> dict[str, np.ndarray]:
             dtype=object if COLLISIONS_SCHEMA.field(name).type == pa.string() else None,
         )
         for name in names
+    }
+
+
+def forecast_rows(frame, forecast) -> dict[str, np.ndarray]:
+    """The ``forecasts`` table's columns for one forecast (agent x mode x step)."""
+    f, modes, steps = len(forecast.index), forecast.modes, forecast.steps
+    count = f * modes * steps
+    cov = forecast.cov.reshape(count, 2, 2)
+    mean = forecast.mean.reshape(count, 2)
+    k = np.tile(np.arange(1, steps + 1, dtype=np.int8), f * modes)
+    return {
+        "step": np.full(count, frame.step, dtype=np.int32),
+        "time": np.full(count, frame.time),
+        "agent_id": np.repeat(frame.agent_id[forecast.index], modes * steps),
+        "mode": np.tile(np.repeat(np.arange(modes, dtype=np.int8), steps), f),
+        "prob": np.repeat(forecast.prob.reshape(-1), steps).astype(np.float32),
+        "k": k,
+        "t_ahead": (k * forecast.dt_s).astype(np.float32),
+        "x": mean[:, 0],
+        "y": mean[:, 1],
+        "sxx": cov[:, 0, 0].astype(np.float32),
+        "sxy": cov[:, 0, 1].astype(np.float32),
+        "syy": cov[:, 1, 1].astype(np.float32),
     }

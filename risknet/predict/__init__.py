@@ -6,7 +6,8 @@ an EKF time update for the covariances, L modes with probabilities.
 - ``model``: the network; ``ekf``: motion model and covariance propagation;
 - ``losses``, ``metrics``: mixture NLL (eq. 25), MTP-GO's metrics;
 - ``train``, ``evaluate``: training split by seed, held-out tables vs CV/CA;
-- ``api``: ``TrajectoryPredictor.load().predict(frames)``; ``checkpoint``: files.
+- ``api``: ``TrajectoryPredictor.load().predict(frames)``; ``checkpoint``: files;
+- ``forecast``: the Forecast type and the torch-free cv / ca forecasts.
 
 Imports torch and pyarrow, never SUMO, Zenoh or ``bridge``.
 """
@@ -16,10 +17,14 @@ __all__ = ["CheckpointError", "Forecast", "TrajectoryPredictor"]
 
 def __getattr__(name: str):
     # Lazy: importing a torch-free submodule (config, dataset) must not import torch.
-    if name in ("Forecast", "TrajectoryPredictor"):
+    if name == "Forecast":
+        from risknet.predict.forecast import Forecast
+
+        return Forecast
+    if name == "TrajectoryPredictor":
         from risknet.predict import api
 
-        return getattr(api, name)
+        return api.TrajectoryPredictor
     if name == "CheckpointError":
         from risknet.predict.checkpoint import CheckpointError
 

@@ -19,7 +19,6 @@ model was trained with that feature hidden on a quarter of the agents.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,18 +43,7 @@ from risknet.predict.dataset import (
     family_config,
     scene_nodes,
 )
-
-
-@dataclass(frozen=True)
-class Forecast:
-    """Predicted modes of every agent of the last frame (world frame)."""
-
-    agent_id: np.ndarray  # [N]
-    time: float  # [s] prediction time t
-    horizon_s: np.ndarray  # [H] seconds after t
-    positions: np.ndarray  # [N, L, H, 2] m
-    covariances: np.ndarray  # [N, L, H, 2, 2] m^2
-    probabilities: np.ndarray  # [N, L]
+from risknet.predict.forecast import Forecast
 
 
 def _history_frames(frames: Sequence[Frame]) -> list[Frame | None]:

@@ -10,7 +10,15 @@ from risknet.config import EngineConfig
 from risknet.engine import score_frame
 from risknet.frame import AgentKind, Frame, PairIndex
 from risknet.leaders import leaders
-from risknet.measures import ALL_MEASURES, COLUMNS, MEASURES, Column, Measure, register
+from risknet.measures import (
+    ALL_MEASURES,
+    COLUMNS,
+    FORECAST_COLUMNS,
+    MEASURES,
+    Column,
+    Measure,
+    register,
+)
 
 
 def pair_scores(frame, config=None):
@@ -240,8 +248,11 @@ def test_column_order_is_the_pairs_table_contract():
         "ttc_2d",
         "rss_lon", "rss_lat", "rss_lon_margin", "rss_lat_margin",
         "drf",
+        # filled by a run's forecast (bridge.sim.forecast), after every measure's
+        "risk_forecast", "risk_forecast_closing",
     ]  # fmt: skip
-    assert [c.name for m in ALL_MEASURES for c in m.columns] == list(COLUMNS)
+    measured = [c.name for m in ALL_MEASURES for c in m.columns]
+    assert measured + [c.name for c in FORECAST_COLUMNS] == list(COLUMNS)
 
 
 def test_every_column_declares_unit_and_direction():

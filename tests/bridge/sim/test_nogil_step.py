@@ -17,10 +17,11 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 from bridge.sim.finisher import StepFinisher
 
 # Steps a 20 s highway with a thread counting in a loop; prints the frames' hash,
-# the counts made while SUMO stepped and the step mode.
+# in how many of SUMO's steps the counting thread ran, and the step mode.
 STEPPING = textwrap.dedent(
     """
-    import hashlib, json, sys, tempfile, threading
+    import hashlib, json, sys, tempfile, threading, time
+    import numpy as np
     import sumo_scenarios
     from bridge.sim.session import SumoSession, build_sumo_command
 
@@ -32,25 +33,30 @@ STEPPING = textwrap.dedent(
         scenario_options=tuple(built.sumo_options), step_length=0.1, seed=3, duration=20.0,
     ), log_path=tmp + "/sumo.log", release_gil=sys.argv[1] == "nogil")
     session.start()
-    count, running = [0], [True]
+    running = [True]
+    # The counting thread notes the time every 64 counts.
+    notes = []
 
     def spin():
+        clock, note, k = time.perf_counter, notes.append, 0
         while running[0]:
-            count[0] += 1
+            k += 1
+            if k % 64 == 0:
+                note(clock())
 
-    during_steps = [0]
+    spans = []
 
-    def counted(call):  # the spinner's progress while SUMO's own step runs
+    def timed(call):  # the interval of SUMO's own step
         def wrapper(*args):
-            before = count[0]
+            t0 = time.perf_counter()
             call(*args)
-            during_steps[0] += count[0] - before
+            spans.append((t0, time.perf_counter()))
         return wrapper
 
     if session.releases_gil:
-        session._nogil = counted(session._nogil)
+        session._nogil = timed(session._nogil)
     else:
-        session._libsumo.simulationStep = counted(session._libsumo.simulationStep)
+        session._libsumo.simulationStep = timed(session._libsumo.simulationStep)
     threading.Thread(target=spin, daemon=True).start()
     digest, steps = hashlib.sha256(), 0
     while session.last_time + 0.05 < 20.0:
@@ -63,9 +69,19 @@ STEPPING = textwrap.dedent(
     running[0] = False
     mode = session.releases_gil
     session.close()
-    during_steps = during_steps[0]
-    print(json.dumps({"hash": digest.hexdigest(), "during_steps": during_steps,
-                      "steps": steps, "releases_gil": mode}))
+    stamps = np.array(notes)
+    # The counting thread's rate inside SUMO's steps over its rate between them (while
+    # the stepping thread runs Python): both see the same share of the CPU that other
+    # work leaves, so the ratio tells whether the step holds the GIL.
+    starts, ends = np.array([a for a, _ in spans]), np.array([b for _, b in spans])
+    inside = int((np.searchsorted(stamps, ends) - np.searchsorted(stamps, starts)).sum())
+    t_inside = float((ends - starts).sum())
+    window = stamps[(stamps >= starts[0]) & (stamps <= ends[-1])]
+    t_all = float(ends[-1] - starts[0])
+    rate_inside = inside / t_inside
+    rate_between = (window.size - inside) / max(t_all - t_inside, 1e-9)
+    print(json.dumps({"hash": digest.hexdigest(), "rate_ratio": rate_inside / rate_between,
+                      "sumo_s": t_inside, "steps": steps, "releases_gil": mode}))
     """
 )
 
@@ -87,10 +103,10 @@ def test_the_gil_free_step_gives_the_same_frames_and_lets_other_threads_run():
     assert free["releases_gil"] is True and swig["releases_gil"] is False
     assert free["steps"] == swig["steps"] == 200
     assert free["hash"] == swig["hash"]  # bit for bit the same simulation
-    # With SWIG's call the counting thread hardly moves during a step (the GIL is
-    # held throughout; it gets the odd switch at the step's edges); without it, it
-    # counts all along: measured ~10-30x more here.
-    assert free["during_steps"] > 2 * max(swig["during_steps"], 1), (free, swig)
+    # With SWIG's call the GIL is held for the step: the counting thread runs inside
+    # it (at its edges) far slower than between steps; without it, as fast or faster.
+    # A ratio of rates, so what CPU other work leaves the thread cancels out.
+    assert free["rate_ratio"] > 0.6 and free["rate_ratio"] > 2 * swig["rate_ratio"], (free, swig)
 
 
 @pytest.mark.sumo

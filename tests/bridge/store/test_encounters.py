@@ -7,6 +7,9 @@ import pytest
 from bridge.store.encounters import (
     EncounterParams,
     EncounterTracker,
+    classify_conflict_angles,
+    conflict_angles_deg,
+    conflict_types,
     find_encounters,
     post_encroachment_times,
     post_encroachment_times_reference,
@@ -138,3 +141,43 @@ def test_encounter_grouping_and_extremes(group):
     joined = group(pairs_for([(0.0, 1.0), (3.0, 3.5)]), np.array(["A", "B"]), 0.1,
                    EncounterParams(gap_s=2.0))  # fmt: skip
     assert (len(split), len(joined)) == (2, 1)
+
+
+def heading_agents(heading_b):
+    """Agents A and B every 0.1 s for 1 s: A heads east, B as ``heading_b(t)`` [rad]."""
+    t = np.round(np.arange(0, 11) * 0.1, 10)
+    return pa.table({
+        "time": np.concatenate([t, t]),
+        "agent_id": ["A"] * t.size + ["B"] * t.size,
+        "heading": np.concatenate([np.zeros(t.size), [heading_b(x) for x in t]]),
+    })  # fmt: skip
+
+
+@GROUPERS
+def test_conflict_type_from_the_headings_at_the_critical_step(group):
+    vocab = np.array(["A", "B"])
+    # B turns across A's path only at t = 1.0 s, the step of the minimum 2-D TTC
+    agents = heading_agents(lambda t: np.pi / 2 if t > 0.95 else 0.1)
+    pairs = pairs_for([(0.0, 1.0)])  # ttc_2d falls every step: its minimum is at t = 1.0
+    enc = group(pairs, vocab, 0.1, EncounterParams())
+    assert enc["_critical_time"].tolist() == [pytest.approx(1.0)]
+    assert conflict_types(agents, vocab, enc).tolist() == ["crossing"]
+    # never a finite 2-D TTC: the first step of the minimum distance (constant: t = 0)
+    never = pairs.set_column(
+        pairs.schema.get_field_index("ttc_2d"), "ttc_2d", pa.array(np.full(22, np.inf))
+    )
+    enc = group(never, vocab, 0.1, EncounterParams())
+    assert enc["_critical_time"].tolist() == [pytest.approx(0.0)]
+    assert conflict_types(agents, vocab, enc).tolist() == ["rear-end"]
+    # 45 degrees at the critical step: a lane change; no agents row then: unknown
+    turned = heading_agents(lambda t: np.radians(-45) if t > 0.95 else 0.0)
+    enc = group(pairs, vocab, 0.1, EncounterParams())
+    assert conflict_types(turned, vocab, enc).tolist() == ["lane-change"]
+    assert conflict_types(turned.slice(0, 10), vocab, enc).tolist() == [None]
+
+
+def test_ssam_conflict_angles():
+    angles = conflict_angles_deg(np.radians([350.0, 0.0, 90.0, 0.0]), np.radians([10, 180, 0, 0]))
+    assert angles == pytest.approx([20.0, 180.0, 90.0, 0.0])
+    types = classify_conflict_angles(np.array([29.9, 30.0, 85.0, 85.1, 180.0, np.nan])).tolist()
+    assert types == ["rear-end", "lane-change", "lane-change", "crossing", "crossing", None]

@@ -1,0 +1,77 @@
+"""Bad input to ``risknet report``: one line on stderr, exit code 2, nothing written."""
+
+import json
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from helpers import risknet
+
+from bridge.store.runs import RunRecord, upsert_run
+
+
+def tiny_dataset(root, runs):
+    """runs.parquet with ``runs`` = [(run_id, events JSON)], and an empty pairs/ folder."""
+    for run_id, events in runs:
+        upsert_run(root, RunRecord(
+            run_id=run_id, scenario="highway", params="{}", seed=1, events=events,
+            duration_s=10.0, step_length_s=0.1, status="completed", started_at="",
+        ))  # fmt: skip
+    part = root / "pairs" / "scenario=highway" / f"run={runs[0][0]}"
+    part.mkdir(parents=True)
+    pq.write_table(pa.table({"step": pa.array([], pa.int32())}), part / "part-00000.parquet")
+    return root
+
+
+EVENT = json.dumps([{"event_id": "e0", "kind": "cut_in", "params": {}}])
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    return tiny_dataset(tmp_path / "data", [("with-event", EVENT), ("control", "[]")])
+
+
+def refused(*args) -> str:
+    proc = risknet("report", *args, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("risknet: error: "), proc.stderr
+    return lines[0]
+
+
+def test_a_folder_that_is_not_a_dataset(tmp_path):
+    assert "not a risknet dataset" in refused(tmp_path)
+    assert "no such folder" in refused(tmp_path / "missing")
+
+
+def test_a_dataset_without_controls_or_without_events(tmp_path):
+    events_only = tiny_dataset(tmp_path / "a", [("with-event", EVENT)])
+    assert "no control runs" in refused(events_only)
+    controls_only = tiny_dataset(tmp_path / "b", [("control", "[]")])
+    assert "no completed runs with events" in refused(controls_only)
+
+
+def test_an_unknown_measure(dataset):
+    assert "unknown measure 'fieldd'" in refused(dataset, "--measures", "field,fieldd")
+    assert not (dataset / "report").exists()
+    assert "'alpha_lon' has no direction" in refused(dataset, "--measures", "alpha_lon")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("ttc = [3", "not valid TOML"),
+        ('ttc = "3 s"', "ttc must be a number"),
+        ("ttc_3d = 3.0", "'ttc_3d' is not a measure of this report"),
+        ("ttc = true", "ttc must be a number"),
+        ("ttc = inf", "ttc must be finite"),
+    ],
+)
+def test_a_malformed_thresholds_file(dataset, tmp_path, text, message):
+    path = tmp_path / "thresholds.toml"
+    path.write_text(text + "\n")
+    assert message in refused(dataset, "--thresholds", path)
+
+
+def test_a_missing_thresholds_file(dataset, tmp_path):
+    assert "No such file" in refused(dataset, "--thresholds", tmp_path / "missing.toml")
