@@ -359,3 +359,29 @@ def test_no_zenoh_publishes_nothing(tmp_path):
         )  # fmt: skip
         assert not [ln for ln in proc.stdout.splitlines() if ln.startswith("zenoh:")]
         assert sub.recv(timeout=0.5) is None
+
+
+@pytest.mark.sumo
+def test_a_forecasting_run_publishes_its_forecasts(tmp_path):
+    """A run with --forecast in another process; this process hears risknet/R/forecast."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = "live-forecast"
+    with RiskSubscriber(f"risknet/{run_id}/forecast", listen=[endpoint], max_pending=1000) as sub:
+        risknet(
+            "run", "highway", "--duration", 4, "--out", tmp_path / "d", "--run-id", run_id,
+            "--no-progress", "--connect", endpoint, "--zenoh-budget", 1,
+            "--forecast", "--forecast-model", "cv",
+        )  # fmt: skip
+        tables = [msg.table() for msg in sub.messages(timeout=5.0, topics={"forecast"})]
+    assert len(tables) >= 10  # 20 forecast times; DROP may lose some, never most
+    table = tables[-1]
+    assert table.schema.names[:4] == ["step", "time", "agent_id", "mode"]
+    assert {"x", "y", "sxx", "sxy", "syy", "prob", "risk_forecast"} <= set(table.schema.names)
+    frame = table.to_pandas()
+    assert set(frame["k"]) == set(range(1, 26))  # 25 horizon steps per agent and mode
+    # each agent's R_i equals the agents table's at that forecast time
+    agents = read_table(tmp_path / "d", "agents").to_pandas()
+    at = agents[(agents["time"] - frame["time"].iloc[0]).abs() < 1e-6]
+    stored = at.set_index(at["agent_id"].astype(str))["risk_forecast"]
+    live = frame.groupby(frame["agent_id"].astype(str))["risk_forecast"].first()
+    assert np.allclose(live.to_numpy(), stored.loc[live.index].to_numpy())
