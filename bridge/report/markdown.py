@@ -182,9 +182,12 @@ def render(
         "",
         detail_table(overall_a, s.measures, false_alarms=True),
         "",
-        "## Figures",
-        "",
     ]
+    return "\n".join(out + _figures_and_conflicts(conflicts, figures))
+
+
+def _figures_and_conflicts(conflicts: pd.DataFrame, figures: dict[str, str]) -> list[str]:
+    out = ["## Figures", ""]
     captions = {
         "roc": "ROC curves per event kind (AUC in the legend)",
         "lead_times": "Lead times of the detected events at an equal false-alarm rate",
@@ -206,4 +209,4 @@ def render(
     ]
     if "conflicts" in figures:
         out += [f"![conflict histograms]({figures['conflicts']})", ""]
-    return "\n".join(out)
+    return out

@@ -92,10 +92,8 @@ def representative_event(traces: list[EventTrace]) -> EventTrace:
     return ranked[(len(ranked) - 1) // 2]
 
 
-def summarise(c: Collected, overrides: dict[str, float]) -> Summary:
-    names = [m.name for m in c.measures]
-    by_name = {m.name: m for m in c.measures}
-    kinds = sorted({t.kind for t in c.traces})
+def _threshold_sets(c: Collected, names, by_name, overrides):
+    """Both threshold sets, and the control runs' alarm episodes at each threshold."""
     target = c.fixed[(REFERENCE_MEASURE, REFERENCE_THRESHOLD_S)]
     equal_far: dict[str, float] = {}
     episodes: dict[tuple[str, float], int] = dict(c.fixed)
@@ -110,6 +108,42 @@ def summarise(c: Collected, overrides: dict[str, float]) -> Summary:
         EQUAL_FAR: equal_far,
         CONVENTIONAL_SET: conventional_thresholds(names, overrides, equal_far),
     }
+    return sets, episodes
+
+
+def _one_set(c: Collected, names, by_name, kinds, thresholds, episodes, positives, negatives):
+    """per_kind and overall entries for one threshold set, and the lead times."""
+    hours, agent_hours = c.control_hours, c.control_agent_hours
+    per_kind: dict[str, dict] = {}
+    overall: dict[str, dict] = {}
+    leads: dict[str, dict[str, list[float]]] = {}
+    for m in names:
+        score = by_name[m].threshold_score(thresholds[m])
+        everything = []
+        for kind in kinds:
+            traces = [t for t in c.traces if t.kind == kind]
+            found = _detections(traces, m, score)
+            everything.extend(found)
+            per_kind.setdefault(kind, {})[m] = _entry(found, positives[kind][m], negatives[kind][m])
+            leads.setdefault(kind, {})[m] = [d.lead_time_s for d in found if d.detected]
+        pos = np.concatenate([positives[k][m] for k in kinds]) if kinds else np.empty(0)
+        neg = np.concatenate([negatives[k][m] for k in kinds]) if kinds else np.empty(0)
+        n = episodes[(m, thresholds[m])]
+        overall[m] = {
+            **_entry(everything, pos, neg),
+            "false_alarms_per_h": _finite(n / hours) if hours > 0 else None,
+            "false_alarms_per_h_per_100_agents": (
+                _finite(100.0 * n / agent_hours) if agent_hours > 0 else None
+            ),
+        }
+    return {"per_kind": per_kind, "overall": overall}, leads
+
+
+def summarise(c: Collected, overrides: dict[str, float]) -> Summary:
+    names = [m.name for m in c.measures]
+    by_name = {m.name: m for m in c.measures}
+    kinds = sorted({t.kind for t in c.traces})
+    sets, episodes = _threshold_sets(c, names, by_name, overrides)
 
     # scores of the positive windows per kind, and the negative ones (threshold-free)
     def positive_scores(kind: str, m: str) -> np.ndarray:
@@ -120,41 +154,17 @@ def summarise(c: Collected, overrides: dict[str, float]) -> Summary:
     negatives = {
         kind: {m: c.negatives.get(kind, {}).get(m, np.empty(0)) for m in names} for kind in kinds
     }
-    hours, agent_hours = c.control_hours, c.control_agent_hours
     results: dict[str, dict] = {}
     lead_times: dict[str, dict] = {}
     for set_name, thresholds in sets.items():
-        per_kind: dict[str, dict] = {}
-        overall: dict[str, dict] = {}
-        leads: dict[str, dict[str, list[float]]] = {}
-        for m in names:
-            score = by_name[m].threshold_score(thresholds[m])
-            everything = []
-            for kind in kinds:
-                traces = [t for t in c.traces if t.kind == kind]
-                found = _detections(traces, m, score)
-                everything.extend(found)
-                per_kind.setdefault(kind, {})[m] = _entry(
-                    found, positives[kind][m], negatives[kind][m]
-                )
-                leads.setdefault(kind, {})[m] = [d.lead_time_s for d in found if d.detected]
-            pos = np.concatenate([positives[k][m] for k in kinds]) if kinds else np.empty(0)
-            neg = np.concatenate([negatives[k][m] for k in kinds]) if kinds else np.empty(0)
-            n = episodes[(m, thresholds[m])]
-            overall[m] = {
-                **_entry(everything, pos, neg),
-                "false_alarms_per_h": _finite(n / hours) if hours > 0 else None,
-                "false_alarms_per_h_per_100_agents": (
-                    _finite(100.0 * n / agent_hours) if agent_hours > 0 else None
-                ),
-            }
-        results[set_name] = {"per_kind": per_kind, "overall": overall}
-        lead_times[set_name] = leads
+        results[set_name], lead_times[set_name] = _one_set(
+            c, names, by_name, kinds, thresholds, episodes, positives, negatives
+        )
     data = {
         "runs": {"event": c.event_runs, "control": c.control_runs},
         "thresholds": {
             CONVENTIONAL_SET: {m: _finite(v) for m, v in sets[CONVENTIONAL_SET].items()},
-            EQUAL_FAR: {m: _finite(v) for m, v in equal_far.items()},
+            EQUAL_FAR: {m: _finite(v) for m, v in sets[EQUAL_FAR].items()},
         },
         "per_kind": results[EQUAL_FAR]["per_kind"],
         "overall": results[EQUAL_FAR]["overall"],

@@ -375,6 +375,30 @@ def post_encroachment_times(
 
 
 @njit(cache=True, nogil=True)
+def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
+    """Fold the step's rows of one key (from ``js`` on) into one encounter's ``agg``
+    (minima of the first ``n_min`` columns, maxima of the rest) and ``arg`` (when each
+    tracked minimum was first seen); returns the index of the next key's first row."""
+    key, m = s_keys[js], s_keys.shape[0]
+    while js < m and s_keys[js] == key:
+        row = order[js]
+        for c in range(s_vals.shape[0]):
+            v = s_vals[c, row]
+            cur = agg[c]
+            if c < n_min:
+                if math.isnan(cur) or v < cur:
+                    agg[c] = v
+                    if not math.isnan(v):  # a new minimum: remember when
+                        for k in range(arg_cols.shape[0]):
+                            if arg_cols[k] == c:
+                                arg[k] = time
+            elif math.isnan(cur) or v > cur:
+                agg[c] = v
+        js += 1
+    return js
+
+
+@njit(cache=True, nogil=True)
 def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
                 s_vals, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
@@ -442,21 +466,7 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
             for k in range(n_arg):
                 arg[out, k] = np.nan
         times[out, 1] = time
-        while js < m and s_keys[js] == key:
-            row = order[js]
-            for c in range(n_cols):
-                v = s_vals[c, row]
-                cur = agg[out, c]
-                if c < n_min:
-                    if math.isnan(cur) or v < cur:
-                        agg[out, c] = v
-                        if not math.isnan(v):  # a new minimum: remember when
-                            for k in range(n_arg):
-                                if arg_cols[k] == c:
-                                    arg[out, k] = time
-                elif math.isnan(cur) or v > cur:
-                    agg[out, c] = v
-            js += 1
+        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, js, n_min, arg_cols, time)
         out += 1
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
