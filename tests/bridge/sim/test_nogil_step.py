@@ -16,7 +16,7 @@ from helpers import SUMO_FAILS_AT_3S, read_table, risknet, sorted_table
 from bridge.benchmarks.sumo import HIGHWAY_400, param_args
 from bridge.sim.finisher import StepFinisher
 
-# Steps a 20 s highway with a thread counting in a loop; prints the frames' hash,
+# Steps 10 s of the e2e highway with a thread counting in a loop; prints the frames' hash,
 # in how many of SUMO's steps the counting thread ran, and the step mode.
 STEPPING = textwrap.dedent(
     """
@@ -26,14 +26,17 @@ STEPPING = textwrap.dedent(
     from bridge.sim.session import SumoSession, build_sumo_command
 
     tmp = tempfile.mkdtemp()
-    built = sumo_scenarios.build("highway", {}, 3, 20.0, tmp)
+    # the e2e highway (~380 vehicles): SUMO's steps of ~15 ms dwarf the GIL's switch
+    # interval, the only time the counting thread can get in around a step that holds it
+    built = sumo_scenarios.build("highway", {"length": 5000, "demand": 5500}, 3, 10.0, tmp)
     session = SumoSession(build_sumo_command(
         net_file=str(built.net_file), route_files=tuple(map(str, built.route_files)),
         additional_files=tuple(map(str, built.additional_files)),
-        scenario_options=tuple(built.sumo_options), step_length=0.1, seed=3, duration=20.0,
+        scenario_options=tuple(built.sumo_options), step_length=0.1, seed=3, duration=10.0,
     ), log_path=tmp + "/sumo.log", release_gil=sys.argv[1] == "nogil")
     session.start()
     running = [True]
+    sys.setswitchinterval(1e-4)  # a thread waiting for the GIL gets it within 0.1 ms
     # The counting thread notes the time every 64 counts.
     notes = []
 
@@ -59,7 +62,7 @@ STEPPING = textwrap.dedent(
         session._libsumo.simulationStep = timed(session._libsumo.simulationStep)
     threading.Thread(target=spin, daemon=True).start()
     digest, steps = hashlib.sha256(), 0
-    while session.last_time + 0.05 < 20.0:
+    while session.last_time + 0.05 < 10.0:
         state = session.step()
         steps += 1
         frame = state.frame
@@ -101,12 +104,14 @@ def _stepping(swig: bool) -> dict:
 def test_the_gil_free_step_gives_the_same_frames_and_lets_other_threads_run():
     free, swig = _stepping(swig=False), _stepping(swig=True)
     assert free["releases_gil"] is True and swig["releases_gil"] is False
-    assert free["steps"] == swig["steps"] == 200
+    assert free["steps"] == swig["steps"] == 100
     assert free["hash"] == swig["hash"]  # bit for bit the same simulation
-    # With SWIG's call the GIL is held for the step: the counting thread runs inside
-    # it (at its edges) far slower than between steps; without it, as fast or faster.
-    # A ratio of rates, so what CPU other work leaves the thread cancels out.
-    assert free["rate_ratio"] > 0.6 and free["rate_ratio"] > 2 * swig["rate_ratio"], (free, swig)
+    # With SWIG's call the GIL is held for (most of) the step: the counting thread runs
+    # inside it far slower than between steps; without it, about as fast. A ratio of
+    # rates, so what CPU other work leaves the thread cancels out: measured 1.7-4.9x
+    # apart in 11 pairs of runs with both cores loaded (load average 9-10).
+    free_ratio, swig_ratio = free["rate_ratio"], swig["rate_ratio"]
+    assert free_ratio > 0.5 and free_ratio > 1.5 * swig_ratio, (free, swig)
 
 
 @pytest.mark.sumo
