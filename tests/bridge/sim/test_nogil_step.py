@@ -106,12 +106,14 @@ def test_the_gil_free_step_gives_the_same_frames_and_lets_other_threads_run():
     assert free["releases_gil"] is True and swig["releases_gil"] is False
     assert free["steps"] == swig["steps"] == 100
     assert free["hash"] == swig["hash"]  # bit for bit the same simulation
-    # With SWIG's call the GIL is held for (most of) the step: the counting thread runs
-    # inside it far slower than between steps; without it, about as fast. A ratio of
-    # rates, so what CPU other work leaves the thread cancels out: measured 1.7-4.9x
-    # apart in 11 pairs of runs with both cores loaded (load average 9-10).
-    free_ratio, swig_ratio = free["rate_ratio"], swig["rate_ratio"]
-    assert free_ratio > 0.5 and free_ratio > 1.5 * swig_ratio, (free, swig)
+    # Without the GIL the counting thread runs inside SUMO's steps at least about as
+    # fast as between them (where it shares the GIL with the stepping thread's Python);
+    # a step that held the GIL would let it in only at its edges. A ratio of rates, so
+    # the CPU other work leaves the thread cancels out: 1.03-1.58 in the 12 runs whose
+    # value was recorded, with both cores loaded (load average 5-10), against
+    # 0.27-0.64 for the SWIG call in 11 of them. The SWIG call is not held to a bound:
+    # once (of 31 loaded runs) it let the thread in at 2.3x its rate between steps.
+    assert free["rate_ratio"] > 0.75, (free, swig)
 
 
 @pytest.mark.sumo
