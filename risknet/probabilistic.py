@@ -144,17 +144,25 @@ class ModeForecast:
         return int(self.mean.shape[2])
 
     @classmethod
-    def from_prediction(cls, frame: Frame, prediction: Forecast) -> ModeForecast:
-        """From a :class:`risknet.predict.forecast.Forecast` (agents matched by id)."""
-        row = {str(a): k for k, a in enumerate(frame.agent_id)}
-        missing = [str(a) for a in prediction.agent_id if str(a) not in row]
-        if missing:
-            raise ValueError(f"forecast agents not in the frame: {missing[:5]}")
+    def from_prediction(
+        cls, frame: Frame, prediction: Forecast, keep: np.ndarray | None = None
+    ) -> ModeForecast:
+        """From a :class:`risknet.predict.forecast.Forecast`, agents matched by id
+        (vectorised); ``keep``: the prediction's rows to use (default all)."""
+        rows = np.arange(len(prediction.agent_id)) if keep is None else np.asarray(keep)
+        want = np.asarray(prediction.agent_id, dtype=object)[rows].astype(str)
+        ids = np.asarray(frame.agent_id, dtype=object).astype(str)
+        order = np.argsort(ids, kind="stable")
+        pos = np.minimum(np.searchsorted(ids, want, sorter=order), max(ids.size - 1, 0))
+        index = order[pos] if ids.size else np.zeros(0, dtype=np.int64)
+        missing = want[(ids[index] != want)] if ids.size else want
+        if missing.size:
+            raise ValueError(f"forecast agents not in the frame: {missing[:5].tolist()}")
         return cls(
-            index=np.array([row[str(a)] for a in prediction.agent_id], dtype=np.int64),
-            prob=prediction.probabilities,
-            mean=prediction.positions,
-            cov=prediction.covariances,
+            index=index.astype(np.int64),
+            prob=prediction.probabilities[rows],
+            mean=prediction.positions[rows],
+            cov=prediction.covariances[rows],
             dt_s=float(prediction.horizon_s[0]),
         )
 

@@ -74,18 +74,11 @@ class Forecaster:
         frame = frames[-1]
         if self.predictor is None:
             made = kinematic_forecast(frame, self.model, self.family, self.covariances)
-            keep = np.arange(frame.n)
-        else:
-            made = self.predictor.predict(frames, family=self.family)
-            seen = collections.Counter(str(a) for f in frames for a in f.agent_id)
-            keep = np.flatnonzero([seen[str(a)] >= MIN_HISTORY_STEPS for a in frame.agent_id])
-        return ModeForecast(
-            index=keep,
-            prob=made.probabilities[keep],
-            mean=made.positions[keep],
-            cov=made.covariances[keep],
-            dt_s=float(made.horizon_s[0]),
-        )
+            return ModeForecast.from_prediction(frame, made)
+        made = self.predictor.predict(frames, family=self.family)
+        seen = 1 + sum(np.isin(frame.agent_id, f.agent_id) for f in frames[:-1])  # grid steps
+        keep = np.flatnonzero(np.asarray(seen) >= MIN_HISTORY_STEPS)
+        return ModeForecast.from_prediction(frame, made, keep)
 
 
 class ForecastHook:
@@ -98,7 +91,6 @@ class ForecastHook:
         self.engine = engine  # EngineConfig: its field and forecast parameters
         self.writer = writer  # a PartWriter of FORECASTS_SCHEMA, or None
         self.history: collections.deque = collections.deque(maxlen=MAX_HISTORY)
-        self.forecasts = 0
 
     def before_step(self, session, step: int) -> None:
         pass
@@ -114,7 +106,6 @@ class ForecastHook:
         risk = forecast_risk(frame, scores.pairs, forecast, self.engine.field, self.engine.forecast)
         for column in FORECAST_COLUMNS:  # risk_forecast and its variants
             scores.measures[column.name] = risk[column.name]
-        self.forecasts += 1
         if self.writer is not None and len(forecast.index):
             self.writer.append(forecast_rows(frame, forecast))
         return dataclasses.replace(state, forecast=forecast)
@@ -125,9 +116,9 @@ class ForecastHook:
 
 
 class ForecastHookFactory:
-    """A hook factory for ``execute_run`` (``RunSpec.forecast``); the forecaster is made
-    first (``prepare``), before anything of the run is written, so a checkpoint that
-    does not load fails the run cleanly."""
+    """A hook factory for ``execute_run`` (``RunSpec.forecast``); the run makes the
+    forecaster first, before anything of the run is written, so a checkpoint that does
+    not load fails the run cleanly."""
 
     def __init__(self, forecaster: Forecaster, store: bool) -> None:
         self.forecaster, self.store = forecaster, store

@@ -19,6 +19,7 @@ import pyarrow.dataset as ds
 
 from bridge.sim.forecast import Forecaster, on_grid
 from bridge.store.layout import RUNS_FILE, partition_dir
+from bridge.store.runs import read_runs
 from risknet.frame import KIND_LABELS, Frame, PairIndex
 from risknet.predict.dataset import DT, MAX_HISTORY
 
@@ -51,10 +52,9 @@ class Moment:
 
 
 def _run_row(root: Path, run_id: str) -> dict:
-    path = root / RUNS_FILE
-    if not path.is_file():
+    if not (root / RUNS_FILE).is_file():
         raise RiskMapError(f"{root}: not a risknet dataset (no {RUNS_FILE})")
-    rows = ds.dataset(path).to_table(filter=pc.field("run_id") == run_id).to_pylist()
+    rows = read_runs(root).filter(pc.field("run_id") == run_id).to_pylist()
     if not rows:
         raise RiskMapError(f"{root}: no run {run_id!r} in {RUNS_FILE}")
     return rows[0]
