@@ -8,9 +8,10 @@ Columns (``scenario`` and ``run`` are hive partition keys, not columns):
 - ``pairs``: step, time, ego_id, other_id, ego_kind, other_kind and one
   float32 column per registered measure column (``field``, ``energy``,
   ``alpha_lon``, ``alpha_lat``, ``distance``, ``ttc``, ...), in registry order,
-  then ``risk_forecast`` (null on steps without a forecast).
-- ``agents`` also carries ``risk_forecast``, the ego's R_i of eq. (30), null on
-  steps without a forecast.
+  then the forecast columns (``risknet.measures.FORECAST_COLUMNS``:
+  ``risk_forecast``, ``risk_forecast_closing``), null on steps without a forecast.
+- ``agents`` also carries each forecast column as the ego's R_i of eq. (30), null
+  on steps without a forecast.
 - ``collisions``: SUMO's collisions, on the step each one starts.
 - ``forecasts`` (runs with ``--store-forecasts``): every forecast's modes, one row
   per forecast time x agent x mode x horizon step.
