@@ -291,6 +291,58 @@ def drf_kernel(
         out[p] = cost_table[kind[b]] * length[b] * width[b] * total / 9.0
 
 
+@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def forecast_kernel(
+    i, j, coef, ego_x, ego_y, ego_vx, ego_vy, ego_speed, ego_hx, ego_hy, ego_prob,
+    x, y, vx, vy, speed, hx, hy, prob, wave_speed, beta, bearing, min_distance,
+    out, out_closing,
+):  # fmt: skip
+    # The forecast field of ``risknet.probabilistic`` (eq. 26-30), fused per pair:
+    # ego arrays [N, K, H] (K ego modes), the others' [N, L, H], probabilities
+    # [N, K] and [N, L]; writes pi_j^l sum_k pi_i^k F^{kl}(h), [P, L, H], for the
+    # paper's energy and the closing-energy variant (the numpy reference,
+    # ``probabilistic._mode_terms``, is the definition). A missing forecast has NaN
+    # probabilities and positions, which carry through to NaN.
+    n_ego, n_modes, n_steps = ego_x.shape[1], x.shape[1], x.shape[2]
+    for p in range(i.shape[0]):
+        a = i[p]
+        b = j[p]
+        for m in range(n_modes):
+            for h in range(n_steps):
+                xj, yj, sj = x[b, m, h], y[b, m, h], speed[b, m, h]
+                vxj, vyj = vx[b, m, h], vy[b, m, h]
+                paper = 0.0
+                closing = 0.0
+                for k in range(n_ego):
+                    dx = xj - ego_x[a, k, h]
+                    dy = yj - ego_y[a, k, h]
+                    r = math.sqrt(dx * dx + dy * dy)
+                    rx, ry = 1.0, 0.0  # atan2(0, 0) = 0 where they coincide
+                    if r > 0.0:
+                        rx, ry = dx / r, dy / r
+                    dvx = ego_vx[a, k, h] - vxj
+                    dvy = ego_vy[a, k, h] - vyj
+                    relative = dvx * dvx + dvy * dvy
+                    c = max(dvx * rx + dvy * ry, 0.0)
+                    c = c * c if r >= min_distance else relative
+                    if bearing:
+                        ux, uy = rx, ry
+                    else:
+                        ux, uy = hx[b, m, h], hy[b, m, h]
+                    hxi, hyi = ego_hx[a, k, h], ego_hy[a, k, h]
+                    ct = ux * hxi + uy * hyi
+                    st = uy * hxi - ux * hyi
+                    den = wave_speed - sj * ct
+                    w = 0.0
+                    if den > 0.0:
+                        w = max((wave_speed + ego_speed[a, k, h] * ct) / den, 0.0)
+                    w *= math.exp(-beta * st * st) * coef[p] / max(r, min_distance)
+                    paper += ego_prob[a, k] * relative * w
+                    closing += ego_prob[a, k] * c * w
+                out[p, m, h] = paper * prob[b, m]
+                out_closing[p, m, h] = closing * prob[b, m]
+
+
 # -- glue: Frame + pairs + parameters -> columns ---------------------------------
 
 

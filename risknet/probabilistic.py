@@ -342,9 +342,12 @@ def _pair_terms(
     forecast: ModeForecast,
     params: FieldParams,
     fparams: ForecastParams,
+    reference: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
     """pi_j^l E_{l_i}[F_ij^l(p)] for every pair, mode of j and step, ``[P, L, H]``: the
-    paper's and the closing-energy variant's."""
+    paper's and the closing-energy variant's; the compiled kernel
+    (:func:`risknet.fast.forecast_kernel`) unless ``reference``, the numpy
+    definition below (:func:`_mode_terms`)."""
     if not np.isclose(forecast.dt_s, fparams.dt_s):
         raise ValueError(f"forecast step {forecast.dt_s} s differs from dt_s = {fparams.dt_s} s")
     if forecast.steps < fparams.steps:
@@ -358,6 +361,18 @@ def _pair_terms(
         coef = coef * frame.mass[i] * frame.mass[j] / (frame.mass[i] + frame.mass[j])
     out = np.empty((pairs.size, forecast.modes, fparams.steps))
     out_closing = np.empty_like(out)
+    if not reference:
+        from risknet.fast import forecast_kernel
+
+        motion = [np.ascontiguousarray(a, dtype=np.float64) for a in (*ego, *other)]
+        ego_args = [motion[k] for k in (1, 2, 3, 4, 5, 6, 7, 0)]  # x .. hy, then prob
+        other_args = [motion[8 + k] for k in (1, 2, 3, 4, 5, 6, 7, 0)]
+        forecast_kernel(
+            i, j, np.ascontiguousarray(coef, dtype=np.float64), *ego_args, *other_args,
+            params.wave_speed_mps, params.beta, params.angle == "bearing", params.min_distance_m,
+            out, out_closing,
+        )  # fmt: skip
+        return out, out_closing
     block = max(1, _BLOCK_ELEMENTS // (ego.prob.shape[1] * forecast.modes * fparams.steps))
     for s in range(0, pairs.size, block):  # blocks of pairs, to bound the memory
         b = slice(s, s + block)
@@ -371,6 +386,7 @@ def forecast_risk(
     forecast: ModeForecast,
     params: FieldParams | None = None,
     fparams: ForecastParams | None = None,
+    reference: bool = False,
 ) -> dict[str, np.ndarray]:
     """The forecast risk of eq. (26)-(30) for every pair and agent.
 
@@ -383,7 +399,7 @@ def forecast_risk(
     """
     params = params or FieldParams()
     fparams = fparams or ForecastParams()
-    terms, terms_closing = _pair_terms(frame, pairs, forecast, params, fparams)
+    terms, terms_closing = _pair_terms(frame, pairs, forecast, params, fparams, reference)
     omega = omega_weights(fparams)
     missing = None
     if fparams.ego == "modes":
@@ -454,7 +470,7 @@ def risk_map(
     slot[np.asarray(forecast.index, dtype=np.int64)] = np.arange(len(forecast.index))
     mine = np.flatnonzero((pairs.i == ego) & (slot[pairs.j] >= 0))  # j has a forecast
     sub = PairIndex(pairs.i[mine], pairs.j[mine])
-    terms = _pair_terms(frame, sub, forecast, params, fparams)[1 if closing else 0]
+    terms = _pair_terms(frame, sub, forecast, params, fparams, False)[1 if closing else 0]
     weight = terms * omega_weights(fparams)
     h, rows = fparams.steps, slot[sub.j]
     mean = forecast.mean[rows, :, :h].reshape(-1, 2)  # [K, 2], K = pairs x modes x steps

@@ -4,9 +4,12 @@
   with the learned predictor and with constant velocity, against bare libsumo
   stepping, alternating in fresh processes (``bridge.benchmarks.sumo.measure``),
   medians of vehicle-steps/s and their ratios;
-- :func:`forecast_step_ms`: one forecast step of a dense scene on one core: the
-  learned predictor for every agent and the forecast risk of every interacting
-  pair (neighbours within the engine's radius), the median of ``repeats``.
+- :func:`forecast_step_ms`: one forecast step on one core: the learned predictor
+  for every agent and the forecast risk of every interacting pair (neighbours
+  within the engine's radius), the median of ``repeats``; on a six-lane road at
+  the engine benchmark's highway density (0.2 vehicles per metre, about 19 pairs
+  per agent), and the same agents on a fifth of that road (a jam at highway
+  speeds, about 95 pairs per agent) for the kernel's worst case.
 """
 
 from __future__ import annotations
@@ -37,6 +40,24 @@ def forecast_runs(duration: float = 60.0, repeats: int = 3) -> dict:
 
 
 def forecast_step_ms(agents: int = 1000, repeats: int = 5) -> dict:
+    from bridge.benchmarks.engine import HIGHWAY_DENSITY_PER_M
+
+    road_m = agents / HIGHWAY_DENSITY_PER_M
+    step = _forecast_step(agents, repeats, road_m)
+    dense = _forecast_step(agents, repeats, road_m / 5)
+    return {
+        f"forecast_step_ms_{agents}_agents": step["total_ms"],
+        "forecast_predict_ms": step["predict_ms"],
+        "forecast_risk_ms": step["risk_ms"],
+        "forecast_pairs": step["pairs"],
+        "forecast_modes": step["modes"],
+        f"forecast_step_ms_{agents}_agents_dense": dense["total_ms"],
+        "forecast_risk_ms_dense": dense["risk_ms"],
+        "forecast_pairs_dense": dense["pairs"],
+    }
+
+
+def _forecast_step(agents: int, repeats: int, road_m: float) -> dict:
     import torch
 
     from bridge.benchmarks.predict import synthetic_frames
@@ -48,7 +69,7 @@ def forecast_step_ms(agents: int = 1000, repeats: int = 5) -> dict:
     threads = torch.get_num_threads()
     try:
         forecaster = Forecaster("learned", "highway")  # sets one thread, as in a run
-        frames = synthetic_frames(agents)
+        frames = synthetic_frames(agents, road_m=road_m)
         frame, engine = frames[-1], EngineConfig()
         pairs = interacting_pairs(frame, engine.neighbors)
         predict, risk = [], []
@@ -65,9 +86,9 @@ def forecast_step_ms(agents: int = 1000, repeats: int = 5) -> dict:
         torch.set_num_threads(threads)
     total = 1e3 * (np.asarray(predict) + np.asarray(risk))
     return {
-        f"forecast_step_ms_{agents}_agents": round(float(np.median(total)), 1),
-        "forecast_predict_ms": round(1e3 * float(np.median(predict)), 1),
-        "forecast_risk_ms": round(1e3 * float(np.median(risk)), 1),
-        "forecast_pairs": int(pairs.size),
-        "forecast_modes": int(forecast.modes),
+        "total_ms": round(float(np.median(total)), 1),
+        "predict_ms": round(1e3 * float(np.median(predict)), 1),
+        "risk_ms": round(1e3 * float(np.median(risk)), 1),
+        "pairs": int(pairs.size),
+        "modes": int(forecast.modes),
     }

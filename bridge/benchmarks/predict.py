@@ -14,14 +14,16 @@ import time
 import numpy as np
 
 
-def synthetic_frames(agents: int = 200, steps: int = 15, dt: float = 0.2, seed: int = 0):
+def synthetic_frames(
+    agents: int = 200, steps: int = 15, dt: float = 0.2, seed: int = 0, road_m: float = 1000.0
+):
     from risknet.frame import AgentKind, Frame
 
     rng = np.random.default_rng(seed)
     lanes = rng.integers(0, 6, agents)
     y0 = np.where(lanes < 3, -1.75 - 3.5 * lanes, 8.25 + 3.5 * (lanes - 3))
     direction = np.where(lanes < 3, 1.0, -1.0)
-    x0 = rng.uniform(0, 1000, agents)
+    x0 = rng.uniform(0, road_m, agents)
     speed = rng.uniform(20, 33, agents)
     lat = np.where(rng.random(agents) < 0.1, rng.choice([-1.0, 1.0], agents) * 0.8, 0.0)
     kind = np.where(rng.random(agents) < 0.2, AgentKind.TRUCK, AgentKind.CAR).astype(np.int8)

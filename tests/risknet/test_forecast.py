@@ -154,16 +154,17 @@ def random_scene(seed=0, n=6, modes=3, steps=25, speed_max=25.0, sigma_min=0.5):
     return frame, ModeForecast(index=have, prob=prob, mean=mean, cov=cov, dt_s=0.2)
 
 
+@pytest.mark.parametrize("reference", [False, True], ids=["kernel", "numpy"])
 @pytest.mark.parametrize("angle", ["bearing", "velocity"])
 @pytest.mark.parametrize(
     "ego,mass,omega", list(itertools.product(EGO_MOTIONS, MASS_MODELS, OMEGA_SCHEMES))
 )
-def test_vectorised_equals_the_loop_reference(ego, mass, omega, angle):
+def test_vectorised_equals_the_loop_reference(ego, mass, omega, angle, reference):
     frame, fc = random_scene()
     pairs = all_pairs(frame.n)
     params = FieldParams(angle=angle, lane_boundary_factor=0.7, k_by_kind={"pedestrian": 0.5})
     fparams = ForecastParams(ego=ego, mass=mass, omega=omega, tau_s=1.5)
-    out = forecast_risk(frame, pairs, fc, params, fparams)
+    out = forecast_risk(frame, pairs, fc, params, fparams, reference=reference)
     risk, agent = reference_forecast_risk(frame, pairs, fc, params, fparams)
     np.testing.assert_allclose(out["risk_forecast"], risk, rtol=1e-10, atol=0)
     np.testing.assert_allclose(out["agent_risk_forecast"], agent, rtol=1e-10, atol=0)
@@ -191,9 +192,9 @@ def test_blocks_of_pairs_give_the_same_numbers(monkeypatch):
     frame, fc = random_scene(seed=3)
     pairs = all_pairs(frame.n)
     fparams = ForecastParams(ego="modes")
-    whole = forecast_risk(frame, pairs, fc, fparams=fparams)
+    whole = forecast_risk(frame, pairs, fc, fparams=fparams, reference=True)
     monkeypatch.setattr(prob, "_BLOCK_ELEMENTS", 3 * 3 * 25 * 4)  # 4 pairs per block
-    blocked = forecast_risk(frame, pairs, fc, fparams=fparams)
+    blocked = forecast_risk(frame, pairs, fc, fparams=fparams, reference=True)
     for key in ("risk_forecast", "risk_forecast_closing"):
         np.testing.assert_array_equal(whole[key], blocked[key])
 
@@ -369,9 +370,9 @@ def test_head_on_along_one_line_is_all_closing(frame_factory, ego, mass):
     fc = ModeForecast(np.arange(2), np.ones((2, 1)), mean, cov)
     out = forecast_risk(frame, all_pairs(2), fc, fparams=ForecastParams(ego=ego, mass=mass))
     assert (out["risk_forecast"] > 0).all()
-    np.testing.assert_array_equal(out["expected_field_closing"], out["expected_field"])
-    np.testing.assert_array_equal(out["risk_forecast_closing"], out["risk_forecast"])
-    np.testing.assert_array_equal(out["agent_risk_forecast_closing"], out["agent_risk_forecast"])
+    # equal up to rounding: the closing speed squared is |dv|^2 computed another way
+    for key in ("expected_field", "risk_forecast", "agent_risk_forecast"):
+        np.testing.assert_allclose(out[f"{key}_closing"], out[key], rtol=1e-13, atol=0)
 
 
 def test_overlapping_pairs_keep_the_full_relative_speed(frame_factory):
