@@ -49,13 +49,6 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         events = resolve_events(scenario, params, getattr(args, "event", None) or [])
     except EventError as exc:
         raise UserError(str(exc)) from None
-    if args.forecast and args.forecast_checkpoint:  # refused before any output starts
-        from risknet.predict.checkpoint import CheckpointError, load
-
-        try:
-            load(args.forecast_checkpoint)
-        except CheckpointError as exc:
-            raise UserError(f"--forecast-checkpoint: {exc}") from None
     try:
         return RunSpec(
             scenario=scenario,
@@ -78,7 +71,30 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         raise UserError(str(exc)) from None
 
 
-def _run_with_progress(spec, console, show_progress: bool, sinks=()):
+def _forecast_hooks(args: argparse.Namespace, specs) -> dict:
+    """The forecast hook factory of each spec's run id, with one learned predictor
+    loaded for all of them (a checkpoint that does not load is refused here, before
+    any output starts)."""
+    from bridge.sim.forecast import Forecaster, ForecastHookFactory, load_predictor
+    from bridge.sim.spec import ForecastError
+
+    if not args.forecast:
+        return {}
+    try:
+        predictor = (
+            load_predictor(args.forecast_checkpoint) if args.forecast_model == "learned" else None
+        )
+    except ForecastError as exc:
+        raise UserError(str(exc)) from None
+    return {
+        spec.run_id: ForecastHookFactory(
+            Forecaster(spec.forecast, spec.scenario, predictor=predictor), spec.store_forecasts
+        )
+        for spec in specs
+    }
+
+
+def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from bridge.sim.run import execute_run
@@ -99,7 +115,7 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=()):
             bar.update(task, completed=sim_time, agents=agents, pairs=pairs)
 
         try:
-            return execute_run(spec, on_step=on_step, sinks=sinks)
+            return execute_run(spec, on_step=on_step, sinks=sinks, hooks=hooks)
         except ForecastError as exc:  # e.g. a --forecast-checkpoint that does not load
             raise UserError(str(exc)) from None
         except SumoError as exc:
@@ -244,6 +260,7 @@ def _print_profile(console, summaries) -> None:
 def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
     check_writable_dir(Path(args.out))
+    forecast_hooks = _forecast_hooks(args, specs)
     bus, live_options, live_sinks = _open_live(args)
     try:
         console = make_console()
@@ -252,7 +269,13 @@ def _run_all(args: argparse.Namespace, specs, header: str) -> int:
         _print_live_start(stdout, bus, [spec.run_id for spec in specs])
         factories = _live_sink_factories(bus, live_options, live_sinks)
         summaries = [
-            _run_with_progress(spec, console, not args.no_progress, sinks=factories)
+            _run_with_progress(
+                spec,
+                console,
+                not args.no_progress,
+                sinks=factories,
+                hooks=[forecast_hooks[spec.run_id]] if spec.run_id in forecast_hooks else [],
+            )
             for spec in specs
         ]
         _print_summary(stdout, summaries)

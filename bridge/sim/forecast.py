@@ -40,22 +40,32 @@ def on_grid(time_s: float) -> bool:
     return abs(k - round(k)) < 1e-6
 
 
+def load_predictor(checkpoint: str | None = None):
+    """The ``TrajectoryPredictor`` of ``checkpoint`` (None: the shipped one);
+    ForecastError when it does not load."""
+    from risknet.predict.api import TrajectoryPredictor
+    from risknet.predict.checkpoint import CheckpointError
+
+    try:
+        return TrajectoryPredictor.load(checkpoint)
+    except CheckpointError as exc:
+        raise ForecastError(f"--forecast-checkpoint: {exc}") from None
+
+
 class Forecaster:
     """Makes the forecast of one step from the run's recent frames (no run state)."""
 
-    def __init__(self, model: str, family: str | None, checkpoint: str | None = None) -> None:
+    def __init__(
+        self, model: str, family: str | None, checkpoint: str | None = None, predictor=None
+    ) -> None:
+        """``predictor``: a loaded ``TrajectoryPredictor`` to use instead of loading
+        ``checkpoint`` (see :func:`load_predictor`), so that runs can share one."""
         if model not in FORECAST_MODELS:
             raise ValueError(f"forecast model {model!r}; allowed: {', '.join(FORECAST_MODELS)}")
         self.model, self.family = model, family
         self.predictor = None
         if model == "learned":
-            from risknet.predict.api import TrajectoryPredictor
-            from risknet.predict.checkpoint import CheckpointError
-
-            try:
-                self.predictor = TrajectoryPredictor.load(checkpoint)
-            except CheckpointError as exc:
-                raise ForecastError(f"--forecast-checkpoint: {exc}") from None
+            self.predictor = predictor if predictor is not None else load_predictor(checkpoint)
             import torch
 
             # One intra-op thread: the forecast runs beside SUMO's step, which has

@@ -259,9 +259,10 @@ class _Run:
             hooks = [*hooks, event_hook(events)]  # writes the events table, empty without events
         elif events:
             raise ValueError("events given twice: in RunSpec.events and as an event hook")
-        if spec.forecast is not None:  # a checkpoint that does not load: before any write
-            from bridge.sim.forecast import Forecaster, ForecastHookFactory
+        from bridge.sim.forecast import Forecaster, ForecastHookFactory
 
+        given = any(isinstance(h, ForecastHookFactory) for h in hooks)  # e.g. a shared predictor
+        if spec.forecast is not None and not given:  # a checkpoint that does not load: no write
             forecaster = Forecaster(spec.forecast, spec.scenario, spec.forecast_checkpoint)
             hooks = [*hooks, ForecastHookFactory(forecaster, spec.store_forecasts)]
         self.hook_factories = hooks

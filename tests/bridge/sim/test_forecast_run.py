@@ -134,3 +134,23 @@ def test_a_checkpoint_that_does_not_load_is_one_line(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "not a readable predictor checkpoint" in lines[0], proc.stderr
     assert not (tmp_path / "o" / "runs.parquet").exists()
+
+
+@pytest.mark.sumo
+def test_the_demo_loads_the_learned_predictor_once(tmp_path, monkeypatch):
+    from bridge.cli import main
+    from risknet.predict.api import TrajectoryPredictor
+
+    loads = []
+    real = TrajectoryPredictor.load.__func__
+
+    def counting(cls, path=None):
+        loads.append(path)
+        return real(cls, path)
+
+    monkeypatch.setattr(TrajectoryPredictor, "load", classmethod(counting))
+    argv = ["demo", "--duration", "0.6", "--forecast-model", "learned", "--no-progress"]
+    assert main([*argv, "--out", str(tmp_path / "demo")]) == 0
+    assert loads == [None]  # three runs, one checkpoint load
+    forecast = read_table(tmp_path / "demo", "pairs").column("risk_forecast")
+    assert forecast.null_count < len(forecast)  # the shared predictor did forecast
