@@ -1,0 +1,151 @@
+"""Finding a recording's three CSV files, and reading them strictly.
+
+A recording ``NN`` is ``NN_tracks.csv``, ``NN_tracksMeta.csv`` and
+``NN_recordingMeta.csv``. They are found in ``PATH/data/`` (the layout that
+lxd-io's ``Dataset(PATH)`` reads), in ``PATH/`` itself, or next to a
+``PATH`` that names one of the three files.
+
+Every problem is one :class:`RecordingError` line naming the file and the line
+(1 = the header) or the column: a missing or misnamed column, a field that is
+not a number, a truncated or overlong row.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bridge.recordings.errors import RecordingError
+
+SUFFIXES = {
+    "tracks": "_tracks.csv",
+    "tracksMeta": "_tracksMeta.csv",
+    "recordingMeta": "_recordingMeta.csv",
+}
+_NAME = re.compile(r"^(\d+)_(tracks|tracksMeta|recordingMeta)\.csv$")
+
+
+@dataclass(frozen=True)
+class RecordingFiles:
+    recording: int
+    tracks: Path
+    tracks_meta: Path
+    recording_meta: Path
+
+
+def _folder_and_wanted(path: Path, recording: int | None) -> tuple[Path, int | None]:
+    if path.is_file():
+        match = _NAME.match(path.name)
+        if match is None:
+            raise RecordingError(
+                f"{path}: not a recording file (expected NN_tracks.csv, NN_tracksMeta.csv "
+                "or NN_recordingMeta.csv)"
+            )
+        named = int(match.group(1))
+        if recording is not None and recording != named:
+            raise RecordingError(f"{path}: is recording {named}, not --recording {recording}")
+        return path.parent, named
+    if not path.is_dir():
+        raise RecordingError(f"{path}: no such file or folder")
+    if (path / "data").is_dir():
+        return path / "data", recording
+    return path, recording
+
+
+def find_recording(path: str | Path, recording: int | None = None) -> RecordingFiles:
+    """The files of one recording under ``path`` (see the module docstring)."""
+    folder, wanted = _folder_and_wanted(Path(path), recording)
+    found: dict[int, dict[str, Path]] = {}
+    for entry in sorted(folder.iterdir()):
+        match = _NAME.match(entry.name)
+        if match and entry.is_file():
+            found.setdefault(int(match.group(1)), {})[match.group(2)] = entry
+    if not found:
+        raise RecordingError(
+            f"{folder}: no recording files (expected NN_tracks.csv, NN_tracksMeta.csv, "
+            "NN_recordingMeta.csv here or in data/)"
+        )
+    if wanted is None:
+        if len(found) > 1:
+            listed = ", ".join(f"{n:02d}" for n in sorted(found))
+            raise RecordingError(
+                f"{folder}: holds recordings {listed}; choose one with --recording"
+            )
+        wanted = next(iter(found))
+    if wanted not in found:
+        listed = ", ".join(f"{n:02d}" for n in sorted(found))
+        raise RecordingError(f"{folder}: no recording {wanted} (it holds {listed})")
+    files = found[wanted]
+    for key, suffix in SUFFIXES.items():
+        if key not in files:
+            raise RecordingError(f"{folder / f'{wanted:02d}{suffix}'}: missing")
+    return RecordingFiles(wanted, files["tracks"], files["tracksMeta"], files["recordingMeta"])
+
+
+def read_table(
+    path: Path,
+    numeric: Sequence[str],
+    text: Sequence[str] = (),
+    optional_numeric: Sequence[str] = (),
+) -> pd.DataFrame:
+    """The CSV at ``path`` with the ``numeric`` columns as float64 (every field a
+    number), the ``text`` columns as strings; other columns are kept as read."""
+    text_cols = {name: str for name in text}
+    try:
+        table = pd.read_csv(path, dtype=text_cols, keep_default_na=False, na_values=[""])
+    except pd.errors.EmptyDataError:
+        raise RecordingError(f"{path}: empty file (expected a header line)") from None
+    except pd.errors.ParserError as exc:
+        raise RecordingError(f"{path}: {_parser_message(exc)}") from None
+    except UnicodeDecodeError as exc:
+        raise RecordingError(f"{path}: not a text file ({exc.reason})") from None
+    missing = [name for name in (*numeric, *text) if name not in table.columns]
+    if missing:
+        header = ",".join(map(str, table.columns))
+        if len(header) > 120:
+            header = header[:117] + "..."
+        raise RecordingError(f"{path}, line 1: no column {missing[0]!r} (the header is {header})")
+    for name in (*numeric, *(c for c in optional_numeric if c in table.columns)):
+        table[name] = _numbers(path, table, name)
+    for name in text:
+        if table[name].isna().any():
+            row = int(np.flatnonzero(table[name].isna().to_numpy())[0])
+            raise RecordingError(f"{path}, line {row + 2}: column {name!r} is empty")
+    return table
+
+
+def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
+    column = table[name]
+    values = pd.to_numeric(column, errors="coerce").to_numpy(dtype=np.float64)
+    bad = np.isnan(values)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raw = column.iloc[row]
+        if pd.isna(raw):
+            raise RecordingError(
+                f"{path}, line {row + 2}: column {name!r} is empty (a truncated row?)"
+            )
+        raise RecordingError(f"{path}, line {row + 2}: column {name!r} is not a number: {raw!r}")
+    return values
+
+
+def _parser_message(exc: Exception) -> str:
+    text = str(exc).strip().splitlines()[-1]
+    match = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", text)
+    if match:
+        want, line, saw = match.groups()
+        return f"line {line}: {saw} fields where the header has {want}"
+    return text
+
+
+def one_row(path: Path, numeric: Sequence[str], text: Sequence[str] = ()) -> dict:
+    """The single data row of a recordingMeta file, as a dict."""
+    table = read_table(path, numeric, text)
+    if len(table) != 1:
+        raise RecordingError(f"{path}: expected one data row, found {len(table)}")
+    return table.iloc[0].to_dict()

@@ -1,0 +1,124 @@
+"""inD, rounD and exiD (leveLXData) recordings: read into a :class:`Recording`.
+
+The published layout (checked against lxd-io 0.4, docs/recordings.md):
+``xCenter, yCenter`` are box centres in a local metric frame with y up,
+``heading`` is in degrees, ``width`` is across and ``length`` along the
+heading; frames start at 0; ``frameRate`` is in recordingMeta. Pedestrians and
+bicycles may have width and length 0 (they get the kind's typical size,
+``bridge.recordings.kinds``). exiD adds lanelet columns (semicolon lists); its
+first ``laneletId`` becomes the agent's lane and ``leadId`` (where present, -1 for
+none) its leader. Elsewhere the leader is the nearest agent ahead in the corridor
+(``corridor_leaders``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.errors import RecordingError
+from bridge.recordings.kinds import fill_sizes, kinds_from_classes
+from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+
+TRACKS_COLUMNS = (
+    "recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
+    "length", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration", "lonVelocity",
+    "latVelocity", "lonAcceleration", "latAcceleration",
+)  # fmt: skip
+TRACKS_META_COLUMNS = (
+    "recordingId", "trackId", "initialFrame", "finalFrame", "numFrames", "width", "length",
+    "class",
+)  # fmt: skip
+RECORDING_META_REQUIRED = ("frameRate", "speedLimit")
+DATASETS = ("ind", "round", "exid")
+
+
+def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
+    if dataset not in DATASETS:
+        raise RecordingError(f"unknown drone dataset {dataset!r}; expected one of {DATASETS}")
+    files = find_recording(path, recording)
+    meta = one_row(files.recording_meta, numeric=RECORDING_META_REQUIRED)
+    rate = float(meta["frameRate"])
+    if not rate > 0:
+        raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
+    numeric_meta = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
+    tracks_meta = read_table(files.tracks_meta, numeric=numeric_meta, text=("class",))
+    text = ("laneletId",) if dataset == "exid" else ()
+    tracks = read_table(
+        files.tracks, numeric=TRACKS_COLUMNS, text=text, optional_numeric=("leadId",)
+    )
+    meta_ids = tracks_meta["trackId"].to_numpy(dtype=np.int64)
+    kinds, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
+    if bad >= 0:
+        raise RecordingError(
+            f"{files.tracks_meta}, line {bad + 2}: unknown class "
+            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
+        )
+    ids = tracks["trackId"].to_numpy(dtype=np.int64)
+    order = np.argsort(meta_ids)
+    pos = np.clip(np.searchsorted(meta_ids[order], ids), 0, max(meta_ids.size - 1, 0))
+    row_of = order[pos] if meta_ids.size else np.zeros_like(ids)
+    unknown = np.flatnonzero(meta_ids[row_of] != ids) if meta_ids.size else np.arange(ids.size)
+    if unknown.size:
+        raise RecordingError(
+            f"{files.tracks}, line {int(unknown[0]) + 2}: trackId {int(ids[unknown[0]])} is not "
+            f"in {files.tracks_meta.name}"
+        )
+    columns = sort_by_frame(_convert(tracks, kinds[row_of], dataset))
+    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    limit = float(meta["speedLimit"])
+    return Recording(
+        dataset=dataset,
+        recording_id=files.recording,
+        frame_rate=rate,
+        speed_limit=limit if limit > 0 else float("nan"),
+        source={"tracks": str(files.tracks)},
+        **columns,
+    )
+
+
+def _convert(tracks, kind: np.ndarray, dataset: str) -> dict[str, np.ndarray]:
+    col = {name: tracks[name].to_numpy(dtype=np.float64) for name in TRACKS_COLUMNS}
+    length, width = col["length"].copy(), col["width"].copy()
+    fill_sizes(kind, length, width)
+    heading = np.deg2rad(col["heading"])
+    ax, ay = col["xAcceleration"], col["yAcceleration"]
+    out = {
+        "frame": col["frame"].astype(np.int64),
+        "track": col["trackId"].astype(np.int64),
+        "kind": kind,
+        "x": col["xCenter"],
+        "y": col["yCenter"],
+        "vx": col["xVelocity"],
+        "vy": col["yVelocity"],
+        # wrapped to (-pi, pi]: the engine's convention for a heading read back
+        "heading": np.arctan2(np.sin(heading), np.cos(heading)),
+        "accel": ax * np.cos(heading) + ay * np.sin(heading),
+        "length": length,
+        "width": width,
+        "lane": np.full(len(tracks), "", dtype=object),
+    }
+    if dataset == "exid":
+        first = tracks["laneletId"].str.split(";").str[0].str.strip()
+        out["lane"] = first.fillna("").to_numpy(dtype=object)
+    if "leadId" in tracks.columns:
+        lead = tracks["leadId"].to_numpy(dtype=np.float64).astype(np.int64)
+        out["leader"] = np.where(lead >= 0, lead, -1)
+        out["leader_gap"] = _lead_gaps(out, lead)
+    return out
+
+
+def _lead_gaps(col: dict[str, np.ndarray], lead: np.ndarray) -> np.ndarray:
+    """[m] bumper gap to ``leadId`` along the follower's heading, NaN without one."""
+    frame, track = col["frame"], col["track"]
+    width = track.max(initial=0) + 1
+    key = frame * width + track
+    order = np.argsort(key)
+    wanted = frame * width + np.maximum(lead, 0)
+    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
+    row = order[pos] if key.size else pos
+    found = (lead >= 0) & (key[row] == wanted) if key.size else lead >= 0
+    dx, dy = col["x"][row] - col["x"], col["y"][row] - col["y"]
+    along = dx * np.cos(col["heading"]) + dy * np.sin(col["heading"])
+    gap = along - 0.5 * (col["length"] + col["length"][row])
+    return np.where(found, gap, np.nan)

@@ -1,0 +1,158 @@
+"""highD (leveLXData) recordings: read into a :class:`Recording`.
+
+The published layout (checked against lxd-io 0.4 and the highD format
+description, docs/recordings.md): ``x, y`` is the upper-left corner of the
+bounding box in image-aligned axes with y pointing down, ``width`` is the box's
+extent along x (the vehicle's length) and ``height`` its width; frames start
+at 1, ``frameRate`` is in recordingMeta (25 Hz); ``precedingId`` etc. are track
+ids, 0 for none; ``dhw``/``thw``/``ttc`` are the dataset's own measures, 0
+where undefined.
+
+Conversion: centre = corner + half the box, y negated (y up); velocity and
+acceleration y negated likewise; heading = the direction of the velocity (the
+driving direction, 0 or pi, for a standing vehicle); accel = the acceleration
+along the heading. The leader is ``precedingId``; its bumper gap comes from the
+recording's ``dhw`` (:data:`DHW_REFERENCE`), from the boxes where ``dhw`` is 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.errors import RecordingError
+from bridge.recordings.kinds import fill_sizes, kinds_from_classes
+from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+
+TRACKS_COLUMNS = (
+    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
+    "yAcceleration", "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc",
+    "precedingXVelocity", "precedingId", "followingId", "leftPrecedingId", "leftAlongsideId",
+    "leftFollowingId", "rightPrecedingId", "rightAlongsideId", "rightFollowingId", "laneId",
+)  # fmt: skip
+TRACKS_META_COLUMNS = (
+    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class",
+    "drivingDirection", "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity",
+    "minDHW", "minTHW", "minTTC", "numLaneChanges",
+)  # fmt: skip
+RECORDING_META_COLUMNS = (
+    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
+    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks",
+    "upperLaneMarkings", "lowerLaneMarkings",
+)  # fmt: skip
+
+#: What highD's ``dhw`` measures, as this project reads it: the distance between the
+#: same corner of the two boxes along x, i.e. between the x columns (the upper-left
+#: corners): rear to rear for drivingDirection 2 (moving +x), front to front for 1.
+#: The bumper gap is then dhw minus the follower's length (direction 2) or the
+#: leader's (direction 1). docs/recordings.md says where this comes from and how
+#: ``risknet replay --compare`` checks it on real data.
+DHW_REFERENCE = "upper-left corners"
+
+_NUMERIC_TRACKS = tuple(c for c in TRACKS_COLUMNS)
+_NUMERIC_META = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
+
+
+def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
+    """The recording, and highD's own per-row columns (``dhw``, ``thw``, ``ttc``,
+    ``precedingId``, ``xVelocity``, ``drivingDirection``) in the Recording's row order,
+    for the comparison with the engine's measures."""
+    files = find_recording(path, recording)
+    meta = one_row(
+        files.recording_meta,
+        numeric=("id", "frameRate", "speedLimit", "duration"),
+        text=("upperLaneMarkings", "lowerLaneMarkings"),
+    )
+    rate = float(meta["frameRate"])
+    if not rate > 0:
+        raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
+    tracks_meta = read_table(files.tracks_meta, numeric=_NUMERIC_META, text=("class",))
+    tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS)
+    track_ids = tracks_meta["id"].to_numpy(dtype=np.int64)
+    kind_by_row, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
+    if bad >= 0:
+        raise RecordingError(
+            f"{files.tracks_meta}, line {bad + 2}: unknown class "
+            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
+        )
+    direction_by_row = tracks_meta["drivingDirection"].to_numpy(dtype=np.int64)
+    ids = tracks["id"].to_numpy(dtype=np.int64)
+    order = np.argsort(track_ids)
+    pos = np.clip(np.searchsorted(track_ids[order], ids), 0, max(len(track_ids) - 1, 0))
+    row_of = order[pos] if len(track_ids) else np.zeros_like(ids)
+    unknown = np.flatnonzero(track_ids[row_of] != ids) if len(track_ids) else np.arange(ids.size)
+    if unknown.size:
+        raise RecordingError(
+            f"{files.tracks}, line {int(unknown[0]) + 2}: id {int(ids[unknown[0]])} is not in "
+            f"{files.tracks_meta.name}"
+        )
+    columns = _convert(tracks, kind_by_row[row_of], direction_by_row[row_of])
+    columns = sort_by_frame(columns)
+    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    own = {name: columns.pop(name) for name in list(columns) if name.startswith("highd_")}
+    limit = float(meta["speedLimit"])
+    rec = Recording(
+        dataset="highd",
+        recording_id=files.recording,
+        frame_rate=rate,
+        speed_limit=limit if limit > 0 else float("nan"),
+        source={"tracks": str(files.tracks)},
+        **columns,
+    )
+    return rec, {name.removeprefix("highd_"): values for name, values in own.items()}
+
+
+def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.ndarray]:
+    col = {name: tracks[name].to_numpy(dtype=np.float64) for name in _NUMERIC_TRACKS}
+    length, width = col["width"].copy(), col["height"].copy()
+    fill_sizes(kind, length, width)
+    x = col["x"] + 0.5 * length
+    y = -(col["y"] + 0.5 * width)
+    vx, vy = col["xVelocity"], -col["yVelocity"]
+    ax, ay = col["xAcceleration"], -col["yAcceleration"]
+    moving = np.hypot(vx, vy) > 0
+    heading = np.where(moving, np.arctan2(vy, vx), np.where(direction == 1, np.pi, 0.0))
+    accel = ax * np.cos(heading) + ay * np.sin(heading)
+    track = col["id"].astype(np.int64)
+    frame = col["frame"].astype(np.int64)
+    preceding = col["precedingId"].astype(np.int64)
+    leader_gap = _gaps(track, frame, preceding, col["dhw"], x, length, direction)
+    lane = col["laneId"].astype(np.int64)
+    return {
+        "frame": frame,
+        "track": track,
+        "kind": kind,
+        "x": x,
+        "y": y,
+        "vx": vx,
+        "vy": vy,
+        "heading": heading,
+        "accel": accel,
+        "length": length,
+        "width": width,
+        "lane": np.where(lane > 0, lane.astype(str), "").astype(object),
+        "leader": np.where(preceding > 0, preceding, -1),
+        "leader_gap": leader_gap,
+        "highd_dhw": col["dhw"],
+        "highd_thw": col["thw"],
+        "highd_ttc": col["ttc"],
+        "highd_xVelocity": col["xVelocity"],
+        "highd_precedingXVelocity": col["precedingXVelocity"],
+        "highd_drivingDirection": direction.astype(np.int64),
+    }
+
+
+def _gaps(track, frame, preceding, dhw, x, length, direction) -> np.ndarray:
+    """[m] bumper gap to the preceding vehicle: from dhw (:data:`DHW_REFERENCE`), or
+    from the boxes where dhw is 0; NaN without a preceding vehicle."""
+    key = frame * (track.max(initial=0) + 1) + track
+    order = np.argsort(key)
+    wanted = frame * (track.max(initial=0) + 1) + preceding
+    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
+    leader_row = order[pos] if key.size else pos
+    found = (preceding > 0) & (key[leader_row] == wanted) if key.size else preceding > 0
+    reference = np.where(direction == 1, length[leader_row], length)
+    from_dhw = dhw - reference
+    from_boxes = np.abs(x[leader_row] - x) - 0.5 * (length + length[leader_row])
+    gap = np.where(dhw > 0, from_dhw, from_boxes)
+    return np.where(found, gap, np.nan)
