@@ -1,0 +1,46 @@
+"""Writing export files so that no reader sees half of one: a temp name, then a rename."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+#: enough digits that a float64 read back equals the stored value within float32
+FLOAT_FORMAT = "%.12g"
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp")
+
+
+def write_csv(table: pd.DataFrame, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary(path)
+    table.to_csv(tmp, index=False, float_format=FLOAT_FORMAT)
+    os.replace(tmp, path)
+    return path
+
+
+def write_background(path: Path) -> Path:
+    """A plain grey image: lxd-io wants a background per recording (it only shows it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    plt.imsave(tmp, np.full((40, 400, 3), 0.5))
+    os.replace(tmp, path)
+    return path
+
+
+def write_bytes(data: bytes, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary(path)
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return path
