@@ -171,14 +171,17 @@ def test_only_the_command_line_parses_arguments_prints_with_rich_or_is_imported_
 # The parts of bridge and what each may import (at run time, at any depth).
 BRIDGE_LAYERS = {
     "bridge.cli": {"bridge.benchmarks", "bridge.campaign", "bridge.sim", "bridge.events",
-                   "bridge.live", "bridge.store", "bridge.report"},
+                   "bridge.live", "bridge.store", "bridge.report", "bridge.recordings"},
     "bridge.report": {"bridge.campaign", "bridge.events", "bridge.store"},
     "bridge.benchmarks": {"bridge.campaign", "bridge.sim", "bridge.events", "bridge.live",
-                          "bridge.store"},
+                          "bridge.store", "bridge.recordings"},
     "bridge.campaign": {"bridge.sim", "bridge.events", "bridge.live", "bridge.store"},
     "bridge.sim": {"bridge.events", "bridge.live", "bridge.store"},
     "bridge.events": {"bridge.store"},
     "bridge.live": {"bridge.store"},
+    # recordings in and out: the replay feeds the same sinks as a SUMO run (store, live)
+    # without SUMO, so it sits beside sim, not on it
+    "bridge.recordings": {"bridge.live", "bridge.store"},
     "bridge.store": set(),
 }  # fmt: skip
 

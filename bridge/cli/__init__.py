@@ -96,6 +96,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("riskmap", help="the forecast risk map of one ego at one moment of a run")
     riskmap.add_riskmap_arguments(p)
     p.set_defaults(func=_command("riskmap", "cmd_riskmap"))
+
+    from bridge.cli import replay  # argument definitions only: light to import
+
+    p = sub.add_parser("replay", help="score a highD/inD/rounD/exiD recording into a dataset")
+    replay.add_replay_arguments(p)
+    p.set_defaults(func=_command("replay", "cmd_replay"))
+    p = sub.add_parser("export", help="a stored run as a highD/inD/rounD recording or SSAM .trj")
+    replay.add_export_arguments(p)
+    p.set_defaults(func=_command("replay", "cmd_export"))
     return parser
 
 

@@ -19,6 +19,8 @@ def _temporary(path: Path) -> Path:
 def write_csv(table: pd.DataFrame, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary(path)
+    floats = [c for c in table.columns if table[c].dtype.kind == "f"]
+    table = table.assign(**{c: table[c] + 0.0 for c in floats})  # no "-0" in the files
     table.to_csv(tmp, index=False, float_format=FLOAT_FORMAT)
     os.replace(tmp, path)
     return path

@@ -1,0 +1,38 @@
+"""``export``: a stored run to a highD or inD/rounD recording, or an SSAM .trj file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bridge.recordings.drone_export import write_drone
+from bridge.recordings.errors import RecordingError
+from bridge.recordings.highd_export import write_highd
+from bridge.recordings.ssam import write_trj
+from bridge.recordings.stored import read_stored_run
+
+EXPORT_FORMATS = ("highd", "ind", "round", "ssam")
+#: runs whose roads run along x, so that highD's axis-aligned boxes describe them
+HIGHD_SCENARIOS = ("highway", "replay-highd")
+
+
+def export_run(root, run_id: str, fmt: str, out, recording: int = 1) -> list[Path]:
+    """Write run ``run_id`` of the dataset at ``root`` under ``out``; the files written.
+    Everything is checked before the first file is written."""
+    if fmt not in EXPORT_FORMATS:
+        raise RecordingError(f"unknown format {fmt!r}; expected one of {', '.join(EXPORT_FORMATS)}")
+    run = read_stored_run(root, run_id)
+    out = Path(out)
+    if fmt == "highd":
+        if run.scenario not in HIGHD_SCENARIOS:
+            raise RecordingError(
+                f"run {run_id} is a {run.scenario} run; highD describes straight highways "
+                f"({', '.join(HIGHD_SCENARIOS)}): use --format ind, round or ssam"
+            )
+        return write_highd(run, out, recording)
+    if fmt in ("ind", "round"):
+        return write_drone(run, out, recording)
+    name = f"{run_id}.trj"
+    return write_trj(run, out / name)
+
+
+__all__ = ["EXPORT_FORMATS", "export_run"]
