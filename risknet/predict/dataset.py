@@ -75,11 +75,23 @@ RAW = ("x", "y", "vx", "vy", "ax", "ay", "heading", "lane_offset", "lane_known",
 R_X, R_Y, R_VX, R_VY, R_AX, R_AY, R_HEAD, R_LOFF, R_LKNOWN, R_PRESENT = range(len(RAW))
 
 
+#: replayed recordings (``risknet replay``: scenario ``replay-<format>``) belong to the
+#: family their dataset was recorded in: highD and exiD on highways, inD at
+#: intersections, rounD at roundabouts
+REPLAY_FAMILIES = {
+    "replay-highd": "highway",
+    "replay-exid": "highway",
+    "replay-ind": "intersection",
+    "replay-round": "roundabout",
+}
+
+
 def family_config(name: str) -> FamilyConfig:
-    return FAMILIES.get(name, DEFAULT_FAMILY)
+    return FAMILIES.get(REPLAY_FAMILIES.get(name, name), DEFAULT_FAMILY)
 
 
 def family_index(name: str) -> int:
+    name = REPLAY_FAMILIES.get(name, name)
     return FAMILY_NAMES.index(name) if name in FAMILY_NAMES else len(FAMILY_NAMES)
 
 

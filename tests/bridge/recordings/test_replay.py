@@ -1,0 +1,155 @@
+"""Replaying recordings in the published layouts: conversion, leaders, the dataset written,
+the comparison with highD's own measures, and the refusals of bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from helpers import read_table, risknet
+from synthetic import highd_vehicles, write_highd, write_ind
+
+from bridge.recordings.compare import compare_highd
+from bridge.recordings.drone import read_drone
+from bridge.recordings.highd import read_highd
+from bridge.recordings.recording import frames
+
+
+def test_highd_rows_become_centred_frames_with_y_up_and_the_recorded_leader(tmp_path):
+    write_highd(tmp_path, highd_vehicles(n_frames=5, count=2))
+    rec, own = read_highd(tmp_path)
+    first = next(frames(rec))
+    # vehicle 1: a 12 m truck, rear at x=10 at frame 1; vehicle 2: a car 30 m ahead
+    i = list(first.agent_id).index("1")
+    assert first.step == 1 and first.time == pytest.approx(1 / 25)
+    assert first.x[i] == pytest.approx(10.0 + 6.0)
+    assert first.y[i] == pytest.approx(-15.0)  # centre 15 m down the image -> y = -15
+    assert first.heading[i] == pytest.approx(0.0) and first.speed[i] == pytest.approx(30.0)
+    assert first.leader_id[i] == "2"
+    # dhw = 30 m rear to rear, minus the follower's 12 m = an 18 m bumper gap
+    assert first.leader_gap[i] == pytest.approx(18.0)
+    assert own["dhw"][0] == pytest.approx(30.0)
+
+
+def test_replay_writes_the_dataset_and_the_engine_scores_the_pair(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=25, count=2), recording=7)
+    out = tmp_path / "out"
+    result = risknet("replay", str(tmp_path / "rec"), "--format", "highd", "--out", str(out),
+                     "--no-zenoh", "--no-progress", "--compare")  # fmt: skip
+    runs = pq.read_table(out / "runs.parquet").to_pylist()
+    assert [(r["scenario"], r["seed"], r["status"], r["steps"]) for r in runs] == [
+        ("replay-highd", 7, "completed", 25)
+    ]
+    pairs = read_table(out, "pairs").to_pandas()
+    one = pairs[(pairs.step == 1) & (pairs.ego_id.astype(str) == "1")].iloc[0]
+    # 18 m gap, 30 vs 28 m/s: TTC 18 / 2 = 9 s, THW 18 / 30 = 0.6 s
+    assert one.ttc == pytest.approx(9.0, rel=1e-6)
+    assert one.thw == pytest.approx(0.6, rel=1e-6)
+    assert (out / "encounters").is_dir() and (out / "agents").is_dir()
+    comparison = json.loads(result.stdout[result.stdout.index("\n{\n") :])
+    assert comparison["pairs"] == 25
+    assert comparison["dhw_reading_fits"]["same corner (upper-left x)"] == 1.0
+    # highD's thw is dhw / v: ours is shorter by the follower's 12 m over 30 m/s
+    assert comparison["thw_ours_minus_highd_s"]["median_abs"] == pytest.approx(0.4, rel=1e-5)
+    assert comparison["thw_ours_minus_highd_same_gap_s"]["max_abs"] < 1e-6
+    assert comparison["ttc_ours_minus_highd_s"]["max_abs"] < 1e-5
+
+
+def test_compare_counts_only_pairs_the_recording_names(tmp_path):
+    write_highd(tmp_path, highd_vehicles(n_frames=10, count=3))
+    rec, own = read_highd(tmp_path)
+    from bridge.recordings.replay import ReplaySpec, replay
+
+    record = replay(ReplaySpec(recording=rec, out=tmp_path / "out", run_id="r"))
+    result = compare_highd(rec, own, tmp_path / "out", "replay-highd", record.run_id)
+    assert result["pairs"] == 2 * 10  # two follower/leader pairs per frame
+
+
+def test_ind_headings_in_degrees_sizes_for_pedestrians_and_corridor_leaders(tmp_path):
+    write_ind(tmp_path, n_frames=3)
+    rec = read_drone(tmp_path, "ind")
+    first = next(frames(rec))
+    assert first.step == 0 and first.time == 0.0
+    ids = list(first.agent_id)
+    car0, car1, ped = ids.index("0"), ids.index("1"), ids.index("2")
+    assert first.heading[car0] == pytest.approx(np.pi / 2)
+    assert (first.length[ped], first.width[ped]) == (0.5, 0.5)  # published as 0 x 0
+    assert first.leader_id[car0] == "1" and first.leader_id[car1] == ""
+    assert first.leader_gap[car0] == pytest.approx(20.0 - 4.5)
+    assert first.leader_id[ped] == ""
+    first.validate()
+
+
+def test_step_length_and_window_select_frames(tmp_path):
+    write_highd(tmp_path, highd_vehicles(n_frames=50, count=2))
+    rec, _ = read_highd(tmp_path)
+    steps = [f.step for f in frames(rec, start_s=0.5, end_s=1.5, step_length=0.2)]
+    assert steps == [15, 20, 25, 30, 35]
+
+
+def _break(path, old: str, new: str) -> None:
+    path.write_text(path.read_text().replace(old, new, 1))
+
+
+BAD_INPUTS = {
+    "no files": (lambda d: (d / "data" / "01_tracks.csv").unlink(), "01_tracks.csv: missing"),
+    "misnamed column": (
+        lambda d: _break(d / "data" / "01_tracks.csv", "xVelocity", "xVel"),
+        "01_tracks.csv, line 1: no column 'xVelocity'",
+    ),
+    "not a number": (
+        lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,one,"),
+        "01_tracks.csv, line 2: column 'id' is not a number: 'one'",
+    ),
+    "truncated row": (
+        lambda d: (d / "data" / "01_tracks.csv").write_text(
+            (d / "data" / "01_tracks.csv").read_text()[:-40]
+        ),
+        "01_tracks.csv, line 7: column",
+    ),
+    "unknown class": (
+        lambda d: _break(d / "data" / "01_tracksMeta.csv", "Truck", "Spaceship"),
+        "01_tracksMeta.csv, line 2: unknown class 'Spaceship'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_recordings_are_refused_in_one_line_and_nothing_is_written(tmp_path, case):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=3, count=2))
+    damage, message = BAD_INPUTS[case]
+    damage(tmp_path / "rec")
+    out = tmp_path / "out"
+    result = risknet("replay", str(tmp_path / "rec"), "--format", "highd", "--out", str(out),
+                     "--no-zenoh", check=False)  # fmt: skip
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert message in result.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--format", "nope"], "invalid choice: 'nope'"),
+        (["--format", "highd", "--recording", "3"], "no recording 3 (it holds 01)"),
+        (["--format", "highd", "--step-length", "0.03"], "not a whole number of frames"),
+    ],
+)
+def test_unknown_format_recording_or_step_is_refused(tmp_path, args, message):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=3, count=2))
+    out = tmp_path / "out"
+    result = risknet("replay", str(tmp_path / "rec"), *args, "--out", str(out), "--no-zenoh",
+                     check=False)  # fmt: skip
+    assert result.returncode == 2 and message in result.stderr
+    assert not out.exists()
+
+
+def test_a_folder_without_recordings_is_refused(tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = risknet("replay", str(tmp_path / "empty"), "--format", "ind", "--out",
+                     str(tmp_path / "out"), "--no-zenoh", check=False)  # fmt: skip
+    assert result.returncode == 2 and "no recording files" in result.stderr
+    assert not (tmp_path / "out").exists()
