@@ -20,10 +20,19 @@ def write_csv(table: pd.DataFrame, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary(path)
     floats = [c for c in table.columns if table[c].dtype.kind == "f"]
-    table = table.assign(**{c: table[c] + 0.0 for c in floats})  # no "-0" in the files
-    table.to_csv(tmp, index=False, float_format=FLOAT_FORMAT)
+    table = table.assign(**{c: _float_text(table[c].to_numpy()) for c in floats})
+    table.to_csv(tmp, index=False)
     os.replace(tmp, path)
     return path
+
+
+def _float_text(values: np.ndarray) -> np.ndarray:
+    """Floats as text that always reads back as a float ("25.0", not "25": readers such
+    as polars type a column by its first rows), without "-0"."""
+    text = np.char.mod(FLOAT_FORMAT, values + 0.0)
+    plain = ~(np.char.find(text, ".") >= 0) & ~(np.char.find(text, "e") >= 0)
+    plain &= np.isfinite(values)
+    return np.where(plain, np.char.add(text, ".0"), text)
 
 
 def write_background(path: Path) -> Path:
