@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--only",
         action="append",
-        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast"),
+        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay"),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=_command("bench", "cmd_bench"))
