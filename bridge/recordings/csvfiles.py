@@ -94,7 +94,8 @@ def read_table(
     optional_numeric: Sequence[str] = (),
 ) -> pd.DataFrame:
     """The CSV at ``path`` with the ``numeric`` columns as float64 (every field a
-    number), the ``text`` columns as strings; other columns are kept as read."""
+    number), the ``text`` columns as strings ("" where empty); other columns are kept
+    as read."""
     text_cols = {name: str for name in text}
     try:
         table = pd.read_csv(path, dtype=text_cols, keep_default_na=False, na_values=[""])
@@ -112,10 +113,8 @@ def read_table(
         raise RecordingError(f"{path}, line 1: no column {missing[0]!r} (the header is {header})")
     for name in (*numeric, *(c for c in optional_numeric if c in table.columns)):
         table[name] = _numbers(path, table, name)
-    for name in text:
-        if table[name].isna().any():
-            row = int(np.flatnonzero(table[name].isna().to_numpy())[0])
-            raise RecordingError(f"{path}, line {row + 2}: column {name!r} is empty")
+    for name in text:  # may be empty: exiD's lanelet lists, highD's lane markings
+        table[name] = table[name].fillna("")
     return table
 
 

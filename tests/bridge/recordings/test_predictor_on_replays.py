@@ -8,6 +8,8 @@ import json
 from helpers import risknet
 from synthetic import highd_vehicles, write_highd
 
+from bridge.recordings.highd import read_highd
+from bridge.recordings.replay import ReplaySpec, replay
 from risknet.predict.config import TrainConfig
 from risknet.predict.train import train
 
@@ -15,15 +17,16 @@ from risknet.predict.train import train
 def test_train_and_evaluate_on_replayed_highd_recordings(tmp_path):
     for number in (1, 2, 3):
         write_highd(tmp_path / "rec", highd_vehicles(n_frames=300, seed=number, count=4), number)
-        risknet("replay", str(tmp_path / "rec"), "--format", "highd", "--recording", number,
-                "--step-length", "0.2", "--out", str(tmp_path / "data"), "--no-zenoh",
-                "--no-progress")  # fmt: skip
+        # what `risknet replay --recording N --step-length 0.2` runs, in this process
+        recording, _ = read_highd(tmp_path / "rec", number)
+        run_id = f"replay-highd-r{number:02d}"
+        replay(ReplaySpec(recording, tmp_path / "data", run_id, step_length=0.2))
     # what `risknet train --data` runs, with a short calibration stage (the command's
     # fixed 1,000 batches take minutes)
     cfg = TrainConfig(epochs=1, train_seeds="1", val_seeds="2", calibration_batches=2)
     card = train(tmp_path / "data", tmp_path / "model.pt", cfg)
     assert card["data"]["train"]["targets"] > 0
-    assert len(card["data"]["train_runs"]) == 1 and "-r01-" in card["data"]["train_runs"][0]
+    assert len(card["data"]["train_runs"]) == 1 and card["data"]["train_runs"][0].endswith("-r01")
     result = risknet("evaluate", "--model", str(tmp_path / "model.pt"), "--data",
                      str(tmp_path / "data"), "--seeds", "3", "--json")  # fmt: skip
     report = json.loads(result.stdout)

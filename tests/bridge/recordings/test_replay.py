@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from helpers import read_table, risknet
@@ -153,3 +154,52 @@ def test_a_folder_without_recordings_is_refused(tmp_path):
                      str(tmp_path / "out"), "--no-zenoh", check=False)  # fmt: skip
     assert result.returncode == 2 and "no recording files" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_exid_lanelets_become_lanes_and_lead_ids_leaders(tmp_path):
+    write_ind(tmp_path, n_frames=3)
+    tracks_file = tmp_path / "data" / "01_tracks.csv"
+    tracks = pd.read_csv(tracks_file)
+    tracks["laneletId"] = np.where(tracks["trackId"] == 2, "", "1520;1521")
+    # exiD names the leader itself: here the pedestrian's neighbour car 1 leads car 0
+    tracks["leadId"] = np.where(tracks["trackId"] == 0, 1, -1)
+    tracks.to_csv(tracks_file, index=False)
+    rec = read_drone(tmp_path, "exid")
+    first = next(frames(rec))
+    car0 = list(first.agent_id).index("0")
+    assert first.lane[car0] == "1520"
+    assert first.leader_id[car0] == "1"
+    assert first.leader_gap[car0] == pytest.approx(20.0 - 4.5)
+
+
+def _replay_here(recording, out, run_id: str) -> None:
+    """The replay as `risknet replay` runs it, in this process (a quick setup)."""
+    from bridge.recordings.replay import ReplaySpec, replay
+
+    replay(ReplaySpec(recording=read_highd(recording)[0], out=out, run_id=run_id))
+
+
+def test_export_refuses_a_missing_run_and_writes_nothing(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=5, count=2))
+    data = tmp_path / "data"
+    _replay_here(tmp_path / "rec", data, "r1")
+    out = tmp_path / "out"
+    result = risknet("export", str(data), "--run", "r2", "--format", "ssam", "--out", str(out),
+                     check=False)  # fmt: skip
+    assert result.returncode == 2 and "no run 'r2' (runs: r1)" in result.stderr
+    result = risknet("export", str(tmp_path / "rec"), "--run", "r1", "--format", "ind",
+                     "--out", str(out), check=False)  # fmt: skip
+    assert result.returncode == 2 and "no runs.parquet" in result.stderr
+    assert not out.exists()
+
+
+def test_a_replayed_highd_run_exports_back_to_highd(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=5, count=2))
+    data = tmp_path / "data"
+    _replay_here(tmp_path / "rec", data, "r1")
+    risknet("export", str(data), "--run", "r1", "--format", "highd", "--out", str(tmp_path / "x"))
+    again = pd.read_csv(tmp_path / "x" / "data" / "01_tracks.csv").sort_values(["frame", "id"])
+    original = pd.read_csv(tmp_path / "rec" / "data" / "01_tracks.csv").sort_values(["frame", "id"])
+    # the same dhw (same corner to same corner) and speeds, frame by frame
+    assert again["dhw"].to_numpy() == pytest.approx(original["dhw"].to_numpy())
+    assert again["xVelocity"].to_numpy() == pytest.approx(original["xVelocity"].to_numpy())
