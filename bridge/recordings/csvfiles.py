@@ -121,7 +121,7 @@ def read_table(
 def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
     column = table[name]
     values = pd.to_numeric(column, errors="coerce").to_numpy(dtype=np.float64)
-    bad = np.isnan(values)
+    bad = ~np.isfinite(values)  # "inf" parses as a number, but no road user is there
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raw = column.iloc[row]
@@ -129,7 +129,9 @@ def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
             raise RecordingError(
                 f"{path}, line {row + 2}: column {name!r} is empty (a truncated row?)"
             )
-        raise RecordingError(f"{path}, line {row + 2}: column {name!r} is not a number: {raw!r}")
+        raise RecordingError(
+            f"{path}, line {row + 2}: column {name!r} is not a finite number: {str(raw)!r}"
+        )
     return values
 
 

@@ -102,7 +102,11 @@ BAD_INPUTS = {
     ),
     "not a number": (
         lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,one,"),
-        "01_tracks.csv, line 2: column 'id' is not a number: 'one'",
+        "01_tracks.csv, line 2: column 'id' is not a finite number: 'one'",
+    ),
+    "infinite": (
+        lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,inf,"),
+        "01_tracks.csv, line 2: column 'id' is not a finite number: 'inf'",
     ),
     "truncated row": (
         lambda d: (d / "data" / "01_tracks.csv").write_text(
@@ -137,6 +141,7 @@ def test_bad_recordings_are_refused_in_one_line_and_nothing_is_written(tmp_path,
         (["--format", "nope"], "invalid choice: 'nope'"),
         (["--format", "highd", "--recording", "3"], "no recording 3 (it holds 01)"),
         (["--format", "highd", "--step-length", "0.03"], "not a whole number of frames"),
+        (["--format", "highd", "--from", "100"], "no frame between --from 100"),
     ],
 )
 def test_unknown_format_recording_or_step_is_refused(tmp_path, args, message):
