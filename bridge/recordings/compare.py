@@ -39,7 +39,13 @@ def _stats(diff: np.ndarray) -> dict:
         "median_abs": float(np.median(a)),
         "p95_abs": float(np.quantile(a, 0.95)),
         "max_abs": float(a.max()),
-    }  # noqa: E501
+    }
+
+
+def _row_of(keys: np.ndarray, order: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """The row whose key is ``wanted`` (``order`` sorts ``keys``); check equality after."""
+    pos = np.clip(np.searchsorted(keys[order], wanted), 0, max(keys.size - 1, 0))
+    return order[pos]
 
 
 def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -> dict:
@@ -53,24 +59,17 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
     pairs = pairs[np.isfinite(pairs["thw"].to_numpy(dtype=np.float64))]
     width = int(rec.track.max(initial=0)) + 1
     rec_key = rec.frame * width + rec.track
-    leader = np.where(rec.leader is None, -1, rec.leader)
+    leader = rec.leader if rec.leader is not None else np.full(rec.rows, -1, dtype=np.int64)
     ego = pairs["ego_id"].astype(str).astype(np.int64).to_numpy()
     other = pairs["other_id"].astype(str).astype(np.int64).to_numpy()
     key = pairs["step"].to_numpy(dtype=np.int64) * width + ego
     order = np.argsort(rec_key)
-    pos = np.clip(np.searchsorted(rec_key[order], key), 0, max(rec_key.size - 1, 0))
-    row = order[pos]
+    row = _row_of(rec_key, order, key)
     follows = (rec_key[row] == key) & (leader[row] == other)
     row = row[follows]
     ours_thw = pairs["thw"].to_numpy(dtype=np.float64)[follows]
     ours_ttc = pairs["ttc"].to_numpy(dtype=np.float64)[follows]
-    lead_row = order[
-        np.clip(
-            np.searchsorted(rec_key[order], rec.frame[row] * width + leader[row]),
-            0,
-            rec_key.size - 1,
-        )
-    ]  # noqa: E501
+    lead_row = _row_of(rec_key, order, rec.frame[row] * width + leader[row])
     length_f, length_l = rec.length[row], rec.length[lead_row]
     direction = own["drivingDirection"][row]
     reference = np.where(direction == 1, length_l, length_f)
