@@ -131,6 +131,19 @@ def build(
     )
 
 
+def build_network(
+    family: str, params: Mapping[str, object] | None, cache_dir: str | os.PathLike | None = None
+) -> tuple[Path, str]:
+    """``(net file, net hash)`` of a family with ``params``: the network alone, from the
+    cache or built now (a viewer of a stored run needs the road, not the demand)."""
+    fam = get_family(family)
+    p = resolve_params(family, params)
+    net_params = {s.name: p[s.name] for s in fam.params if s.affects_network}
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    net, h, _ = ensure_net(family, net_params, fam.network(p), cache)
+    return net.resolve(), h
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")

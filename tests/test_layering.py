@@ -171,7 +171,9 @@ def test_only_the_command_line_parses_arguments_prints_with_rich_or_is_imported_
 # The parts of bridge and what each may import (at run time, at any depth).
 BRIDGE_LAYERS = {
     "bridge.cli": {"bridge.benchmarks", "bridge.campaign", "bridge.sim", "bridge.events",
-                   "bridge.live", "bridge.store", "bridge.report"},
+                   "bridge.live", "bridge.store", "bridge.report", "bridge.dashboard"},
+    # the browser view: reads runs from live (Zenoh) and store (Parquet), the road from sim
+    "bridge.dashboard": {"bridge.sim", "bridge.live", "bridge.store"},
     "bridge.report": {"bridge.campaign", "bridge.events", "bridge.store"},
     "bridge.benchmarks": {"bridge.campaign", "bridge.sim", "bridge.events", "bridge.live",
                           "bridge.store"},

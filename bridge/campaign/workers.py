@@ -48,9 +48,10 @@ def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> di
         if task.zenoh is not None:
             from bridge.live.bus import open_bus
             from bridge.live.sink import zenoh_sink_factory
+            from bridge.sim.network import network_sink_factory
 
             bus = open_bus(task.zenoh)
-            sinks = (zenoh_sink_factory(bus, task.zenoh),)
+            sinks = (network_sink_factory(bus), zenoh_sink_factory(bus, task.zenoh))
         on_step = None
         if report is not None:
 

@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("riskmap", help="the forecast risk map of one ego at one moment of a run")
     riskmap.add_riskmap_arguments(p)
     p.set_defaults(func=_command("riskmap", "cmd_riskmap"))
+
+    from bridge.cli import dashboard  # argument definitions only: light to import
+
+    p = sub.add_parser("dashboard", help="the live risk map in a browser, or a stored run")
+    dashboard.add_dashboard_arguments(p)
+    p.set_defaults(func=_command("dashboard", "cmd_dashboard"))
     return parser
 
 

@@ -193,8 +193,12 @@ def _open_live(args: argparse.Namespace):
 
 def _live_sink_factories(bus, options, created) -> tuple:
     from bridge.live.sink import zenoh_sink_factory
+    from bridge.sim.network import network_sink_factory
 
-    return () if bus is None else (zenoh_sink_factory(bus, options, created),)
+    if bus is None:
+        return ()
+    # the network queryable first: it answers before the run's liveliness token appears
+    return (network_sink_factory(bus), zenoh_sink_factory(bus, options, created))
 
 
 def _print_live_start(console, bus, run_ids) -> None:

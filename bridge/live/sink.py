@@ -278,13 +278,16 @@ class ZenohSink:
 
     def _publish_step(self, step: _Step) -> None:
         frame = step.scores.frame
+        # One decision per step, not per topic: a subscriber gets a step's tables
+        # together or not at all (a viewer joining agents and pairs needs both).
+        within_budget = self._within_budget()
         for topic in TABLE_TOPICS:
             if topic == "forecast" and step.forecast is None:
                 continue
             if not self._matching.get(topic, True):
                 self.skipped[topic] += 1
                 continue
-            if not self._within_budget():
+            if not within_budget:
                 self.over_budget[topic] += 1
                 continue
             t0 = wallclock.thread_time()

@@ -1,0 +1,232 @@
+"""The dashboard's Zenoh side: every run publishing under ``risknet/``, as it goes.
+
+Zenoh's threads only copy a sample's bytes into a small per-run buffer and
+return (nothing is decoded there): the newest few steps of each table, the
+status, the alerts and the liveliness. A step becomes *complete* when both
+its ``agents`` and its ``pairs`` tables are in (a run's sink publishes a
+step's tables together or not at all); the server takes complete steps from
+:meth:`LiveWatcher.complete_since` and decodes them on its own thread. What
+nobody takes in time is overwritten, so a slow page costs neither Zenoh nor
+the run anything.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import threading
+import time as wallclock
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bridge.live.bus import check_endpoints, one_line, zenoh_config
+from bridge.live.network import query_network
+from bridge.live.options import ZenohConfigError, default_endpoint
+from bridge.live.subscriber import parse_key
+
+#: steps of each table kept while waiting for the step's other table
+PENDING_STEPS = 8
+#: complete steps kept for the server to take (it normally takes each at once)
+COMPLETE_STEPS = 32
+TABLES = ("agents", "pairs")
+
+
+@dataclass
+class CompleteStep:
+    seq: int  # counts the run's complete steps, from 1
+    step: int
+    time: float
+    agents: bytes
+    pairs: bytes
+    received_at: float
+
+
+@dataclass
+class RunFeed:
+    run_id: str
+    alive: bool | None = None
+    status: dict | None = None
+    pending: dict[int, dict[str, bytes]] = field(default_factory=dict)
+    complete: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=COMPLETE_STEPS)
+    )
+    completed: int = 0
+    alerts: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+    alerts_seen: int = 0
+    first_seen: float = field(default_factory=wallclock.time)
+
+    def summary(self) -> dict:
+        s = self.status or {}
+        return {
+            "run_id": self.run_id,
+            "scenario": s.get("scenario", ""),
+            "alive": self.alive,
+            "status": s.get("status", "running" if self.alive else "unknown"),
+            "final": bool(s.get("final")),
+            "step": s.get("step"),
+            "time": s.get("time"),
+            "agents": s.get("agents"),
+            "pairs": s.get("pairs"),
+            "steps_received": self.completed,
+        }
+
+
+class LiveWatcher:
+    """Follows the runs on Zenoh (module docstring); ``notify()`` is called, from Zenoh's
+    threads, whenever something arrived (it must return at once)."""
+
+    def __init__(
+        self,
+        *,
+        connect: Sequence[str] | None = None,
+        listen: Sequence[str] = (),
+        config_file: str | Path | None = None,
+        notify: Callable[[], None] = lambda: None,
+    ) -> None:
+        import zenoh
+
+        if connect is None:
+            connect = () if (listen or config_file) else (default_endpoint(),)
+        check_endpoints("--connect", connect)
+        check_endpoints("--listen", listen)
+        self.connect, self.listen = list(connect), list(listen)
+        self.config_file = None if config_file is None else str(config_file)
+        try:
+            self.session = zenoh.open(
+                zenoh_config(connect=connect, listen=listen, config_file=config_file)
+            )
+        except ZenohConfigError:
+            raise
+        except Exception as exc:
+            raise ZenohConfigError(f"zenoh: cannot open a session ({one_line(exc)})") from None
+        self.notify = notify
+        self._lock = threading.Lock()
+        self._runs: dict[str, RunFeed] = {}
+        self.received = collections.Counter()
+        self._entities = [
+            self.session.declare_subscriber(f"risknet/*/{topic}", self._on_table)
+            for topic in TABLES
+        ]
+        self._entities.append(self.session.declare_subscriber("risknet/*/status", self._on_json))
+        self._entities.append(self.session.declare_subscriber("risknet/*/alerts", self._on_json))
+        self._entities.append(
+            self.session.liveliness().declare_subscriber(
+                "risknet/*/alive", self._on_alive, history=True
+            )
+        )
+
+    # -- Zenoh's threads: copy, store, return ---------------------------------------
+    def _feed(self, run_id: str) -> RunFeed:
+        feed = self._runs.get(run_id)
+        if feed is None:
+            feed = self._runs[run_id] = RunFeed(run_id)
+        return feed
+
+    def _on_table(self, sample) -> None:
+        run_id, topic = parse_key(str(sample.key_expr))
+        try:
+            attachment = json.loads(sample.attachment.to_bytes())
+            step, sim_time = int(attachment["step"]), float(attachment["time"])
+        except Exception:  # not a risknet table message
+            return
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self.received[topic] += 1
+            feed = self._feed(run_id)
+            tables = feed.pending.setdefault(step, {})
+            tables[topic] = payload
+            if all(t in tables for t in TABLES):
+                del feed.pending[step]
+                feed.completed += 1
+                feed.complete.append(
+                    CompleteStep(feed.completed, step, sim_time, tables["agents"],
+                                 tables["pairs"], wallclock.time())
+                )  # fmt: skip
+            while len(feed.pending) > PENDING_STEPS:
+                del feed.pending[min(feed.pending)]
+        self.notify()
+
+    def _on_json(self, sample) -> None:
+        run_id, topic = parse_key(str(sample.key_expr))
+        try:
+            data = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._lock:
+            self.received[topic] += 1
+            feed = self._feed(run_id)
+            if topic == "status":
+                feed.status = data
+                if feed.alive is None:
+                    feed.alive = not data.get("final")
+            else:
+                feed.alerts_seen += 1
+                feed.alerts.append((feed.alerts_seen, data))
+        self.notify()
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        run_id, _ = parse_key(str(sample.key_expr))
+        with self._lock:
+            self._feed(run_id).alive = sample.kind == zenoh.SampleKind.PUT
+        self.notify()
+
+    # -- the server's thread ---------------------------------------------------------
+    def runs(self) -> list[dict]:
+        with self._lock:
+            return [self._runs[r].summary() for r in sorted(self._runs)]
+
+    def knows(self, run_id: str) -> bool:
+        with self._lock:
+            return run_id in self._runs
+
+    def complete_since(self, run_id: str, seq: int) -> list[CompleteStep]:
+        """The run's complete steps after ``seq`` that are still held, oldest first."""
+        with self._lock:
+            feed = self._runs.get(run_id)
+            if feed is None:
+                return []
+            return [c for c in feed.complete if c.seq > seq]
+
+    def alerts_since(self, run_id: str, seq: int) -> tuple[list[dict], int]:
+        with self._lock:
+            feed = self._runs.get(run_id)
+            if feed is None:
+                return [], seq
+            return [a for n, a in feed.alerts if n > seq], feed.alerts_seen
+
+    def connection(self) -> dict:
+        """Whether any Zenoh peer or router is reached, and a sentence for the page."""
+        info = self.session.info
+        reached = bool(list(info.routers_zid()) or list(info.peers_zid()))
+        where = [*self.connect, *(f"listening on {ep}" for ep in self.listen)]
+        where_text = ", ".join(where) or f"config {self.config_file}"
+        if reached:
+            message = f"zenoh: connected ({where_text})"
+        elif self.connect:
+            message = (
+                f"zenoh: cannot reach {', '.join(self.connect)}; is a run or router there? "
+                "(retrying)"
+            )
+        elif self._runs:
+            message = f"zenoh: {where_text}; no run is connected now"
+        else:
+            message = f"zenoh: {where_text}; no run has connected yet"
+        return {"reached": reached, "endpoints": where, "message": message}
+
+    def network(self, run_id: str, timeout: float = 3.0) -> dict:
+        """The run's lane and junction shapes (blocking: call it off the event loop)."""
+        return query_network(self.session, run_id, timeout)
+
+    def close(self) -> None:
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        try:
+            self.session.close()
+        except Exception:
+            pass

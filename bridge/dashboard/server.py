@@ -1,0 +1,393 @@
+"""The dashboard's web server (aiohttp): the page, its JSON API and the live websocket.
+
+Routes (all JSON but the page and its files; docs/dashboard.md has the messages):
+
+- ``GET /`` and ``/static/...``: the page, shipped in the package (no CDN);
+- ``GET /api/info``: the mode, the runs (live: every run seen on Zenoh) and
+  the state of the Zenoh connection, with a sentence for the page;
+- ``GET /api/network?run=R``: the run's lane and junction shapes;
+- ``GET /api/frame?run=R&step=K&measure=M&top=N``: one step (``--data``);
+- ``GET /api/pair?run=R&ego=A&other=B[&step=K]``: one pair's measures over
+  the last 30 s (of the live run, or up to step K of the stored one);
+- ``GET /api/stats``: frames sent and dropped per page (for the benchmark);
+- ``GET /ws``: live frames, pushed.
+
+Flow control: a page acknowledges each frame once it has drawn it, and the
+server sends the next one only then, always the newest step; the steps in
+between are dropped (counted). So a slow or paused browser holds at most one
+frame in flight; the Zenoh side never waits (``bridge.dashboard.live``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow as pa
+from aiohttp import WSCloseCode, WSMsgType, web
+
+from bridge.dashboard.frames import (
+    MeasureInfo,
+    frame_message,
+    measure_infos,
+    pair_series,
+)
+from bridge.dashboard.live import LiveWatcher
+from bridge.dashboard.stored import StoredRun
+from bridge.live.codec import decode_ipc
+
+STATIC_DIR = Path(__file__).with_name("static")
+PAIR_WINDOW_S = 30.0  # [s] of simulated time in the pair plot
+HISTORY_SPACING_S = 0.1  # [s] the pair plot's resolution (kept steps at least this apart)
+MAX_TOP = 200
+TICK_S = 0.5  # the run list and the connection state are refreshed this often
+
+
+def _dumps(message: dict) -> str:
+    return json.dumps(message, separators=(",", ":"), allow_nan=False)
+
+
+@dataclass
+class _Latest:
+    step: int
+    time: float
+    seq: int
+    agents: pa.Table
+    pairs: pa.Table
+    measures: dict[str, MeasureInfo]
+
+
+class LiveHub:
+    """Decodes the complete steps of the runs that pages watch, keeps 30 s of each
+    watched run's pairs for the pair plot, and composes frames (cached per step)."""
+
+    def __init__(self, watcher: LiveWatcher) -> None:
+        self.watcher = watcher
+        self._seq: dict[str, int] = {}
+        self.latest: dict[str, _Latest] = {}
+        self.history: dict[str, collections.deque] = {}
+        self._frames: dict[tuple, str] = {}
+
+    def take(self, run_id: str) -> _Latest | None:
+        """Decode what arrived for ``run_id`` since the last call; the newest step."""
+        for item in self.watcher.complete_since(run_id, self._seq.get(run_id, 0)):
+            self._seq[run_id] = item.seq
+            pairs = decode_ipc(item.pairs)
+            history = self.history.setdefault(run_id, collections.deque())
+            if not history or item.time - history[-1][0] >= HISTORY_SPACING_S - 1e-9:
+                history.append((item.time, pairs))
+            while history and history[0][0] < item.time - PAIR_WINDOW_S:
+                history.popleft()
+            self.latest[run_id] = _Latest(
+                item.step, item.time, item.seq, decode_ipc(item.agents), pairs,
+                measure_infos(pairs.schema),
+            )  # fmt: skip
+        return self.latest.get(run_id)
+
+    def frame_text(self, run_id: str, measure: str, top: int) -> tuple[_Latest, str] | None:
+        latest = self.take(run_id)
+        if latest is None:
+            return None
+        cache_key = (run_id, latest.step, measure, top)
+        text = self._frames.get(cache_key)
+        if text is None:
+            if len(self._frames) > 64:
+                self._frames.clear()
+            message = frame_message(
+                run_id, latest.agents, latest.pairs, measure, top, latest.measures
+            )
+            text = self._frames[cache_key] = _dumps(message)
+        return latest, text
+
+    def pair(self, run_id: str, ego: str, other: str) -> dict:
+        self.take(run_id)
+        tables = [t for _, t in self.history.get(run_id, ())]
+        latest = self.latest.get(run_id)
+        columns = sorted(latest.measures) if latest else []
+        return pair_series(tables, ego, other, columns)
+
+
+@dataclass
+class _Page:
+    """One open page on the websocket."""
+
+    ws: web.WebSocketResponse
+    run: str | None = None
+    measure: str = "field"
+    top: int = 10
+    paused: bool = False
+    in_flight: bool = False
+    sent_step: int | None = None
+    sent_seq: int = 0
+    sent: int = 0
+    dropped: int = 0
+    alert_seq: int = 0
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+class Dashboard:
+    """The web application over a live :class:`LiveWatcher` or a :class:`StoredRun`."""
+
+    def __init__(self, stored: StoredRun | None = None) -> None:
+        # live mode: the watcher is attached once the HTTP port is bound (serve)
+        self.stored = stored
+        self.watcher: LiveWatcher | None = None
+        self.hub: LiveHub | None = None
+        self.pages: list[_Page] = []
+        self._networks: dict[str, dict] = {}
+        self._finished: list[dict] = []  # figures of pages that closed
+        self.app = web.Application()
+        self.app.add_routes(
+            [
+                web.get("/", self._index),
+                web.static("/static", STATIC_DIR, show_index=False),
+                web.get("/api/info", self._info),
+                web.get("/api/network", self._network),
+                web.get("/api/frame", self._frame),
+                web.get("/api/pair", self._pair),
+                web.get("/api/stats", self._stats),
+                web.get("/ws", self._websocket),
+            ]
+        )
+
+    def attach(self, watcher: LiveWatcher) -> None:
+        self.watcher, self.hub = watcher, LiveHub(watcher)
+
+    # -- plain requests -------------------------------------------------------------
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC_DIR / "index.html")
+
+    async def _info(self, request: web.Request) -> web.Response:
+        return web.json_response(self.info(), dumps=_dumps)
+
+    def info(self) -> dict:
+        if self.stored is not None:
+            return {"mode": "data", "runs": [self.stored.info()], "connection": None}
+        if self.watcher is None:
+            return {"mode": "live", "runs": [], "connection": None}
+        return {
+            "mode": "live",
+            "runs": self.watcher.runs(),
+            "connection": self.watcher.connection(),
+        }
+
+    async def _network(self, request: web.Request) -> web.Response:
+        run_id = request.query.get("run", "")
+        shapes = self._networks.get(run_id)
+        if shapes is None:
+            loop = asyncio.get_running_loop()
+            try:
+                if self.stored is not None:
+                    if run_id != self.stored.run_id:
+                        return _error(404, f"unknown run {run_id!r}")
+                    shapes = await loop.run_in_executor(None, self.stored.network)
+                elif self.watcher is None:
+                    return _error(503, "starting")
+                else:
+                    shapes = await loop.run_in_executor(None, self.watcher.network, run_id)
+            except LookupError as exc:
+                return _error(404, str(exc))
+            self._networks[run_id] = shapes
+        return web.json_response(shapes, dumps=_dumps)
+
+    async def _frame(self, request: web.Request) -> web.Response:
+        query = request.query
+        measure, top = query.get("measure", "field"), _top(query.get("top"))
+        if self.stored is None:
+            if self.hub is None:
+                return _error(503, "starting")
+            found = self.hub.frame_text(query.get("run", ""), measure, top)
+            if found is None:
+                return _error(404, f"no step of run {query.get('run')!r} has arrived")
+            return web.Response(text=found[1], content_type="application/json")
+        stored = self.stored
+        if query.get("run", stored.run_id) != stored.run_id:
+            return _error(404, f"unknown run {query.get('run')!r}")
+        try:
+            step = int(query.get("step", stored.first_step))
+        except ValueError:
+            return _error(400, f"bad step {query.get('step')!r}")
+        step = min(max(step, stored.first_step), stored.last_step)
+        loop = asyncio.get_running_loop()
+        message = await loop.run_in_executor(None, self._stored_frame, step, measure, top)
+        return web.Response(text=_dumps(message), content_type="application/json")
+
+    def _stored_frame(self, step: int, measure: str, top: int) -> dict:
+        agents = self.stored.table_at("agents", step)
+        pairs = self.stored.table_at("pairs", step)
+        message = frame_message(self.stored.run_id, agents, pairs, measure, top)
+        if message["step"] is None:  # a step without agents
+            message["step"], message["time"] = step, step * self.stored.step_length
+        return message
+
+    async def _pair(self, request: web.Request) -> web.Response:
+        query = request.query
+        ego, other = query.get("ego", ""), query.get("other", "")
+        loop = asyncio.get_running_loop()
+        if self.stored is None:
+            if self.hub is None:
+                return _error(503, "starting")
+            message = self.hub.pair(query.get("run", ""), ego, other)
+        else:
+            try:
+                step = int(query.get("step", self.stored.last_step))
+            except ValueError:
+                return _error(400, f"bad step {query.get('step')!r}")
+            message = await loop.run_in_executor(None, self._stored_pair, ego, other, step)
+        return web.Response(text=_dumps(message), content_type="application/json")
+
+    def _stored_pair(self, ego: str, other: str, step: int) -> dict:
+        tables = self.stored.pair_tables(ego, other, step, PAIR_WINDOW_S)
+        columns = sorted(measure_infos(tables[0].schema)) if tables else []
+        return pair_series(tables, ego, other, columns)
+
+    async def _stats(self, request: web.Request) -> web.Response:
+        pages = [{"run": p.run, "sent": p.sent, "dropped": p.dropped} for p in self.pages]
+        return web.json_response({"pages": pages, "closed": self._finished}, dumps=_dumps)
+
+    # -- the live websocket ------------------------------------------------------------
+    async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
+        # timeout: how long close() waits for a page's answer (a stopped browser gives none)
+        ws = web.WebSocketResponse(max_msg_size=1 << 20, timeout=2.0)
+        await ws.prepare(request)
+        page = _Page(ws)
+        self.pages.append(page)
+        sender = asyncio.create_task(self._send_loop(page))
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    self._on_page_message(page, msg.data)
+        finally:
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sender
+            self.pages.remove(page)
+            self._finished.append({"run": page.run, "sent": page.sent, "dropped": page.dropped})
+        return ws
+
+    def _on_page_message(self, page: _Page, text: str) -> None:
+        try:
+            message = json.loads(text)
+        except ValueError:
+            return
+        kind = message.get("type")
+        if kind == "ack":
+            page.in_flight = False
+        elif kind == "watch":
+            if message.get("run") != page.run:
+                page.sent_step, page.sent_seq, page.alert_seq = None, 0, 0
+            page.run = message.get("run") or None
+            page.measure = str(message.get("measure") or "field")
+            page.top = _top(message.get("top"))
+            page.paused = bool(message.get("paused"))
+            page.in_flight = False
+        page.wake.set()
+
+    async def close_pages(self) -> None:
+        """Close every page's websocket (the server stops: pages stop waiting)."""
+        for page in list(self.pages):
+            with contextlib.suppress(Exception):
+                await page.ws.close(code=WSCloseCode.GOING_AWAY, message=b"dashboard stopped")
+
+    def wake_all(self) -> None:
+        for page in self.pages:
+            page.wake.set()
+
+    async def _send_loop(self, page: _Page) -> None:
+        await page.ws.send_str(_dumps({"type": "runs", **self.info()}))
+        while not page.ws.closed:
+            await page.wake.wait()
+            page.wake.clear()
+            if page.run is None or self.hub is None:
+                continue
+            alerts, page.alert_seq = self.watcher.alerts_since(page.run, page.alert_seq)
+            if alerts:
+                await page.ws.send_str(_dumps({"type": "alerts", "alerts": alerts[-50:]}))
+            if page.in_flight or page.paused:
+                continue
+            found = self.hub.frame_text(page.run, page.measure, page.top)
+            if found is None or found[0].step == page.sent_step:
+                continue
+            latest, text = found
+            if page.sent_seq:
+                page.dropped += max(0, latest.seq - page.sent_seq - 1)
+            page.in_flight, page.sent_step, page.sent_seq = True, latest.step, latest.seq
+            page.sent += 1
+            await page.ws.send_str(text)
+
+    async def tick(self, stop: asyncio.Event) -> None:
+        """Send the run list and the connection state to every page, every TICK_S."""
+        while not stop.is_set():
+            if self.watcher is not None and self.pages:
+                text = _dumps({"type": "runs", **self.info()})
+                for page in list(self.pages):
+                    with contextlib.suppress(Exception):
+                        await page.ws.send_str(text)
+                self.wake_all()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), TICK_S)
+
+
+def _top(text) -> int:
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        return 10
+    return min(max(value, 0), MAX_TOP)
+
+
+def _error(status: int, message: str) -> web.Response:
+    return web.json_response({"error": message}, status=status)
+
+
+class PortInUse(OSError):
+    """The HTTP address cannot be bound."""
+
+
+async def serve(
+    dashboard: Dashboard,
+    host: str,
+    port: int,
+    *,
+    open_watcher=None,
+    on_ready=None,
+    stop: asyncio.Event | None = None,
+) -> None:
+    """Bind ``host:port`` (:class:`PortInUse` if that fails) before anything else, then
+    attach ``open_watcher(notify)`` (live mode) and serve until ``stop`` is set.
+    ``on_ready(host, port)`` is called once the page can be loaded."""
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    runner = web.AppRunner(
+        dashboard.app, access_log=None, handle_signals=False, shutdown_timeout=2.0
+    )
+    await runner.setup()
+    try:
+        await web.TCPSite(runner, host, port).start()
+    except OSError as exc:
+        await runner.cleanup()
+        raise PortInUse(f"--http {host}:{port}: cannot listen there ({exc.strerror})") from None
+
+    def notify() -> None:  # from Zenoh's threads: hand over to the loop and return
+        with contextlib.suppress(RuntimeError):  # the loop has closed
+            loop.call_soon_threadsafe(dashboard.wake_all)
+
+    ticker = None
+    try:
+        if open_watcher is not None:
+            dashboard.attach(await loop.run_in_executor(None, open_watcher, notify))
+        if on_ready is not None:
+            on_ready(host, runner.addresses[0][1])
+        ticker = asyncio.create_task(dashboard.tick(stop))
+        await stop.wait()
+    finally:
+        if ticker is not None:
+            ticker.cancel()
+        await dashboard.close_pages()
+        await runner.cleanup()
+        if dashboard.watcher is not None:
+            dashboard.watcher.close()

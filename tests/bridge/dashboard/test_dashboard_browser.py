@@ -1,0 +1,191 @@
+"""``risknet dashboard`` in a real headless Chromium: a live run over loopback Zenoh,
+the same run from Parquet with the time slider, and what the page says when Zenoh
+cannot be reached. Screenshots go to ``test-artifacts/`` (git-ignored)."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pytest
+
+from bridge.benchmarks.browser import Chromium, chromium_binary
+from bridge.sim.network import net_shapes
+from tests.helpers import read_table
+
+pytestmark = [
+    pytest.mark.sumo,
+    pytest.mark.skipif(chromium_binary() is None, reason="needs chromium (apt-get install chromium)"),
+]
+
+ROOT = Path(__file__).resolve().parents[3]
+ARTIFACTS = ROOT / "test-artifacts"
+RUN_ID = "dash-live"
+STATUS = "document.getElementById('status').dataset"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class DashboardProcess:
+    """``risknet dashboard ARGS --http 127.0.0.1:0`` in another process; its URL is read
+    from the line it prints once the page can be loaded."""
+
+    def __init__(self, *args) -> None:
+        command = [sys.executable, "-m", "bridge.cli", "dashboard", *map(str, args)]
+        command += ["--http", "127.0.0.1:0"]
+        self.proc = subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        line = self.proc.stdout.readline()
+        if "http://" not in line:
+            self.proc.kill()
+            raise AssertionError(f"dashboard did not start: {line}{self.proc.stderr.read()}")
+        self.url = line.split()[2]
+
+    def stop(self) -> str:
+        self.proc.terminate()
+        _, err = self.proc.communicate(timeout=30)
+        assert self.proc.returncode == 0, err
+        return err
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with Chromium(width=1280, height=800) as chromium:
+        yield chromium
+
+
+@pytest.fixture(scope="module")
+def live(browser, tmp_path_factory):
+    """The dashboard listening, the page open on it, then a run connecting and publishing;
+    returns what the page showed and the run's dataset."""
+    out = tmp_path_factory.mktemp("dash") / "data"
+    zenoh_ep = f"tcp/127.0.0.1:{free_port()}"
+    dash = DashboardProcess("--listen", zenoh_ep)
+    try:
+        browser.navigate(f"{dash.url}?run={RUN_ID}")
+        run = subprocess.run(
+            [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "6",
+             "--out", out, "--run-id", RUN_ID, "--no-progress", "--connect", zenoh_ep,
+             "--require-zenoh", "--zenoh-budget", "1"],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        # The run is over: its last published step is the page's for good.
+        browser.wait_for(f"{STATUS}.run === '{RUN_ID}' && Number({STATUS}.step) > 0", 60)
+        browser.wait_for("window.__risknet.state.network !== null", 30)
+        shown = browser.evaluate(f"Object.assign({{}}, {STATUS})")
+        network = browser.evaluate("window.__risknet.state.network")
+        browser.screenshot(ARTIFACTS / "dashboard-live.png")
+        yield {"dash": dash, "out": out, "shown": shown, "network": network}
+    finally:
+        if dash.proc.poll() is None:
+            dash.stop()
+
+
+def agents_at(out, step: int) -> int:
+    agents = read_table(out, "agents")
+    return agents.filter(pc.equal(agents.column("step"), step)).num_rows
+
+
+def pairs_at(out, step: int) -> int:
+    pairs = read_table(out, "pairs")
+    return pairs.filter(pc.equal(pairs.column("step"), step)).num_rows
+
+
+def check_png(data: bytes) -> None:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    import io
+
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(io.BytesIO(data), format="png")
+    # the map has the road, the boxes and the lines: far more than a blank canvas
+    assert len(np.unique(pixels.reshape(-1, pixels.shape[-1]), axis=0)) > 50
+
+
+def test_live_page_shows_the_run_as_parquet_has_it(live, browser):
+    shown, out = live["shown"], live["out"]
+    step = int(shown["step"])
+    assert shown["run"] == RUN_ID
+    assert int(shown["agents"]) == agents_at(out, step) > 0
+    assert int(shown["pairs"]) == pairs_at(out, step)
+    # the road came from the run's `network` query: the net it loaded, shape for shape
+    import sumo_scenarios
+
+    net_file, _ = sumo_scenarios.build_network("highway", {})
+    expected = net_shapes(net_file)
+    assert [lane["shape"] for lane in live["network"]["lanes"]] == [
+        lane["shape"] for lane in expected["lanes"]
+    ]
+    check_png((ARTIFACTS / "dashboard-live.png").read_bytes())
+
+
+def test_live_pair_plot_matches_parquet(live, browser):
+    """Clicking the riskiest pair plots its measures; the values are the run's own."""
+    browser.evaluate("document.querySelector('#pairs li').click()")
+    series = browser.wait_for(
+        "window.__risknet.state.series && window.__risknet.state.series.time.length > 0 "
+        "&& window.__risknet.state.series",
+        30,
+    )
+    pairs = read_table(live["out"], "pairs").to_pandas()
+    mine = pairs[(pairs.ego_id == series["ego"]) & (pairs.other_id == series["other"])]
+    by_time = dict(zip(mine.time.round(3), mine.field, strict=True))
+    assert len(series["time"]) >= 5
+    for t, value in zip(series["time"], series["series"]["field"], strict=True):
+        assert value == pytest.approx(by_time[t], rel=1e-5)
+
+
+def test_live_page_says_when_a_run_is_not_there(live, browser):
+    browser.navigate(f"{live['dash'].url}?run=no-such-run")
+    text = browser.wait_for(
+        "document.getElementById('message').textContent.includes('no-such-run') "
+        "&& document.getElementById('message').textContent",
+        30,
+    )
+    assert "not publishing here" in text
+
+
+def test_data_mode_slider_shows_the_stored_steps(live, browser):
+    out = live["out"]
+    dash = DashboardProcess("--data", out, "--run", RUN_ID)
+    try:
+        browser.navigate(f"{dash.url}?step=20")
+        browser.wait_for(f"{STATUS}.step === '20'", 30)
+        assert int(browser.evaluate(f"{STATUS}.agents")) == agents_at(out, 20) > 0
+        assert int(browser.evaluate(f"{STATUS}.pairs")) == pairs_at(out, 20)
+        # the slider, as a person moves it
+        browser.evaluate(
+            "(() => { const s = document.getElementById('slider'); s.value = 45; "
+            "s.dispatchEvent(new Event('input')); })()"
+        )
+        browser.wait_for(f"{STATUS}.step === '45'", 30)
+        assert int(browser.evaluate(f"{STATUS}.agents")) == agents_at(out, 45)
+        assert browser.evaluate("document.getElementById('timeline').hidden") is False
+        check_png(browser.screenshot(ARTIFACTS / "dashboard-data.png"))
+    finally:
+        dash.stop()
+
+
+def test_unreachable_endpoint_is_said_in_the_page(browser):
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    dash = DashboardProcess("--connect", nowhere)
+    try:
+        browser.navigate(dash.url)
+        text = browser.wait_for(
+            "document.getElementById('message').textContent.includes('cannot reach') "
+            "&& document.getElementById('message').textContent",
+            30,
+        )
+        assert nowhere in text
+    finally:
+        dash.stop()
