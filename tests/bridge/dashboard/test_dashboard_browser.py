@@ -19,7 +19,7 @@ from tests.helpers import read_table
 
 pytestmark = [
     pytest.mark.sumo,
-    pytest.mark.skipif(chromium_binary() is None, reason="needs chromium (apt-get install chromium)"),
+    pytest.mark.skipif(chromium_binary() is None, reason="needs chromium (apt-get install)"),
 ]
 
 ROOT = Path(__file__).resolve().parents[3]
