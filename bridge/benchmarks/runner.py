@@ -19,7 +19,9 @@ alternating, because these machines are shared and noisy):
 - ``campaign``: 4-run campaign wall time with 1 worker over 2 workers;
 - ``predict``: trajectory-predictor inference for a 200-agent step;
 - ``forecast``: runs with risk forecasting (learned, cv) against bare stepping on
-  the ~380-vehicle highway, and one forecast step of 1,000 agents.
+  the ~380-vehicle highway, and one forecast step of 1,000 agents;
+- ``dashboard``: the ~380-vehicle highway drawn in headless Chromium (updates/s),
+  and the run's speed with the browser stopped over with it drawing.
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -33,7 +35,7 @@ import traceback
 from collections.abc import Callable
 from datetime import UTC, datetime
 
-SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast")
+SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "dashboard")
 
 # Keys every full report carries (the performance issue's contract).
 REQUIRED_KEYS = (
@@ -138,6 +140,12 @@ def _forecast(quick: bool) -> dict:
     }
 
 
+def _dashboard(quick: bool) -> dict:
+    from bridge.benchmarks.dashboard import dashboard_rates
+
+    return dashboard_rates(duration=10.0 if quick else 40.0, repeats=1 if quick else 3)
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -146,6 +154,7 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "campaign": _campaign,
     "predict": _predict,
     "forecast": _forecast,
+    "dashboard": _dashboard,
 }
 
 
@@ -186,6 +195,8 @@ TARGETS = (
     ("forecast_learned_ratio_vs_bare", ">=", 0.5),
     ("forecast_cv_ratio_vs_bare", ">=", 0.75),
     ("forecast_step_ms_1000_agents", "<=", 150.0),
+    ("dashboard_updates_per_s", ">=", 10.0),
+    ("dashboard_paused_browser_ratio", ">=", 0.95),
 )
 
 

@@ -11,7 +11,7 @@ const S = {
   paused: false, view: null, follow: false, agent: null, pair: null, series: null,
   frames: 0, ws: null, alerts: [], seekWanted: null, seekBusy: false,
 };
-// for tests and the benchmark: [performance.now(), step] of the latest draws
+// for tests and the benchmark: [performance.now(), step, agents] of the latest draws
 window.__risknet = { draws: [], state: S };
 
 // -- colours: safe (green) to danger (red) in the measure's own direction ----------
@@ -160,7 +160,7 @@ function render() {
   redraw();
   S.frames += 1;
   const d = window.__risknet.draws;
-  d.push([performance.now(), f.step]);
+  d.push([performance.now(), f.step, f.agents.id.length]);
   if (d.length > 5000) d.splice(0, d.length - 5000);
   updateStatus(f);
   updatePanels(f);
@@ -212,10 +212,10 @@ function showRuns(runs) {
     list.appendChild(li);
   }
   if (!S.run && runs.length) {
-    const wanted = params.get("run");
-    const pick = wanted ? runs.find((r) => r.run_id === wanted) : runs.find((r) => r.alive) || runs[0];
-    if (pick) chooseRun(pick.run_id);
-    else message(`run ${wanted} is not publishing here (yet); runs seen: ${runs.length}`);
+    const pick = runs.find((r) => r.alive) || runs[0];
+    chooseRun(pick.run_id);
+  } else if (S.run && runs.length && !runs.some((r) => r.run_id === S.run)) {
+    message(`run ${S.run} is not publishing here (yet); runs seen: ${runs.length}`);
   }
 }
 function message(text, ok) { const m = $("message"); m.textContent = text || ""; m.className = ok ? "ok" : ""; }
@@ -367,6 +367,7 @@ async function start() {
     showRuns(info.runs);
   } else {
     if (info.connection) message(info.connection.message, info.connection.reached);
+    if (params.get("run")) chooseRun(params.get("run")); // asked for before it appears
     connect();
     setInterval(() => { if (S.pair && !S.paused) loadPair(); }, 1000);
   }
