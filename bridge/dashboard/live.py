@@ -178,6 +178,12 @@ class LiveWatcher:
         with self._lock:
             return [self._runs[r].summary() for r in sorted(self._runs)]
 
+    def steps_received(self, run_id: str) -> int:
+        """Complete steps (both tables) received from the run so far."""
+        with self._lock:
+            feed = self._runs.get(run_id)
+            return 0 if feed is None else feed.completed
+
     def knows(self, run_id: str) -> bool:
         with self._lock:
             return run_id in self._runs

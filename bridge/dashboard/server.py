@@ -9,7 +9,8 @@ Routes (all JSON but the page and its files; docs/dashboard.md has the messages)
 - ``GET /api/frame?run=R&step=K&measure=M&top=N``: one step (``--data``);
 - ``GET /api/pair?run=R&ego=A&other=B[&step=K]``: one pair's measures over
   the last 30 s (of the live run, or up to step K of the stored one);
-- ``GET /api/stats``: frames sent and dropped per page (for the benchmark);
+- ``GET /api/stats``: per page, the run's complete steps received, the frames
+  sent and those dropped (for the benchmark);
 - ``GET /ws``: live frames, pushed.
 
 Flow control: a page acknowledges each frame once it has drawn it, and the
@@ -124,8 +125,8 @@ class _Page:
     sent_step: int | None = None
     sent_seq: int = 0
     sent: int = 0
-    dropped: int = 0
     alert_seq: int = 0
+    runs_due: bool = False  # the run list is to be sent again
     wake: asyncio.Event = field(default_factory=asyncio.Event)
 
 
@@ -245,8 +246,14 @@ class Dashboard:
         columns = sorted(measure_infos(tables[0].schema)) if tables else []
         return pair_series(tables, ego, other, columns)
 
+    def _page_figures(self, page: _Page) -> dict:
+        """Frames sent to a page, and the run's complete steps it was not sent (dropped)."""
+        received = self.watcher.steps_received(page.run) if self.watcher and page.run else 0
+        return {"run": page.run, "received": received, "sent": page.sent,
+                "dropped": max(0, received - page.sent)}  # fmt: skip
+
     async def _stats(self, request: web.Request) -> web.Response:
-        pages = [{"run": p.run, "sent": p.sent, "dropped": p.dropped} for p in self.pages]
+        pages = [self._page_figures(p) for p in self.pages]
         return web.json_response({"pages": pages, "closed": self._finished}, dumps=_dumps)
 
     # -- the live websocket ------------------------------------------------------------
@@ -266,7 +273,7 @@ class Dashboard:
             with contextlib.suppress(asyncio.CancelledError):
                 await sender
             self.pages.remove(page)
-            self._finished.append({"run": page.run, "sent": page.sent, "dropped": page.dropped})
+            self._finished.append(self._page_figures(page))
         return ws
 
     def _on_page_message(self, page: _Page, text: str) -> None:
@@ -279,7 +286,7 @@ class Dashboard:
             page.in_flight = False
         elif kind == "watch":
             if message.get("run") != page.run:
-                page.sent_step, page.sent_seq, page.alert_seq = None, 0, 0
+                page.sent_step, page.sent_seq, page.alert_seq, page.sent = None, 0, 0, 0
             page.run = message.get("run") or None
             page.measure = str(message.get("measure") or "field")
             page.top = _top(message.get("top"))
@@ -298,10 +305,15 @@ class Dashboard:
             page.wake.set()
 
     async def _send_loop(self, page: _Page) -> None:
+        # Every send to a page happens here, so a browser that reads nothing blocks
+        # its own loop and no other page's.
         await page.ws.send_str(_dumps({"type": "runs", **self.info()}))
         while not page.ws.closed:
             await page.wake.wait()
             page.wake.clear()
+            if page.runs_due:
+                page.runs_due = False
+                await page.ws.send_str(_dumps({"type": "runs", **self.info()}))
             if page.run is None or self.hub is None:
                 continue
             alerts, page.alert_seq = self.watcher.alerts_since(page.run, page.alert_seq)
@@ -313,21 +325,16 @@ class Dashboard:
             if found is None or found[0].step == page.sent_step:
                 continue
             latest, text = found
-            if page.sent_seq:
-                page.dropped += max(0, latest.seq - page.sent_seq - 1)
             page.in_flight, page.sent_step, page.sent_seq = True, latest.step, latest.seq
             page.sent += 1
             await page.ws.send_str(text)
 
     async def tick(self, stop: asyncio.Event) -> None:
-        """Send the run list and the connection state to every page, every TICK_S."""
+        """Have the run list and the connection state sent to every page, every TICK_S."""
         while not stop.is_set():
-            if self.watcher is not None and self.pages:
-                text = _dumps({"type": "runs", **self.info()})
-                for page in list(self.pages):
-                    with contextlib.suppress(Exception):
-                        await page.ws.send_str(text)
-                self.wake_all()
+            for page in self.pages:
+                page.runs_due = True
+            self.wake_all()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), TICK_S)
 

@@ -148,11 +148,11 @@ def test_live_pair_plot_matches_parquet(live, browser):
 def test_live_page_says_when_a_run_is_not_there(live, browser):
     browser.navigate(f"{live['dash'].url}?run=no-such-run")
     text = browser.wait_for(
-        "document.getElementById('message').textContent.includes('no-such-run') "
+        "document.getElementById('message').textContent.includes('not publishing here') "
         "&& document.getElementById('message').textContent",
         30,
     )
-    assert "not publishing here" in text
+    assert "run no-such-run is not publishing here" in text
 
 
 def test_data_mode_slider_shows_the_stored_steps(live, browser):
