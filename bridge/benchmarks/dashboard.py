@@ -8,8 +8,9 @@ on it, and measures:
   the run published (the page's own clock, first to last draw);
 - ``dashboard_paused_browser_ratio``: the run's steps/s with the browser
   stopped (SIGSTOP to all its processes, the worst slow browser) over its
-  steps/s with the browser drawing; runs alternate (drawing, paused, paused,
-  drawing, ...) in fresh processes, medians, like the slow-subscriber ratio
+  steps/s with the browser drawing; and both over a run that nobody watches
+  (``..._over_nobody_ratio``). Runs rotate (drawing, paused, nobody, ...) in
+  fresh processes, medians, like the slow-subscriber ratio
   (``bridge.benchmarks.zenoh``). The dashboard drops the frames a stopped
   page cannot take (``frames_dropped_while_paused``).
 
@@ -67,12 +68,14 @@ class _Dashboard:
             self.proc.communicate()
 
 
-def _run(run_id: str, out: Path, endpoint: str, duration: float, budget: float) -> dict:
+def _run(run_id: str, out: Path, endpoint: str | None, duration: float, budget: float) -> dict:
     import pyarrow.parquet as pq
 
     command = [sys.executable, "-m", "bridge.cli", "run", "highway", *param_args(HIGHWAY_400)]
     command += ["--duration", str(duration), "--out", str(out), "--run-id", run_id]
-    command += ["--no-progress", "--connect", endpoint, "--zenoh-budget", str(budget)]
+    # endpoint None: a run that nobody watches (it listens on a free port, alone)
+    zenoh = ["--connect", endpoint] if endpoint else ["--listen", f"tcp/127.0.0.1:{_free_port()}"]
+    command += ["--no-progress", *zenoh, "--zenoh-budget", str(budget)]
     with tempfile.TemporaryFile("w+") as log:
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log)
         _, status, usage = os.wait4(proc.pid, 0)
@@ -105,10 +108,11 @@ def _draw_rate(draws: list) -> dict:
 
 def dashboard_rates(duration: float = 40.0, repeats: int = 3, budget: float = 1.0) -> dict:
     """The draw rate and the paused-browser ratio (module docstring)."""
+    cases = ["drawing", "paused", "nobody"]
     order: list[str] = []
-    for r in range(repeats):
-        order += ["drawing", "paused"] if r % 2 == 0 else ["paused", "drawing"]
-    runs: dict[str, list[dict]] = {"drawing": [], "paused": []}
+    for r in range(repeats):  # rotated, so that drift on a shared machine hits all alike
+        order += cases[r % 3 :] + cases[: r % 3]
+    runs: dict[str, list[dict]] = {case: [] for case in cases}
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with tempfile.TemporaryDirectory(prefix="risknet-bench-dash-") as tmp:
         dash = _Dashboard(endpoint)
@@ -116,6 +120,10 @@ def dashboard_rates(duration: float = 40.0, repeats: int = 3, budget: float = 1.
             with Chromium(width=1280, height=800) as browser:
                 for n, case in enumerate(order):
                     run_id = f"bench-dash-{case}-{n}"
+                    if case == "nobody":
+                        run = _run(run_id, Path(tmp) / f"data-{n}", None, duration, budget)
+                        runs[case].append(run)
+                        continue
                     browser.navigate(f"{dash.url}?run={run_id}")
                     # the page asks for the run on its websocket as soon as it is open
                     browser.wait_for("window.__risknet.state.ws.readyState === 1", 30)
@@ -145,6 +153,14 @@ def dashboard_rates(duration: float = 40.0, repeats: int = 3, budget: float = 1.
         ),
         "dashboard_paused_browser_cpu_ratio": round(
             med("paused", "steps_per_cpu_s") / med("drawing", "steps_per_cpu_s"), 4
+        ),
+        # against a run nobody watches: what watching costs at all (the run encodes and
+        # sends every step at budget 1, and the dashboard and browser share the cores)
+        "dashboard_paused_over_nobody_ratio": round(
+            med("paused", "steps_per_s") / med("nobody", "steps_per_s"), 4
+        ),
+        "dashboard_drawing_over_nobody_ratio": round(
+            med("drawing", "steps_per_s") / med("nobody", "steps_per_s"), 4
         ),
         "dashboard": {
             "duration_s": duration,

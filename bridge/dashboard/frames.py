@@ -16,7 +16,6 @@ columns, from Zenoh or from Parquet), vectorised over agents and pairs:
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -243,7 +242,3 @@ def pair_series(tables: Sequence[pa.Table], ego: str, other: str, columns: Seque
             else:
                 series[c] = [None] * len(times)
     return {"type": "pair", "ego": ego, "other": other, "time": times, "series": series}
-
-
-def finite_or_none(value: float | None) -> float | None:
-    return None if value is None or not math.isfinite(value) else value

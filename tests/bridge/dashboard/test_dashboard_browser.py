@@ -171,6 +171,18 @@ def test_data_mode_slider_shows_the_stored_steps(live, browser):
         browser.wait_for(f"{STATUS}.step === '45'", 30)
         assert int(browser.evaluate(f"{STATUS}.agents")) == agents_at(out, 45)
         assert browser.evaluate("document.getElementById('timeline').hidden") is False
+        # the pair plot of a stored run: the 30 s up to the slider's step, from Parquet
+        browser.evaluate("document.querySelector('#pairs li').click()")
+        series = browser.wait_for(
+            "window.__risknet.state.series && window.__risknet.state.series.time.length > 0 "
+            "&& window.__risknet.state.series",
+            30,
+        )
+        pairs = read_table(out, "pairs").to_pandas()
+        mine = pairs[(pairs.ego_id == series["ego"]) & (pairs.other_id == series["other"])]
+        mine = mine[mine.step <= 45].sort_values("step")
+        assert series["time"] == [round(t, 3) for t in mine.time]
+        assert series["series"]["field"] == pytest.approx(mine.field.tolist(), rel=1e-5)
         check_png(browser.screenshot(ARTIFACTS / "dashboard-data.png"))
     finally:
         dash.stop()

@@ -1,0 +1,69 @@
+"""The run side of what a viewer needs: the ``network`` queryable, and a budget that
+publishes a step's tables together or not at all."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import time
+
+from bridge.benchmarks.zenoh import synthetic_step
+from bridge.live.bus import LiveBus
+from bridge.live.network import NetworkQueryable, query_network
+from bridge.live.sink import ZenohSink
+from bridge.live.subscriber import RiskSubscriber
+from risknet.frame import PairScores
+
+SHAPES = {"schema": 1, "bounds": [0, -1, 10, 1], "junctions": [],
+          "lanes": [{"id": "e_0", "width": 3.5, "shape": [0.0, 0.0, 10.0, 0.0]}]}  # fmt: skip
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_network_queryable_answers_with_the_shapes_until_closed():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with LiveBus.open(listen=[endpoint]) as bus:
+        with RiskSubscriber("risknet/net/**", connect=[endpoint]) as viewer:
+            queryable = NetworkQueryable(bus.session, "net", SHAPES)
+            assert query_network(viewer.session, "net") == {"run_id": "net", **SHAPES}
+            queryable.close()
+            try:
+                query_network(viewer.session, "net", timeout=0.5)
+            except LookupError as exc:
+                assert "did not answer risknet/net/network" in str(exc)
+            else:
+                raise AssertionError("a closed queryable answered")
+
+
+def test_a_budget_skips_whole_steps_never_one_table_of_a_step():
+    from bridge.sim.session import StepState
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with LiveBus.open(listen=[endpoint]) as bus:
+        with RiskSubscriber("risknet/budget/**", connect=[endpoint], liveliness=False) as sub:
+            # a budget so small that most steps are skipped
+            sink = ZenohSink(bus.session, "budget", alerts=[], budget=1e-4)
+            wait_for(lambda: sink.subscribed("pairs") and sink.subscribed("agents"), 10, "matching")
+            base = synthetic_step(2000)
+            for k in range(1, 41):
+                frame = dataclasses.replace(base.frame, step=k, time=k * 0.1)
+                scores = PairScores(frame=frame, pairs=base.pairs, measures=base.measures)
+                sink.write(StepState(frame, ()), scores)
+                wait_for(lambda: not sink.queued_steps, 10, "the hand-off queue")
+            sink.close("completed")
+            got = list(sub.messages(timeout=1.0))
+    steps = {t: sorted(m.step for m in got if m.topic == t) for t in ("pairs", "agents")}
+    assert sink.over_budget["pairs"] > 0  # the budget did skip steps
+    assert steps["pairs"] == steps["agents"] and steps["pairs"]
+    assert sink.over_budget["pairs"] == sink.over_budget["agents"]
