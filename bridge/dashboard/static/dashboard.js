@@ -105,11 +105,21 @@ function drawNetwork() {
   ctx.fillStyle = "#4a4d50";
   for (const j of net.junctions) { path(j.shape, true); ctx.fill(); }
   ctx.lineCap = "butt";
-  for (const lane of net.lanes) {
-    if (lane.function === "walkingarea") { ctx.fillStyle = "#7a7d80"; path(lane.shape, true); ctx.fill(); continue; }
-    ctx.strokeStyle = lane.sidewalk ? "#7a7d80" : lane.function === "crossing" ? "#d0d0d0" : "#4a4d50";
-    ctx.lineWidth = Math.max(1, (lane.width - 0.15) * S.view.scale);
-    path(lane.shape, false); ctx.stroke();
+  // each lane twice: full width in a light grey, then 1.5 px narrower in the road's
+  // grey, so that the boundaries between lanes show at any zoom
+  for (const pass of [0, 1]) {
+    for (const lane of net.lanes) {
+      if (lane.function === "walkingarea") {
+        if (pass) { ctx.fillStyle = "#7a7d80"; path(lane.shape, true); ctx.fill(); }
+        continue;
+      }
+      if (lane.function === "internal" && !pass) continue;
+      const full = Math.max(1, lane.width * S.view.scale);
+      ctx.lineWidth = pass ? Math.max(1, full - 1.5) : full;
+      ctx.strokeStyle = !pass ? "#9a9da0" : lane.sidewalk ? "#7a7d80"
+        : lane.function === "crossing" ? "#d0d0d0" : "#4a4d50";
+      path(lane.shape, false); ctx.stroke();
+    }
   }
 }
 function drawAgents(f) {
