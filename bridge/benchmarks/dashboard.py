@@ -91,7 +91,7 @@ def _run(run_id: str, out: Path, endpoint: str | None, duration: float, budget: 
     }
 
 
-def _draw_rate(draws: list) -> dict:
+def draw_rate(draws: list) -> dict:
     """Distinct steps drawn per second of the page's clock, and the agents drawn."""
     steps = {}
     for t_ms, step, agents in draws:
@@ -135,7 +135,7 @@ def dashboard_rates(duration: float = 40.0, repeats: int = 3, budget: float = 1.
                         if case == "paused":
                             browser.resume()
                     if case == "drawing":
-                        result.update(_draw_rate(browser.evaluate("window.__risknet.draws")))
+                        result.update(draw_rate(browser.evaluate("window.__risknet.draws")))
                     page = next(p for p in dash.stats()["pages"] if p["run"] == run_id)
                     result.update(frames_sent=page["sent"], frames_dropped=page["dropped"])
                     runs[case].append(result)
