@@ -75,7 +75,7 @@ def live(browser, tmp_path_factory):
         run = subprocess.run(
             [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "6",
              "--out", out, "--run-id", RUN_ID, "--no-progress", "--connect", zenoh_ep,
-             "--require-zenoh", "--zenoh-budget", "1"],
+             "--require-zenoh", "--zenoh-budget", "1", "--alert", "field>5000:2500"],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         assert run.returncode == 0, run.stderr
@@ -83,9 +83,12 @@ def live(browser, tmp_path_factory):
         browser.wait_for(f"{STATUS}.run === '{RUN_ID}' && Number({STATUS}.step) > 0", 60)
         browser.wait_for("window.__risknet.state.network !== null", 30)
         shown = browser.evaluate(f"Object.assign({{}}, {STATUS})")
+        alerts = browser.wait_for(
+            "window.__risknet.state.alerts.length > 0 && window.__risknet.state.alerts", 30
+        )
         network = browser.evaluate("window.__risknet.state.network")
         browser.screenshot(ARTIFACTS / "dashboard-live.png")
-        yield {"dash": dash, "out": out, "shown": shown, "network": network}
+        yield {"dash": dash, "out": out, "shown": shown, "network": network, "alerts": alerts}
     finally:
         if dash.proc.poll() is None:
             dash.stop()
@@ -127,6 +130,18 @@ def test_live_page_shows_the_run_as_parquet_has_it(live, browser):
         lane["shape"] for lane in expected["lanes"]
     ]
     check_png((ARTIFACTS / "dashboard-live.png").read_bytes())
+
+
+def test_live_alerts_are_listed_as_the_run_sent_them(live, browser):
+    alerts = live["alerts"]
+    assert {a["event"] for a in alerts} <= {"raised", "cleared"}
+    raised = [a for a in alerts if a["event"] == "raised"]
+    assert raised and all(a["rule"] == "field>5000:2500" and a["value"] >= 5000 for a in raised)
+    pairs = read_table(live["out"], "pairs").to_pandas()
+    first = raised[-1]  # the list is newest first
+    row = pairs[(pairs.step == first["step"]) & (pairs.ego_id == first["ego_id"])
+                & (pairs.other_id == first["other_id"])]  # fmt: skip
+    assert row.field.iloc[0] == pytest.approx(first["value"], rel=1e-5)
 
 
 def test_live_pair_plot_matches_parquet(live, browser):
@@ -184,8 +199,38 @@ def test_data_mode_slider_shows_the_stored_steps(live, browser):
         assert series["time"] == [round(t, 3) for t in mine.time]
         assert series["series"]["field"] == pytest.approx(mine.field.tolist(), rel=1e-5)
         check_png(browser.screenshot(ARTIFACTS / "dashboard-data.png"))
+        check_zoom_and_follow(browser)
     finally:
         dash.stop()
+
+
+def check_zoom_and_follow(browser):
+    """Zoom, click an agent to select it, follow it along the slider."""
+    state = "window.__risknet.state"
+    scale = browser.evaluate(f"{state}.view.scale")
+    browser.evaluate("document.getElementById('zoom-in').click()")
+    assert browser.evaluate(f"{state}.view.scale") == pytest.approx(1.5 * scale)
+    agent = browser.evaluate(
+        f"(() => {{ const f = {state}.frame, i = f.top[0].a, c = document.getElementById('map');"
+        f" {state}.view.cx = f.agents.x[i]; {state}.view.cy = f.agents.y[i];"
+        " const r = c.getBoundingClientRect(), o = {bubbles: true, clientX: r.left + r.width / 2,"
+        " clientY: r.top + r.height / 2};"
+        " c.dispatchEvent(new MouseEvent('mousedown', o));"
+        " c.dispatchEvent(new MouseEvent('mouseup', o));"
+        " return f.agents.id[i]; })()"
+    )
+    assert browser.evaluate(f"{state}.agent") == agent
+    browser.evaluate("document.getElementById('follow').click()")
+    browser.evaluate(
+        "(() => { const s = document.getElementById('slider'); s.value = 50; "
+        "s.dispatchEvent(new Event('input')); })()"
+    )
+    browser.wait_for(f"{STATUS}.step === '50'", 30)
+    where = browser.evaluate(
+        f"(() => {{ const f = {state}.frame, i = f.agents.id.indexOf({state}.agent);"
+        f" return [f.agents.x[i], f.agents.y[i], {state}.view.cx, {state}.view.cy]; }})()"
+    )
+    assert where[2:] == pytest.approx(where[:2])
 
 
 def test_unreachable_endpoint_is_said_in_the_page(browser):
