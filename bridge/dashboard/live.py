@@ -1,5 +1,7 @@
 """The dashboard's Zenoh side: every run publishing under ``risknet/``, as it goes.
 
+Every run's liveliness, status and alerts are followed; the tables (agents,
+pairs) only of the runs that some page watches (:meth:`LiveWatcher.watch`).
 Zenoh's threads only copy a sample's bytes into a small per-run buffer and
 return (nothing is decoded there): the newest few steps of each table, the
 status, the alerts and the liveliness. A step becomes *complete* when both
@@ -104,11 +106,11 @@ class LiveWatcher:
         self._lock = threading.Lock()
         self._runs: dict[str, RunFeed] = {}
         self.received = collections.Counter()
-        self._entities = [
-            self.session.declare_subscriber(f"risknet/*/{topic}", self._on_table)
-            for topic in TABLES
-        ]
-        self._entities.append(self.session.declare_subscriber("risknet/*/status", self._on_json))
+        # The tables only of the runs a page watches: a run nobody looks at has no
+        # subscriber to its tables, so it encodes and sends none (its sink checks).
+        self._watchers: collections.Counter = collections.Counter()
+        self._table_subscribers: dict[str, list] = {}
+        self._entities = [self.session.declare_subscriber("risknet/*/status", self._on_json)]
         self._entities.append(self.session.declare_subscriber("risknet/*/alerts", self._on_json))
         self._entities.append(
             self.session.liveliness().declare_subscriber(
@@ -174,6 +176,29 @@ class LiveWatcher:
         self.notify()
 
     # -- the server's thread ---------------------------------------------------------
+    def watch(self, run_id: str) -> None:
+        """A page watches ``run_id``: subscribe to its tables (once for all pages)."""
+        self._watchers[run_id] += 1
+        if self._watchers[run_id] == 1:
+            try:
+                self._table_subscribers[run_id] = [
+                    self.session.declare_subscriber(f"risknet/{run_id}/{t}", self._on_table)
+                    for t in TABLES
+                ]
+            except Exception:  # not a valid key (a run id with * or $): no such run
+                self._table_subscribers[run_id] = []
+
+    def unwatch(self, run_id: str) -> None:
+        """A page stopped watching ``run_id``; the last one unsubscribes from its tables."""
+        self._watchers[run_id] -= 1
+        if self._watchers[run_id] <= 0:
+            del self._watchers[run_id]
+            for subscriber in self._table_subscribers.pop(run_id, []):
+                try:
+                    subscriber.undeclare()
+                except Exception:
+                    pass
+
     def runs(self) -> list[dict]:
         with self._lock:
             return [self._runs[r].summary() for r in sorted(self._runs)]
@@ -227,6 +252,9 @@ class LiveWatcher:
         return query_network(self.session, run_id, timeout)
 
     def close(self) -> None:
+        for run_id in list(self._watchers):
+            self._watchers[run_id] = 1
+            self.unwatch(run_id)
         for entity in self._entities:
             try:
                 entity.undeclare()

@@ -274,6 +274,7 @@ class Dashboard:
                 await sender
             self.pages.remove(page)
             self._finished.append(self._page_figures(page))
+            self._watch(page, None)
         return ws
 
     def _on_page_message(self, page: _Page, text: str) -> None:
@@ -285,9 +286,10 @@ class Dashboard:
         if kind == "ack":
             page.in_flight = False
         elif kind == "watch":
-            if message.get("run") != page.run:
+            run = str(message.get("run") or "") or None
+            if run != page.run:
                 page.sent_step, page.sent_seq, page.alert_seq, page.sent = None, 0, 0, 0
-            page.run = message.get("run") or None
+                self._watch(page, run)
             page.measure = str(message.get("measure") or "field")
             page.top = _top(message.get("top"))
             page.paused = bool(message.get("paused"))
@@ -299,6 +301,14 @@ class Dashboard:
         for page in list(self.pages):
             with contextlib.suppress(Exception):
                 await page.ws.close(code=WSCloseCode.GOING_AWAY, message=b"dashboard stopped")
+
+    def _watch(self, page: _Page, run: str | None) -> None:
+        if self.watcher is not None:
+            if page.run is not None:
+                self.watcher.unwatch(page.run)
+            if run is not None:
+                self.watcher.watch(run)
+        page.run = run
 
     def wake_all(self) -> None:
         for page in self.pages:
