@@ -7,6 +7,7 @@ import asyncio
 import ipaddress
 import signal
 import sys
+import urllib.parse
 
 from bridge.cli.common import UserError
 from bridge.live.options import DEFAULT_PORT, PORT_ENV
@@ -84,7 +85,7 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         open_watcher = _watcher_opener(args)
     page = f"http://{host if ':' not in host else f'[{host}]'}:{{port}}/"
     if args.run and stored is None:
-        page += f"?run={args.run}"
+        page += "?run=" + urllib.parse.quote(args.run, safe="")
 
     def on_ready(_host: str, bound: int) -> None:
         what = f"stored run {stored.run_id}" if stored else "live runs over Zenoh"

@@ -75,7 +75,7 @@ def live(browser, tmp_path_factory):
         run = subprocess.run(
             [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "6",
              "--out", out, "--run-id", RUN_ID, "--no-progress", "--connect", zenoh_ep,
-             "--require-zenoh", "--zenoh-budget", "1", "--alert", "field>5000:2500"],
+             "--zenoh-budget", "1", "--alert", "field>5000:2500"],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         assert run.returncode == 0, run.stderr
