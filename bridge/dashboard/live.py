@@ -108,6 +108,7 @@ class LiveWatcher:
         self.received = collections.Counter()
         # The tables only of the runs a page watches: a run nobody looks at has no
         # subscriber to its tables, so it encodes and sends none (its sink checks).
+        self._networks: dict[str, dict | None] = {}  # None: being fetched
         self._watchers: collections.Counter = collections.Counter()
         self._table_subscribers: dict[str, list] = {}
         self._entities = [self.session.declare_subscriber("risknet/*/status", self._on_json)]
@@ -171,9 +172,27 @@ class LiveWatcher:
         import zenoh
 
         run_id, _ = parse_key(str(sample.key_expr))
+        alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
-            self._feed(run_id).alive = sample.kind == zenoh.SampleKind.PUT
+            self._feed(run_id).alive = alive
+            fetch = alive and run_id not in self._networks
+            if fetch:
+                self._networks[run_id] = None  # asked for
+        if fetch:
+            # Ask for the road while the run is alive (a short run may be gone before a
+            # page asks), on a thread of its own: a query must not wait on Zenoh's thread.
+            threading.Thread(target=self._fetch_network, args=(run_id,), daemon=True).start()
         self.notify()
+
+    def _fetch_network(self, run_id: str) -> None:
+        try:
+            shapes = query_network(self.session, run_id, timeout=5.0)
+        except Exception:
+            with self._lock:
+                self._networks.pop(run_id, None)  # a page's request asks again
+            return
+        with self._lock:
+            self._networks[run_id] = shapes
 
     # -- the server's thread ---------------------------------------------------------
     def watch(self, run_id: str) -> None:
@@ -248,8 +267,16 @@ class LiveWatcher:
         return {"reached": reached, "endpoints": where, "message": message}
 
     def network(self, run_id: str, timeout: float = 3.0) -> dict:
-        """The run's lane and junction shapes (blocking: call it off the event loop)."""
-        return query_network(self.session, run_id, timeout)
+        """The run's lane and junction shapes, fetched when its token appeared or asked
+        now (blocking: call it off the event loop)."""
+        with self._lock:
+            shapes = self._networks.get(run_id)
+        if shapes is not None:
+            return shapes
+        shapes = query_network(self.session, run_id, timeout)
+        with self._lock:
+            self._networks[run_id] = shapes
+        return shapes
 
     def close(self) -> None:
         for run_id in list(self._watchers):

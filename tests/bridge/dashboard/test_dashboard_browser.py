@@ -87,6 +87,7 @@ def live(browser, tmp_path_factory):
             "window.__risknet.state.alerts.length > 0 && window.__risknet.state.alerts", 30
         )
         network = browser.evaluate("window.__risknet.state.network")
+        browser.evaluate("initialView()")  # the picture: on the riskiest pair of this step
         browser.screenshot(ARTIFACTS / "dashboard-live.png")
         yield {"dash": dash, "out": out, "shown": shown, "network": network, "alerts": alerts}
     finally:
