@@ -80,12 +80,19 @@ def live(browser, tmp_path_factory):
         )  # fmt: skip
         assert run.returncode == 0, run.stderr
         # The run is over: its last published step is the page's for good.
-        browser.wait_for(f"{STATUS}.run === '{RUN_ID}' && Number({STATUS}.step) > 0", 60)
-        browser.wait_for("window.__risknet.state.network !== null", 30)
+        try:
+            browser.wait_for(f"{STATUS}.run === '{RUN_ID}' && Number({STATUS}.step) > 0", 60)
+            browser.wait_for("window.__risknet.state.network !== null", 30)
+            alerts = browser.wait_for(
+                "window.__risknet.state.alerts.length > 0 && window.__risknet.state.alerts", 30
+            )
+        except RuntimeError as exc:  # say what the page showed, and what the run printed
+            page = browser.evaluate(
+                "[document.getElementById('status').textContent, "
+                "document.getElementById('message').textContent]"
+            )
+            raise AssertionError(f"{exc}; page: {page}; run: {run.stdout[-1500:]}") from None
         shown = browser.evaluate(f"Object.assign({{}}, {STATUS})")
-        alerts = browser.wait_for(
-            "window.__risknet.state.alerts.length > 0 && window.__risknet.state.alerts", 30
-        )
         network = browser.evaluate("window.__risknet.state.network")
         browser.evaluate("initialView()")  # the picture: on the riskiest pair of this step
         browser.screenshot(ARTIFACTS / "dashboard-live.png")
