@@ -75,19 +75,23 @@ class LiveHub:
 
     def take(self, run_id: str) -> _Latest | None:
         """Decode what arrived for ``run_id`` since the last call; the newest step."""
-        for item in self.watcher.complete_since(run_id, self._seq.get(run_id, 0)):
-            self._seq[run_id] = item.seq
-            pairs = decode_ipc(item.pairs)
-            history = self.history.setdefault(run_id, collections.deque())
+        items = self.watcher.complete_since(run_id, self._seq.get(run_id, 0))
+        if not items:
+            return self.latest.get(run_id)
+        history = self.history.setdefault(run_id, collections.deque())
+        for item in items:  # the pair plot's history: a step per HISTORY_SPACING_S
             if not history or item.time - history[-1][0] >= HISTORY_SPACING_S - 1e-9:
-                history.append((item.time, pairs))
-            while history and history[0][0] < item.time - PAIR_WINDOW_S:
-                history.popleft()
-            self.latest[run_id] = _Latest(
-                item.step, item.time, item.seq, decode_ipc(item.agents), pairs,
-                measure_infos(pairs.schema),
-            )  # fmt: skip
-        return self.latest.get(run_id)
+                history.append((item.time, decode_ipc(item.pairs)))
+        last = items[-1]
+        while history and history[0][0] < last.time - PAIR_WINDOW_S:
+            history.popleft()
+        self._seq[run_id] = last.seq
+        pairs = history[-1][1] if history[-1][0] == last.time else decode_ipc(last.pairs)
+        self.latest[run_id] = _Latest(
+            last.step, last.time, last.seq, decode_ipc(last.agents), pairs,
+            measure_infos(pairs.schema),
+        )  # fmt: skip
+        return self.latest[run_id]
 
     def frame_text(self, run_id: str, measure: str, top: int) -> tuple[_Latest, str] | None:
         latest = self.take(run_id)
@@ -141,6 +145,7 @@ class Dashboard:
         self.pages: list[_Page] = []
         self._networks: dict[str, dict] = {}
         self._finished: list[dict] = []  # figures of pages that closed
+        self.bad_steps = 0  # steps that could not be composed into a frame
         self.app = web.Application()
         self.app.add_routes(
             [
@@ -254,7 +259,8 @@ class Dashboard:
 
     async def _stats(self, request: web.Request) -> web.Response:
         pages = [self._page_figures(p) for p in self.pages]
-        return web.json_response({"pages": pages, "closed": self._finished}, dumps=_dumps)
+        stats = {"pages": pages, "closed": self._finished, "bad_steps": self.bad_steps}
+        return web.json_response(stats, dumps=_dumps)
 
     # -- the live websocket ------------------------------------------------------------
     async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
@@ -331,7 +337,11 @@ class Dashboard:
                 await page.ws.send_str(_dumps({"type": "alerts", "alerts": alerts[-50:]}))
             if page.in_flight or page.paused:
                 continue
-            found = self.hub.frame_text(page.run, page.measure, page.top)
+            try:
+                found = self.hub.frame_text(page.run, page.measure, page.top)
+            except Exception:  # a step that cannot be drawn: skip it, not the page
+                self.bad_steps += 1
+                continue
             if found is None or found[0].step == page.sent_step:
                 continue
             latest, text = found
