@@ -36,7 +36,18 @@ def test_network_queryable_answers_with_the_shapes_until_closed():
     with LiveBus.open(listen=[endpoint]) as bus:
         with RiskSubscriber("risknet/net/**", connect=[endpoint]) as viewer:
             queryable = NetworkQueryable(bus.session, "net", SHAPES)
-            assert query_network(viewer.session, "net") == {"run_id": "net", **SHAPES}
+            answers: list[dict] = []
+
+            def answered() -> bool:  # the declaration reaches the other session first
+                try:
+                    answers.append(query_network(viewer.session, "net", timeout=1.0))
+                except LookupError:
+                    return False
+                return True
+
+            wait_for(answered, 10, "the queryable to answer")
+            assert answers == [{"run_id": "net", **SHAPES}]
+            assert queryable.queries >= 1
             queryable.close()
             try:
                 query_network(viewer.session, "net", timeout=0.5)
