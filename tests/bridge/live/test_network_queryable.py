@@ -4,6 +4,7 @@ publishes a step's tables together or not at all."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import socket
 import time
 
@@ -62,19 +63,22 @@ def test_a_budget_skips_whole_steps_never_one_table_of_a_step():
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with LiveBus.open(listen=[endpoint]) as bus:
-        with RiskSubscriber("risknet/budget/**", connect=[endpoint], liveliness=False) as sub:
-            # a budget so small that most steps are skipped
-            sink = ZenohSink(bus.session, "budget", alerts=[], budget=1e-4)
+        with RiskSubscriber("risknet/budget/**", connect=[endpoint], liveliness=False):
+            sink = ZenohSink(bus.session, "budget", alerts=[], budget=0.5)
+            # The bucket answers yes, no, yes, no...: asked once per table, it would
+            # publish every step's pairs and none of its agents.
+            answers = itertools.cycle([True, False])
+            sink._within_budget = lambda: next(answers)
             wait_for(lambda: sink.subscribed("pairs") and sink.subscribed("agents"), 10, "matching")
-            base = synthetic_step(2000)
-            for k in range(1, 41):
+            base = synthetic_step(500)
+            for k in range(1, 21):
                 frame = dataclasses.replace(base.frame, step=k, time=k * 0.1)
                 scores = PairScores(frame=frame, pairs=base.pairs, measures=base.measures)
                 sink.write(StepState(frame, ()), scores)
                 wait_for(lambda: not sink.queued_steps, 10, "the hand-off queue")
+            wait_for(lambda: sum(sink.published.values()) >= 20, 10, "the publisher thread")
             sink.close("completed")
-            got = list(sub.messages(timeout=1.0))
-    steps = {t: sorted(m.step for m in got if m.topic == t) for t in ("pairs", "agents")}
-    assert sink.over_budget["pairs"] > 0  # the budget did skip steps
-    assert steps["pairs"] == steps["agents"] and steps["pairs"]
-    assert sink.over_budget["pairs"] == sink.over_budget["agents"]
+    # what the publisher decided (what arrives may still lose messages to DROP)
+    assert sink.dropped_steps == 0
+    assert sink.published["pairs"] == sink.published["agents"] == 10
+    assert sink.over_budget["pairs"] == sink.over_budget["agents"] == 10
