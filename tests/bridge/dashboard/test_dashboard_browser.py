@@ -4,7 +4,6 @@ cannot be reached. Screenshots go to ``test-artifacts/`` (git-ignored)."""
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from bridge.benchmarks.browser import Chromium, chromium_binary
 from bridge.sim.network import net_shapes
+from tests.bridge.dashboard.processes import DashboardProcess, free_port
 from tests.helpers import read_table
 
 pytestmark = [
@@ -26,35 +26,6 @@ ROOT = Path(__file__).resolve().parents[3]
 ARTIFACTS = ROOT / "test-artifacts"
 RUN_ID = "dash-live"
 STATUS = "document.getElementById('status').dataset"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class DashboardProcess:
-    """``risknet dashboard ARGS --http 127.0.0.1:0`` in another process; its URL is read
-    from the line it prints once the page can be loaded."""
-
-    def __init__(self, *args) -> None:
-        command = [sys.executable, "-m", "bridge.cli", "dashboard", *map(str, args)]
-        command += ["--http", "127.0.0.1:0"]
-        self.proc = subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        line = self.proc.stdout.readline()
-        if "http://" not in line:
-            self.proc.kill()
-            raise AssertionError(f"dashboard did not start: {line}{self.proc.stderr.read()}")
-        self.url = line.split()[2]
-
-    def stop(self) -> str:
-        self.proc.terminate()
-        _, err = self.proc.communicate(timeout=30)
-        assert self.proc.returncode == 0, err
-        return err
 
 
 @pytest.fixture(scope="module")
