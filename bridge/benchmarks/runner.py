@@ -22,6 +22,8 @@ alternating, because these machines are shared and noisy):
   the ~380-vehicle highway, and one forecast step of 1,000 agents;
 - ``replay``: ``risknet replay`` of a highD-sized recording (25 Hz, ~60 vehicles in
   view) on one core, as recording seconds per wall second.
+- ``dashboard``: the ~380-vehicle highway drawn in headless Chromium (updates/s),
+  and the run's speed with the browser stopped over with it drawing.
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -35,7 +37,10 @@ import traceback
 from collections.abc import Callable
 from datetime import UTC, datetime
 
-SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay")
+SECTIONS = (
+    "engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay",
+    "dashboard",
+)  # fmt: skip
 
 # Keys every full report carries (the performance issue's contract).
 REQUIRED_KEYS = (
@@ -146,6 +151,12 @@ def _replay(quick: bool) -> dict:
     return replay_speed(duration_s=20.0 if quick else 60.0, repeats=1 if quick else 3)
 
 
+def _dashboard(quick: bool) -> dict:
+    from bridge.benchmarks.dashboard import dashboard_rates
+
+    return dashboard_rates(duration=10.0 if quick else 40.0, repeats=1 if quick else 3)
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -155,6 +166,7 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "predict": _predict,
     "forecast": _forecast,
     "replay": _replay,
+    "dashboard": _dashboard,
 }
 
 
@@ -196,6 +208,8 @@ TARGETS = (
     ("forecast_cv_ratio_vs_bare", ">=", 0.75),
     ("forecast_step_ms_1000_agents", "<=", 150.0),
     ("replay_realtime_factor", ">=", 20.0),
+    ("dashboard_updates_per_s", ">=", 10.0),
+    ("dashboard_paused_browser_ratio", ">=", 0.95),
 )
 
 

@@ -11,6 +11,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from bridge.benchmarks.runner import SECTIONS  # a tuple of names: light to import
 from bridge.cli import campaign, predict, riskmap, run
 from bridge.cli.common import EXIT_USAGE, Parser, UserError
 from bridge.cli.live_args import add_subscribe_arguments
@@ -42,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--only",
         action="append",
-        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay"),
+        choices=SECTIONS,
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=_command("bench", "cmd_bench"))
@@ -105,6 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="a stored run as a highD/inD/rounD recording or SSAM .trj")
     replay.add_export_arguments(p)
     p.set_defaults(func=_command("replay", "cmd_export"))
+
+    from bridge.cli import dashboard  # argument definitions only: light to import
+
+    p = sub.add_parser("dashboard", help="the live risk map in a browser, or a stored run")
+    dashboard.add_dashboard_arguments(p)
+    p.set_defaults(func=_command("dashboard", "cmd_dashboard"))
     return parser
 
 
