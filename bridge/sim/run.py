@@ -223,7 +223,22 @@ def first_record(spec: RunSpec, run_id: str, params: dict, events, status="runni
         started_at=datetime.now(UTC).isoformat(timespec="seconds"),
         sumo_args=" ".join(spec.sumo_args),
         campaign=spec.campaign,
+        forecast=_forecast_label(spec),
     )
+
+
+def _forecast_label(spec: RunSpec) -> str:
+    if spec.forecast is None:
+        return ""
+    if spec.forecast_checkpoint is None:
+        return spec.forecast
+    import hashlib
+
+    try:
+        digest = hashlib.sha256(Path(spec.forecast_checkpoint).read_bytes()).hexdigest()
+    except OSError:  # the forecaster refuses it with the reason
+        return spec.forecast
+    return f"{spec.forecast}:{digest[:12]}"
 
 
 def execute_run(

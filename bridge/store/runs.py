@@ -56,6 +56,9 @@ class RunRecord:
     risknet_version: str = ""
     campaign: str | None = None  # name of the campaign the run belongs to (bridge.campaign)
     worker: str = field(default_factory=lambda: this_worker())  # "host:pid" of the run's process
+    # the risk forecast's model ("learned", "cv", "ca"; "" for none), with the first 12
+    # hex digits of the checkpoint's sha256 when one was given ("learned:3fa2...")
+    forecast: str = ""
 
 
 RUNS_SCHEMA = pa.schema(
@@ -89,6 +92,7 @@ RUNS_SCHEMA = pa.schema(
         ("risknet_version", pa.string()),
         ("campaign", pa.string()),
         ("worker", pa.string()),
+        ("forecast", pa.string()),
     ]
 )
 assert RUNS_SCHEMA.names == [f.name for f in fields(RunRecord)]

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 from helpers import read_table, risknet
 
@@ -43,6 +44,7 @@ def test_stored_forecasts_give_back_the_runs_risk_forecast(tmp_path):
     agents = read_table(out, "agents")
     pairs = read_table(out, "pairs")
     forecasts = read_table(out, "forecasts")
+    assert pq.read_table(out / "runs.parquet").column("forecast").to_pylist() == ["cv"]
     times = sorted(set(forecasts.column("time").to_pylist()))
     assert len(times) == 30  # every 0.2 s of the 6 s
     # null between forecast steps, set on them
@@ -154,3 +156,21 @@ def test_the_demo_loads_the_learned_predictor_once(tmp_path, monkeypatch):
     assert loads == [None]  # three runs, one checkpoint load
     forecast = read_table(tmp_path / "demo", "pairs").column("risk_forecast")
     assert forecast.null_count < len(forecast)  # the shared predictor did forecast
+
+
+@pytest.mark.sumo
+def test_the_run_row_names_the_checkpoint_by_its_hash(tmp_path):
+    import hashlib
+    import shutil
+    from pathlib import Path
+
+    from risknet.predict import checkpoint
+
+    shipped = Path(checkpoint.__file__).parent / "checkpoints" / "predictor.pt"
+    mine = tmp_path / "mine.pt"
+    shutil.copy(shipped, mine)
+    risknet("run", "highway", "--duration", 0.4, "--forecast", "--forecast-checkpoint", mine,
+            "--out", tmp_path / "o", "--no-zenoh", "--no-progress")  # fmt: skip
+    digest = hashlib.sha256(mine.read_bytes()).hexdigest()[:12]
+    row = pq.read_table(tmp_path / "o" / "runs.parquet").to_pylist()[0]
+    assert row["forecast"] == f"learned:{digest}" and row["status"] == "completed"
