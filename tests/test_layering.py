@@ -180,7 +180,12 @@ BRIDGE_LAYERS = {
     "bridge.events": {"bridge.store"},
     "bridge.live": {"bridge.store"},
     "bridge.store": set(),
+    # the scoring service: the engine behind a queryable, built on the live codec and
+    # the stored schema (no SUMO); the command line and the benchmarks start it
+    "bridge.serve": {"bridge.live", "bridge.store"},
 }  # fmt: skip
+BRIDGE_LAYERS["bridge.cli"] |= {"bridge.serve"}
+BRIDGE_LAYERS["bridge.benchmarks"] |= {"bridge.serve"}
 
 
 def _bridge_graph() -> dict[str, set[str]]:

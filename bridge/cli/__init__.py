@@ -96,6 +96,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("riskmap", help="the forecast risk map of one ego at one moment of a run")
     riskmap.add_riskmap_arguments(p)
     p.set_defaults(func=_command("riskmap", "cmd_riskmap"))
+
+    from bridge.cli import serve  # argument definitions only: light to import
+
+    p = sub.add_parser("serve", help="the scoring service: frames in, pairs out, over Zenoh")
+    serve.add_serve_arguments(p)
+    p.set_defaults(func=_command("serve", "cmd_serve"))
+
+    p = sub.add_parser("router", help="a Zenoh router where runs and subscribers meet")
+    serve.add_router_arguments(p)
+    p.set_defaults(func=_command("serve", "cmd_router"))
     return parser
 
 
