@@ -114,6 +114,9 @@ class Frame:
     speed_limit: np.ndarray  # [m/s], NaN = none
     leader_id: np.ndarray  # str, "" = no leader known
     leader_gap: np.ndarray  # [m] bumper to bumper, NaN = no leader
+    # bool [N]: driven by an external controller (bridge.control), not by SUMO; None:
+    # no agent is (frames from replays and clients)
+    controlled: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -191,7 +194,7 @@ class Frame:
         """Raise ValueError naming the first problem: shapes, dtypes, values."""
         n = self.n
         for f in fields(self):
-            if f.name in ("step", "time"):
+            if f.name in ("step", "time") or (f.name == "controlled" and self.controlled is None):
                 continue
             arr = getattr(self, f.name)
             if not isinstance(arr, np.ndarray):

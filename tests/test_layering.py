@@ -184,8 +184,11 @@ BRIDGE_LAYERS = {
     # the stored schema (no SUMO); the command line and the benchmarks start it
     "bridge.serve": {"bridge.live", "bridge.store"},
 }  # fmt: skip
-BRIDGE_LAYERS["bridge.cli"] |= {"bridge.serve"}
-BRIDGE_LAYERS["bridge.benchmarks"] |= {"bridge.serve"}
+# external control: commands applied between steps, built on the live layer; the run
+# gets its hooks from the command line, so only cli and benchmarks import it
+BRIDGE_LAYERS["bridge.control"] = {"bridge.live", "bridge.store"}
+BRIDGE_LAYERS["bridge.cli"] |= {"bridge.serve", "bridge.control"}
+BRIDGE_LAYERS["bridge.benchmarks"] |= {"bridge.serve", "bridge.control"}
 
 
 def _bridge_graph() -> dict[str, set[str]]:

@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KIND[:P=V,...]",
         help="inject a long-tail event, e.g. cut_in:gap=4 (see 'risknet scenarios'); repeatable",
     )
+    from bridge.cli.control_args import add_control_options
+
+    add_control_options(p)
     p.set_defaults(func=_command("run", "cmd_run"))
 
     p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")

@@ -15,6 +15,7 @@ from bridge.cli.common import (
     parse_params,
     positive_int,
 )
+from bridge.cli.control_args import control_hooks
 from bridge.cli.live_args import add_publish_options, live_options_from_args
 from bridge.sim.spec import DEFAULT_OUT, DEFAULT_STEP_LENGTH_S, FORECAST_MODELS
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
@@ -78,9 +79,10 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
         raise UserError(str(exc)) from None
 
 
-def _run_with_progress(spec, console, show_progress: bool, sinks=()):
+def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from bridge.control.commands import ControlError
     from bridge.sim.run import execute_run
     from bridge.sim.session import SumoError
     from bridge.sim.spec import ForecastError
@@ -99,7 +101,9 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=()):
             bar.update(task, completed=sim_time, agents=agents, pairs=pairs)
 
         try:
-            return execute_run(spec, on_step=on_step, sinks=sinks)
+            return execute_run(spec, on_step=on_step, sinks=sinks, hooks=hooks)
+        except ControlError as exc:  # the run is wrapped up (row failed, data readable)
+            raise UserError(f"{spec.run_id}: {exc}") from None
         except ForecastError as exc:  # e.g. a --forecast-checkpoint that does not load
             raise UserError(str(exc)) from None
         except SumoError as exc:
@@ -251,8 +255,9 @@ def _run_all(args: argparse.Namespace, specs, header: str) -> int:
         stdout.print(header)
         _print_live_start(stdout, bus, [spec.run_id for spec in specs])
         factories = _live_sink_factories(bus, live_options, live_sinks)
+        hooks = control_hooks(args, bus, live_sinks)
         summaries = [
-            _run_with_progress(spec, console, not args.no_progress, sinks=factories)
+            _run_with_progress(spec, console, not args.no_progress, factories, hooks)
             for spec in specs
         ]
         _print_summary(stdout, summaries)

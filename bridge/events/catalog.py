@@ -117,6 +117,14 @@ _register(
             ),
             _lateral(2.0),
             _reaction(1.0, "the ego"),
+            # an externally driven ego (risknet run --controller) is named here, so
+            # that the cut-in tests that controller
+            ParamSpec(
+                "target",
+                str,
+                "",
+                "the ego's vehicle id (empty: any suitable vehicle)",
+            ),
         ),
         roles="actor: the cutting-in vehicle; target: the ego it cuts in front of",
     )

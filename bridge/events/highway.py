@@ -173,7 +173,10 @@ class CutIn(_PositionedLaneChange):
             by_lane.setdefault(a["lane"], []).append(a)
         gap = float(self.p["gap"])
         pairs = []
+        wanted = self.p.get("target") or None
         for ego in cands:
+            if wanted is not None and ego["id"] != wanted:
+                continue
             edge, k = _split(ego["lane"])
             if ego["speed"] < 20.0 or ego["accel"] < -1.0:
                 continue  # free flow: not in a braking wave

@@ -143,6 +143,8 @@ class ZenohSink:
         self._next_status_time = 0.0
         self._last_status = (self._started, 0)
         self._closed = False
+        # fields merged into every status message (the real-time pacer's figures)
+        self.status_extra: dict = {}
         self._queryable = session.declare_queryable(
             key(run_id, "state/**"), self._on_query, complete=True
         )
@@ -246,6 +248,7 @@ class ZenohSink:
                 "dropped_steps": self.dropped_steps,
                 "skipped_over_budget": dict(self.over_budget),
             },
+            **self.status_extra,
         }
 
     # -- zenoh thread ------------------------------------------------------------

@@ -256,7 +256,9 @@ class _Run:
         # EventError before any write
         events = resolve_events(spec.scenario, self.params, spec.events)
         if not any(isinstance(h, EventHookFactory) for h in hooks):
-            hooks = [*hooks, event_hook(events)]  # writes the events table, empty without events
+            # writes the events table, empty without events; first, so that the hooks
+            # given (external control) have the last word on the vehicles they drive
+            hooks = [event_hook(events), *hooks]
         elif events:
             raise ValueError("events given twice: in RunSpec.events and as an event hook")
         if spec.forecast is not None:  # a checkpoint that does not load: before any write

@@ -268,6 +268,9 @@ class SumoSession:
         # afterwards (bridge.sim.nogil_step). The run registers its clean-up here.
         self.on_fatal: list[Callable[[str], None]] = []
         self._nogil: NogilStep | None = None
+        # ids of the agents an external controller drives (bridge.control keeps it):
+        # marked in each Frame's ``controlled``
+        self.controlled: set[str] = set()
 
     # -- lifecycle -------------------------------------------------------
     def start(self) -> None:
@@ -468,6 +471,7 @@ class SumoSession:
             speed_limit=speed_limit,
             leader_id=leader_id,
             leader_gap=leader_gap,
+            controlled=np.isin(ids, list(self.controlled)) if self.controlled else None,
         )
 
     def _collisions(self, time: float) -> tuple[Collision, ...]:

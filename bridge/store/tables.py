@@ -11,7 +11,8 @@ Columns (``scenario`` and ``run`` are hive partition keys, not columns):
   then the forecast columns (``risknet.measures.FORECAST_COLUMNS``:
   ``risk_forecast``, ``risk_forecast_closing``), null on steps without a forecast.
 - ``agents`` also carries each forecast column as the ego's R_i of eq. (30), null
-  on steps without a forecast.
+  on steps without a forecast, and ``controlled``: True where an external
+  controller drives the agent (``bridge.control``).
 - ``collisions``: SUMO's collisions, on the step each one starts.
 - ``forecasts`` (runs with ``--store-forecasts``): every forecast's modes, one row
   per forecast time x agent x mode x horizon step.
@@ -51,6 +52,8 @@ AGENTS_SCHEMA = pa.schema(
         ("field_total", pa.float64()),
         # each agent's R_i of every forecast column (eq. 30), null without a forecast
         *[(column.name, pa.float64()) for column in FORECAST_COLUMNS],
+        # driven by an external controller (risknet run --controller, bridge.control)
+        ("controlled", pa.bool_()),
     ]
 )
 
@@ -246,6 +249,9 @@ def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.nda
             columns[column.name] = scores.ego_totals(column.name)
         else:
             columns[column.name] = np.full(n, np.nan)
+    columns["controlled"] = (
+        np.zeros(n, dtype=bool) if frame.controlled is None else frame.controlled
+    )
     return columns
 
 

@@ -1,0 +1,43 @@
+"""External control of a run: commands from other processes over Zenoh, and pacing.
+
+``commands`` (the format and its checks), ``driver`` (applying them to SUMO),
+``hooks`` (lock-step controller, free-running subscriber, real-time pacer). The run
+(``bridge.sim.run``) sees only step hooks; the factories below make them for it.
+Contracts: docs/control.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from bridge.control.options import DEFAULT_CONTROLLER_TIMEOUT_S
+
+
+def control_hook_factory(
+    session,
+    controller: str | None = None,
+    timeout_s: float = DEFAULT_CONTROLLER_TIMEOUT_S,
+    created: list | None = None,
+) -> Callable:
+    """A hook factory for ``execute_run``: free-running control on ``session``, and
+    lock-step with ``controller`` when given; ``created`` collects the hooks."""
+
+    from bridge.control.hooks import ControlHook
+
+    def factory(context):
+        hook = ControlHook(session, context.run_id, controller, timeout_s)
+        if created is not None:
+            created.append(hook)
+        return hook
+
+    return factory
+
+
+def realtime_hook_factory(factor: float, report: Callable[[dict], None] | None = None):
+    """A hook factory for ``execute_run`` pacing the run to ``factor`` x real time."""
+    from bridge.control.hooks import RealtimePacer
+
+    return lambda context: RealtimePacer(factor, report)
+
+
+__all__ = ["control_hook_factory", "realtime_hook_factory"]

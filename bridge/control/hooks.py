@@ -1,0 +1,163 @@
+"""The run's between-steps hooks for external control and real-time pacing.
+
+- :class:`ControlHook`: lock-step (``--controller KEYEXPR``: after each step is
+  scored, one Zenoh query carrying the step's agents and pairs; the reply's commands
+  are applied before SUMO's next step, so a run with the same seed and the same
+  controller gives the same tables) and free-running (``risknet/<run>/control``:
+  whatever arrived since the last step is applied at the next one).
+- :class:`RealtimePacer`: ``--realtime FACTOR`` holds simulated time to the wall
+  clock, and reports the achieved factor and the lag.
+
+The contracts are in docs/control.md and docs/zenoh.md.
+"""
+
+from __future__ import annotations
+
+import collections
+import time as wallclock
+from collections.abc import Callable
+
+from bridge.control.commands import ControlError, parse_commands
+from bridge.control.driver import ExternalDriver
+from bridge.control.options import DEFAULT_CONTROLLER_TIMEOUT_S, FREE_RUNNING_DEPTH
+from bridge.live.codec import agents_arrow, encode_ipc, pairs_arrow
+from bridge.live.options import ARROW_STREAM, key
+from bridge.store.tables import pairs_schema
+from risknet.measures import COLUMNS
+
+
+class ControlHook:
+    """External commands for one run: lock-step with ``controller``, free-running always."""
+
+    def __init__(
+        self,
+        session,
+        run_id: str,
+        controller: str | None = None,
+        timeout_s: float = DEFAULT_CONTROLLER_TIMEOUT_S,
+    ) -> None:
+        import zenoh
+
+        self.z, self.run_id = session, run_id
+        self.controller, self.timeout_s = controller, timeout_s
+        # lock-step needs each step's scores before the next step
+        self.lockstep = controller is not None
+        self.driver = ExternalDriver()
+        self.queries = 0
+        self.query_s = 0.0  # [s] wall time waiting for the controller
+        self._latest = None
+        self._schema = pairs_schema(list(COLUMNS))
+        self._arrow = zenoh.Encoding(ARROW_STREAM)
+        self._inbox: collections.deque = collections.deque(maxlen=FREE_RUNNING_DEPTH)
+        self._subscriber = session.declare_subscriber(key(run_id, "control"), self._on_sample)
+
+    def _on_sample(self, sample) -> None:  # a Zenoh thread: keep the bytes, decode later
+        self._inbox.append((sample.payload.to_bytes(), str(sample.encoding)))
+
+    def after_step(self, state, scores) -> None:
+        if self.lockstep:
+            self._latest = scores
+
+    def before_step(self, session, step: int) -> None:
+        while self._inbox:
+            payload, encoding = self._inbox.popleft()
+            self.driver.apply(session, parse_commands(payload, encoding))
+        if self._latest is not None:
+            scores, self._latest = self._latest, None
+            self.driver.apply(session, self.ask(scores))
+
+    def ask(self, scores) -> list:
+        """One lock-step query with the step's agents (payload) and pairs (attachment)."""
+        frame = scores.frame
+        meta = {"risknet.run_id": self.run_id, "risknet.step": str(frame.step)}
+        meta["risknet.time"] = repr(frame.time)
+        agents = encode_ipc(agents_arrow(scores), {**meta, "risknet.table": "agents"})
+        pairs = encode_ipc(pairs_arrow(scores, self._schema), {**meta, "risknet.table": "pairs"})
+        t0 = wallclock.perf_counter()
+        # The first query waits for the controller to come up (a get that nobody
+        # answers returns at once); later ones wait for its reply only.
+        deadline = t0 + self.timeout_s
+        while True:
+            replies = list(
+                self.z.get(
+                    self.controller,
+                    payload=agents,
+                    attachment=pairs,
+                    encoding=self._arrow,
+                    timeout=max(deadline - wallclock.perf_counter(), 0.01),
+                )
+            )
+            if replies or self.queries or wallclock.perf_counter() >= deadline:
+                break
+            wallclock.sleep(0.05)
+        self.queries += 1
+        waited = wallclock.perf_counter() - t0
+        self.query_s += waited
+        if replies and replies[0].ok is None and waited >= 0.99 * self.timeout_s:
+            replies = []  # Zenoh's own error reply when the time is up: no answer came
+        if not replies:
+            raise ControlError(
+                f"controller {self.controller}: no reply within {self.timeout_s:g} s "
+                f"(step {frame.step}, t = {frame.time:g} s)"
+            )
+        reply = replies[0]
+        if reply.ok is None:
+            text = reply.err.payload.to_string()[:300]
+            raise ControlError(f"controller {self.controller} answered with an error: {text}")
+        return parse_commands(reply.ok.payload.to_bytes(), str(reply.ok.encoding))
+
+    def close(self, status: str) -> None:
+        try:
+            self._subscriber.undeclare()
+        except Exception:  # the session may be closed already
+            pass
+
+
+class RealtimePacer:
+    """Waits before each step until the wall clock catches up with ``factor`` x sim time.
+
+    ``report`` (if given) receives the figures once per simulated second, for the
+    status messages: ``{"realtime": {"factor", "achieved", "lag_s", "max_lag_s"}}``;
+    the lag is how far the run is behind its schedule (0 while it keeps up).
+    """
+
+    lockstep = False
+
+    def __init__(self, factor: float, report: Callable[[dict], None] | None = None) -> None:
+        if not factor > 0:
+            raise ValueError(f"--realtime factor must be > 0, got {factor}")
+        self.factor, self.report = factor, report
+        self.max_lag_s = 0.0
+        self.lag_s = 0.0
+        self._t0: float | None = None
+        self._next_report = 0.0
+
+    def before_step(self, session, step: int) -> None:
+        now = wallclock.perf_counter()
+        if self._t0 is None:
+            self._t0 = now
+        sim_time = session.time
+        target = self._t0 + sim_time / self.factor
+        if target > now:
+            wallclock.sleep(target - now)
+            now = wallclock.perf_counter()
+        self.lag_s = max(0.0, now - target)
+        self.max_lag_s = max(self.max_lag_s, self.lag_s)
+        if self.report is not None and sim_time >= self._next_report:
+            self._next_report = sim_time + 1.0
+            self.report({"realtime": self.figures(sim_time, now)})
+
+    def figures(self, sim_time: float, now: float | None = None) -> dict:
+        elapsed = (now or wallclock.perf_counter()) - (self._t0 or 0.0)
+        return {
+            "factor": self.factor,
+            "achieved": round(sim_time / elapsed, 4) if elapsed > 0 else None,
+            "lag_s": round(self.lag_s, 4),
+            "max_lag_s": round(self.max_lag_s, 4),
+        }
+
+    def after_step(self, state, scores) -> None:
+        return None
+
+    def close(self, status: str) -> None:
+        return None

@@ -1,0 +1,197 @@
+"""Lock-step control with real processes over loopback: ``risknet run --controller`` in
+one, the controller in another (examples/controller_acc.py, or this test process)."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as ds
+import pytest
+import zenoh
+from helpers import read_table, risknet, sorted_table
+
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "controller_acc.py"
+ACC_EVENT = "cut_in:target=eb.3,at=3,reaction_time=0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_with_acc(out: Path, log: Path) -> subprocess.CompletedProcess:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    controller = subprocess.Popen(
+        [sys.executable, EXAMPLE, "--listen", endpoint, "--vehicle", "eb.3", "--log", log],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        ready = controller.stdout.readline()  # printed once its queryable is declared
+        assert "answering risknet/acc" in ready, controller.stderr.read()
+        args = ["--duration", "25", "--seed", "1", "--out", out, "--run-id", "acc"]
+        args += ["--connect", endpoint, "--require-zenoh", "--controller", "risknet/acc"]
+        return risknet("run", "highway", *args, "--event", ACC_EVENT, "--no-progress")
+    finally:
+        controller.terminate()
+        controller.wait(timeout=30)
+
+
+def test_the_acc_example_drives_its_vehicle_and_same_seed_same_controller_same_tables(tmp_path):
+    run_with_acc(tmp_path / "a", tmp_path / "a.jsonl")
+    log = [json.loads(line) for line in (tmp_path / "a.jsonl").read_text().splitlines()]
+    agents = read_table(tmp_path / "a", "agents").to_pandas()
+    me = agents[agents.agent_id == "eb.3"].set_index("step").sort_index()
+    # each command is the speed after the next step, exactly
+    commanded = {r["step"] + 1: r["command"] for r in log if r["step"] + 1 in me.index}
+    assert len(commanded) > 100
+    steps = sorted(commanded)
+    np.testing.assert_array_equal(me.speed[steps].to_numpy(), [commanded[s] for s in steps])
+    # marked from the first command on, and no other agent is
+    assert me.controlled[steps].all() and not me.controlled[me.index <= log[0]["step"]].any()
+    assert set(agents.agent_id[agents.controlled].astype(str)) == {"eb.3"}
+    events = read_table(tmp_path / "a", "events").to_pandas()
+    assert events.target.tolist() == ["eb.3"] and events.status.tolist() == ["fired"]
+    assert any(r["braked_on_risk"] for r in log)  # the cut-in's risk reached the controller
+    run_with_acc(tmp_path / "b", tmp_path / "b.jsonl")
+    assert (tmp_path / "a.jsonl").read_text() == (tmp_path / "b.jsonl").read_text()
+    for table, keys in (
+        ("agents", ["step", "agent_id"]),
+        ("pairs", ["step", "ego_id", "other_id"]),
+    ):
+        a, b = sorted_table(tmp_path / "a", table, keys), sorted_table(tmp_path / "b", table, keys)
+        assert a.equals(b), table
+
+
+class Controller:
+    """A controller in this process: ``answer(agents, step)`` gives each reply's bytes."""
+
+    def __init__(self, answer) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"peer"')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        self.session = zenoh.open(cfg)
+        self.answer, self.queries = answer, 0
+        self.queryable = self.session.declare_queryable("test/ctl", self._on_query)
+
+    def _on_query(self, query) -> None:
+        import pyarrow as pa
+
+        with query:
+            agents = pa.ipc.open_stream(query.payload.to_bytes()).read_all()
+            step = int(agents.schema.metadata[b"risknet.step"])
+            self.queries += 1
+            reply = self.answer(agents, step)
+            if isinstance(reply, Exception):
+                query.reply_err(str(reply))
+            else:
+                query.reply("test/ctl", reply)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def controlled_run(out: Path, answer, *extra: str, duration: float = 1.0):
+    controller = Controller(answer)
+    try:
+        return risknet("run", "highway", "--duration", duration, "--out", out, "--no-progress",
+                       "--connect", controller.endpoint, "--require-zenoh",
+                       "--controller", "test/ctl", *extra, check=False)  # fmt: skip
+    finally:
+        controller.close()
+
+
+def test_poses_added_vehicles_lane_changes_and_release_are_carried_out(tmp_path):
+    poses = {}  # step -> (x, y) commanded for the external vehicle "ext"
+
+    def answer(agents, step):
+        ids = agents.column("agent_id").to_pylist()
+        if step < 5:
+            return b"[]"
+        x = 60.0 + 2.0 * (step - 5)
+        poses[step + 1] = (x, -10.25)
+        commands = [{"agent_id": "ext", "x": x, "y": -10.25, "heading": 0.0, "speed": 20.0}]
+        if step == 5:
+            commands[0].update(add=True, kind="truck", length=10.0, width=2.5)
+        if "eb.init1" in ids and step == 6:
+            commands.append({"agent_id": "eb.init1", "speed": 5.0})
+        if step == 20:
+            commands.append({"agent_id": "eb.init1", "release": True})
+        return json.dumps(commands).encode()
+
+    proc = controlled_run(tmp_path, answer, duration=3.0)
+    assert proc.returncode == 0, proc.stderr
+    agents = read_table(tmp_path, "agents").to_pandas()
+    ext = agents[agents.agent_id == "ext"].set_index("step")
+    steps = sorted(set(poses) & set(ext.index))
+    assert len(steps) > 20
+    np.testing.assert_allclose(ext.x[steps], [poses[s][0] for s in steps], atol=1e-6)
+    np.testing.assert_allclose(ext.y[steps], [poses[s][1] for s in steps], atol=1e-6)
+    assert ext.controlled.all() and (ext.kind == "truck").all() and (ext.length == 10.0).all()
+    slow = agents[agents.agent_id == "eb.init1"].set_index("step")
+    assert slow.speed[8] == pytest.approx(5.0) and slow.controlled[8]
+    assert not slow.controlled[22] and slow.speed[25] > 5.0  # released: SUMO accelerates it
+
+
+@pytest.mark.parametrize(
+    ("reply", "message"),
+    [
+        (b'[{"agent_id": "ghost", "speed": 3}]', "command for unknown agent 'ghost'"),
+        (b'[{"agent_id": "eb.init1", "x": 5000, "y": 5000, "heading": 0}]', "off the network"),
+        (b"[{nope", "malformed JSON"),
+        (ValueError("the planner crashed"), "answered with an error: the planner crashed"),
+    ],
+)
+def test_a_bad_reply_ends_the_run_failed_with_one_line_and_readable_data(tmp_path, reply, message):
+    proc = controlled_run(tmp_path, lambda agents, step: reply if step >= 3 else b"[]")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], proc.stderr
+    runs = ds.dataset(tmp_path / "runs.parquet").to_table().to_pylist()
+    assert [r["status"] for r in runs] == ["failed"] and message in runs[0]["error"]
+    assert read_table(tmp_path, "agents").num_rows > 0  # what was stepped is on disk
+
+
+def test_no_controller_in_time_ends_the_run_failed(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = risknet("run", "highway", "--duration", "1", "--out", tmp_path, "--no-progress",
+                   "--listen", endpoint, "--controller", "nobody/here",
+                   "--controller-timeout", "0.5", check=False)  # fmt: skip
+    assert proc.returncode == 2
+    assert "controller nobody/here: no reply within 0.5 s" in proc.stderr.strip().splitlines()[-1]
+    runs = ds.dataset(tmp_path / "runs.parquet").to_table().to_pylist()
+    assert runs[0]["status"] == "failed"
+
+
+def test_a_slow_controller_is_a_timeout_too(tmp_path):
+    release = threading.Event()
+
+    def answer(agents, step):
+        if step >= 2:
+            release.wait(5)  # past the run's timeout: the run gives up first
+        return b"[]"
+
+    try:
+        proc = controlled_run(tmp_path, answer, "--controller-timeout", "0.3")
+    finally:
+        release.set()
+    assert proc.returncode == 2 and "no reply within 0.3 s (step 2" in proc.stderr
+    assert not math.isnan(read_table(tmp_path, "agents").column("x").to_numpy()[0])
+
+
+def test_controller_needs_zenoh(tmp_path):
+    proc = risknet("run", "highway", "--no-zenoh", "--controller", "a/b", "--out", tmp_path,
+                   check=False)  # fmt: skip
+    assert proc.returncode == 2 and "drop --no-zenoh" in proc.stderr
+    assert not (tmp_path / "runs.parquet").exists()
