@@ -114,6 +114,14 @@ def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="redo every run, completed or not")
     p.add_argument("--dry-run", action="store_true", help="list the runs and what would run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        default=[],
+        help="publish every run's live stream through the Zenoh router there (risknet "
+        "router), replacing the file's zenoh setting; repeatable",
+    )
 
 
 def _params_label(run, defaults: Mapping) -> str:
@@ -133,6 +141,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         campaign = load_campaign(args.file)
     except CampaignError as exc:
         raise UserError(str(exc)) from None
+    if args.connect:  # the workers publish through this router, whatever the file says
+        campaign = _with_router(campaign, args.connect)
     root = Path(args.out or campaign.out or DEFAULT_OUT)
     out = make_console(sys.stdout)
     if args.dry_run:
@@ -191,6 +201,19 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     print_summary(out, result)
     return 1 if result.failed else 0
+
+
+def _with_router(campaign, connect: list[str]):
+    import dataclasses
+
+    from bridge.live.bus import check_endpoints
+    from bridge.live.options import LiveOptions, ZenohConfigError
+
+    try:
+        check_endpoints("--connect", connect)
+    except ZenohConfigError as exc:
+        raise UserError(str(exc)) from None
+    return dataclasses.replace(campaign, zenoh=LiveOptions(enabled=True, connect=tuple(connect)))
 
 
 def print_summary(console, result) -> None:
