@@ -121,7 +121,13 @@ class ScoreClient:
 
         connect = [connect] if isinstance(connect, str) else list(connect)
         self._own = session is None
-        self.session = session or zenoh.open(config or _config(connect))
+        if session is None:
+            try:
+                session = zenoh.open(config or _config(connect))
+            except Exception as exc:  # zenoh's own error type
+                where = ", ".join(connect)
+                raise ScoreError(f"cannot reach a scoring service at {where} ({exc})") from None
+        self.session = session
         self._encoding = zenoh.Encoding(ARROW_STREAM)
 
     def score(self, frames, timeout: float = 10.0):

@@ -20,6 +20,9 @@ alternating, because these machines are shared and noisy):
 - ``predict``: trajectory-predictor inference for a 200-agent step;
 - ``forecast``: runs with risk forecasting (learned, cv) against bare stepping on
   the ~380-vehicle highway, and one forecast step of 1,000 agents.
+- ``control``: the scoring service's round trip for a 200-agent frame, lock-step
+  control over free-running on the ~380-vehicle highway, and the lag of
+  ``--realtime 1`` over a 60 s run (``bridge.benchmarks.control``).
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -34,6 +37,7 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 
 SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast")
+SECTIONS += ("control",)
 
 # Keys every full report carries (the performance issue's contract).
 REQUIRED_KEYS = (
@@ -138,6 +142,16 @@ def _forecast(quick: bool) -> dict:
     }
 
 
+def _control(quick: bool) -> dict:
+    from bridge.benchmarks import control
+
+    return {
+        **control.serve_round_trip(queries=100 if quick else 500),
+        **control.lockstep_ratio(duration=10.0 if quick else 40.0, repeats=1 if quick else 3),
+        **control.realtime_lag(duration=10.0 if quick else 60.0),
+    }
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -146,6 +160,7 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "campaign": _campaign,
     "predict": _predict,
     "forecast": _forecast,
+    "control": _control,
 }
 
 
@@ -186,6 +201,11 @@ TARGETS = (
     ("forecast_learned_ratio_vs_bare", ">=", 0.5),
     ("forecast_cv_ratio_vs_bare", ">=", 0.75),
     ("forecast_step_ms_1000_agents", "<=", 150.0),
+    ("serve_p50_ms", "<=", 5.0),
+    ("serve_p99_ms", "<=", 20.0),
+    ("serve_frames_per_s", ">=", 200.0),
+    ("lockstep_ratio", ">=", 0.7),
+    ("realtime_max_lag_ms", "<=", 50.0),
 )
 
 

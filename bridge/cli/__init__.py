@@ -42,7 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--only",
         action="append",
-        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast"),
+        choices=(
+            "engine",
+            "scaling",
+            "sumo",
+            "zenoh",
+            "campaign",
+            "predict",
+            "forecast",
+            "control",
+        ),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=_command("bench", "cmd_bench"))

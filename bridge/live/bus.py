@@ -50,12 +50,6 @@ def zenoh_config(
             raise ZenohConfigError(f"--zenoh-config {path}: {one_line(exc)}") from None
     else:
         cfg = zenoh.Config()
-        if mode == "peer" and connect and not listen:
-            # Only connecting: a leaf, so a client. A router forwards to and from
-            # clients, never between two peers it serves (peers are expected to mesh
-            # directly, and these do not listen), so two peers on one router would
-            # never hear each other (zenoh 1.10, measured: tests/bridge/serve/test_router.py).
-            mode = "client"
         cfg.insert_json5("mode", json.dumps(mode))
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))

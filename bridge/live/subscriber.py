@@ -116,6 +116,23 @@ class LiveMessage:
         return None if sent is None else self.received_at - sent
 
 
+def _open_session(connect, listen, config_file):
+    """The subscriber's session: a client when it only connects, else a peer."""
+    import zenoh
+
+    if connect and not listen and config_file is None:
+        # A router forwards to and from clients but never between two peers it
+        # serves (zenoh 1.10: peers are expected to mesh, and runs that only connect
+        # do not listen), so a peer subscriber on a router would hear no run
+        # (tests/bridge/serve/test_router.py). A client needs its endpoint up when it
+        # opens; when it is not, a peer keeps retrying in the background as before.
+        try:
+            return zenoh.open(zenoh_config(connect=connect, mode="client"))
+        except Exception:  # zenoh's own error type: nobody there yet
+            pass
+    return zenoh.open(zenoh_config(connect=connect, listen=listen, config_file=config_file))
+
+
 def _message_from_sample(sample, received_at: float) -> LiveMessage:
     key_text = str(sample.key_expr)
     run_id, topic = parse_key(key_text)
@@ -178,9 +195,7 @@ class RiskSubscriber:
             check_endpoints("--listen", listen)
             self.connect, self.listen = list(connect), list(listen)
             try:
-                session = zenoh.open(
-                    zenoh_config(connect=connect, listen=listen, config_file=config_file)
-                )
+                session = _open_session(connect, listen, config_file)
             except ZenohConfigError:
                 raise
             except Exception as exc:
