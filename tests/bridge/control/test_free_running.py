@@ -11,7 +11,6 @@ import sys
 import threading
 
 import zenoh
-
 from helpers import read_table
 
 
