@@ -144,6 +144,15 @@ def test_queries_over_the_limits_or_not_arrow_get_error_replies(service):
         replies = list(session.get("risknet/score", payload=payload, timeout=10))
         assert len(replies) == 1 and replies[0].err is not None
         assert re.search(message, replies[0].err.payload.to_string())
+    # a compressed batch states its own decompressed size: refused before decoding
+    sink = pa.BufferOutputStream()
+    table = pa.table({k: v for k, v in three_cars().items()})
+    with pa.ipc.new_stream(
+        sink, table.schema, options=pa.ipc.IpcWriteOptions(compression="lz4")
+    ) as w:
+        w.write_table(table)
+    replies = list(session.get("risknet/score", payload=sink.getvalue().to_pybytes(), timeout=10))
+    assert "compressed Arrow IPC batches are not accepted" in replies[0].err.payload.to_string()
     # several frames, oldest first: the latest is scored (spread out, fewer pairs interact)
     spread = {**three_cars(), "x": [0.0, 50.0, 100.0]}
     assert service.score([spread, three_cars()]).num_rows == 6
