@@ -48,6 +48,15 @@ def add_serve_arguments(p) -> None:
     from bridge.serve.limits import MAX_AGENTS, MAX_FRAMES, MAX_PAYLOAD_BYTES
 
     p.add_argument(
+        "--forecast",
+        choices=("cv", "ca", "learned"),
+        default=None,
+        metavar="MODEL",
+        help="also score risk_forecast (eq. 26-30) from the query's frames, oldest first "
+        "on the 0.2 s grid: cv / ca (constant velocity / acceleration: one frame is "
+        "enough) or learned (the predictor: agents seen in 2 or more frames)",
+    )
+    p.add_argument(
         "--max-agents",
         type=positive_int,
         default=MAX_AGENTS,
@@ -120,9 +129,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise UserError(str(exc)) from None
     limits = QueryLimits(args.max_bytes, args.max_frames, args.max_agents)
+    forecaster = None
+    if args.forecast is not None:
+        from bridge.sim.forecast import Forecaster
+        from bridge.sim.spec import ForecastError
+
+        try:
+            forecaster = Forecaster(args.forecast, None)
+        except ForecastError as exc:
+            raise UserError(str(exc)) from None
     # room for the frames and Zenoh's framing; a larger message never reaches us
     session, listen = open_session(args, SERVE_ENDPOINT, "peer", args.max_bytes + 65536)
-    service = ScoreService(session, engine, limits)
+    service = ScoreService(session, engine, limits, forecaster=forecaster)
     where = ", ".join(listen + args.connect) or f"config {args.zenoh_config}"
     print(
         f"risknet serve: answering {service.key} on {where} (limits: {limits.max_agents} "

@@ -31,7 +31,7 @@ from bridge.store.tables import pairs_schema
 from risknet.client import ARROW_STREAM, SCORE_KEY
 from risknet.config import EngineConfig
 from risknet.engine import score_frame
-from risknet.measures import COLUMNS
+from risknet.measures import COLUMNS, FORECAST_COLUMNS
 
 #: queries waiting for the worker; beyond this a query is answered "busy"
 QUEUE_DEPTH = 64
@@ -53,6 +53,7 @@ class ScoreService:
         config: EngineConfig | None = None,
         limits: QueryLimits | None = None,
         key: str = SCORE_KEY,
+        forecaster=None,
     ) -> None:
         import zenoh
 
@@ -60,6 +61,8 @@ class ScoreService:
         self.config = config or EngineConfig()
         self.limits = limits or QueryLimits()
         self.stats = ServiceStats()
+        # a bridge.sim.forecast.Forecaster: risk_forecast from the query's frames
+        self.forecaster = forecaster
         self.schema = pairs_schema(list(COLUMNS))
         self._metadata = {
             "risknet.table": "pairs",
@@ -121,6 +124,14 @@ class ScoreService:
     def score(self, frames) -> pa.Table:
         """The latest frame's pairs as the Parquet ``pairs`` table."""
         scores = score_frame(frames[-1], self.config)
+        if self.forecaster is not None:
+            from risknet.probabilistic import forecast_risk
+
+            forecast = self.forecaster(frames)  # oldest first, as a run's 0.2 s history
+            engine = self.config
+            risk = forecast_risk(frames[-1], scores.pairs, forecast, engine.field, engine.forecast)
+            for column in FORECAST_COLUMNS:
+                scores.measures[column.name] = risk[column.name]
         return pairs_arrow(scores, self.schema)
 
     def close(self) -> None:

@@ -158,3 +158,41 @@ def test_queries_over_the_limits_or_not_arrow_get_error_replies(service):
     assert service.score([spread, three_cars()]).num_rows == 6
     assert service.score([three_cars(), spread]).num_rows == 4
     assert service.score(three_cars()).num_rows == 6
+
+
+def test_forecast_adds_risk_forecast_as_a_run_computes_it():
+    """``--forecast cv``: the reply's risk_forecast equals the run's own code path
+    (Forecaster + forecast_risk) on the same frames."""
+    from bridge.serve.frames import decode_query
+    from bridge.serve.limits import QueryLimits
+    from bridge.sim.forecast import Forecaster
+    from risknet.config import EngineConfig
+    from risknet.engine import score_frame
+    from risknet.probabilistic import forecast_risk
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "serve", "--listen", endpoint, "--forecast", "cv"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert "answering risknet/score" in proc.stdout.readline(), proc.stderr.read()
+        older = {**three_cars(), "time": [0.0] * 3, "x": [-6.0, 16.0, 35.0]}
+        latest = {**three_cars(), "time": [0.2] * 3}
+        with ScoreClient(endpoint) as client:
+            got = client.score([older, latest]).to_pandas()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    frames = decode_query(encode_frames([older, latest]), QueryLimits())
+    scores, engine = score_frame(frames[-1]), EngineConfig()
+    forecast = Forecaster("cv", None)(frames)
+    risk = forecast_risk(scores.frame, scores.pairs, forecast, engine.field, engine.forecast)
+    want = risk["risk_forecast"].astype(np.float32)
+    assert np.isfinite(want).all() and want.max() > 0
+    ids = scores.frame.agent_id
+    assert got.ego_id.astype(str).tolist() == ids[scores.pairs.i].tolist()  # same pair order
+    assert got.other_id.astype(str).tolist() == ids[scores.pairs.j].tolist()
+    np.testing.assert_array_equal(got.risk_forecast.to_numpy(), want)
