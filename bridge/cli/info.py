@@ -70,6 +70,8 @@ def _print_event_kinds(console) -> None:
                 allowed = ", ".join(map(str, p.choices))
             elif p.kind is bool:
                 allowed = "true, false"
+            elif p.kind is str:  # a name (cut_in's target vehicle)
+                allowed = "any"
             else:
                 allowed = f"{p.minimum:g}..{p.maximum:g}"
             first = k == 0
