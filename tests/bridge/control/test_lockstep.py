@@ -17,6 +17,8 @@ import pytest
 import zenoh
 from helpers import read_table, risknet, sorted_table
 
+pytestmark = pytest.mark.sumo  # real SUMO runs in their own processes
+
 EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "controller_acc.py"
 ACC_EVENT = "cut_in:target=eb.3,at=3,reaction_time=0.1"
 

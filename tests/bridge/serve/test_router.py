@@ -10,8 +10,11 @@ import subprocess
 import sys
 import threading
 
+import pytest
 import zenoh
 from helpers import risknet
+
+pytestmark = pytest.mark.sumo  # real SUMO runs in their own processes
 
 
 def free_port() -> int:

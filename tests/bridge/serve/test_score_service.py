@@ -66,6 +66,7 @@ def stored_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.sumo
 def test_returned_pairs_equal_what_the_run_stored_for_the_same_frame(service, stored_run):
     agents, pairs = read_table(stored_run, "agents"), read_table(stored_run, "pairs")
     steps = agents.column("step").to_numpy()
