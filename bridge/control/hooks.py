@@ -116,8 +116,8 @@ class ControlHook:
 class RealtimePacer:
     """Waits before each step until the wall clock catches up with ``factor`` x sim time.
 
-    ``report`` (if given) receives the figures once per simulated second, for the
-    status messages: ``{"realtime": {"factor", "achieved", "lag_s", "max_lag_s"}}``;
+    ``report`` (if given) receives the figures before every step, for the status
+    messages: ``{"realtime": {"factor", "achieved", "lag_s", "max_lag_s"}}``;
     the lag is how far the run is behind its schedule (0 while it keeps up).
     """
 
@@ -130,7 +130,6 @@ class RealtimePacer:
         self.max_lag_s = 0.0
         self.lag_s = 0.0
         self._t0: float | None = None
-        self._next_report = 0.0
 
     def before_step(self, session, step: int) -> None:
         now = wallclock.perf_counter()
@@ -143,8 +142,7 @@ class RealtimePacer:
             now = wallclock.perf_counter()
         self.lag_s = max(0.0, now - target)
         self.max_lag_s = max(self.max_lag_s, self.lag_s)
-        if self.report is not None and sim_time >= self._next_report:
-            self._next_report = sim_time + 1.0
+        if self.report is not None:  # every step (a dict update): the final status is exact
             self.report({"realtime": self.figures(sim_time, now)})
 
     def figures(self, sim_time: float, now: float | None = None) -> dict:
