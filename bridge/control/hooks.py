@@ -113,12 +113,18 @@ class ControlHook:
             pass
 
 
+#: [s] simulated time at the start during which a late step moves the schedule
+WARMUP_SIM_S = 1.0
+
+
 class RealtimePacer:
     """Waits before each step until the wall clock catches up with ``factor`` x sim time.
 
     ``report`` (if given) receives the figures before every step, for the status
     messages: ``{"realtime": {"factor", "achieved", "lag_s", "max_lag_s"}}``;
-    the lag is how far the run is behind its schedule (0 while it keeps up).
+    the lag is how far the run is behind its schedule (0 while it keeps up). During
+    the first ``WARMUP_SIM_S`` simulated seconds a late step moves the schedule
+    instead of counting as lag.
     """
 
     lockstep = False
@@ -140,6 +146,11 @@ class RealtimePacer:
         if target > now:
             wallclock.sleep(target - now)
             now = wallclock.perf_counter()
+        if sim_time < WARMUP_SIM_S and now > target:
+            # start-up (the first steps load the compiled kernels, ~0.5 s): the
+            # schedule starts again from here rather than the run racing to catch up
+            self._t0 += now - target
+            target = now
         self.lag_s = max(0.0, now - target)
         self.max_lag_s = max(self.max_lag_s, self.lag_s)
         if self.report is not None:  # every step (a dict update): the final status is exact
