@@ -18,6 +18,8 @@ from bridge.control.commands import Command, ControlError
 # SUMO vehicle classes of the kinds an external vehicle may have
 _VCLASS = {"car": "passenger", "truck": "truck", "bus": "bus", "motorcycle": "motorcycle",
            "bicycle": "bicycle"}  # fmt: skip
+#: [s] how long a lane-change command stays in force
+LANE_CHANGE_HOLD_S = 10.0
 #: [m] a pose farther than this from the nearest lane's centre line is off the network
 OFF_NETWORK_M = 10.0
 
@@ -125,7 +127,9 @@ class ExternalDriver:
         target = index + (1 if direction == "left" else -1)  # SUMO counts lanes from the right
         if not 0 <= target < lanes:
             raise ControlError(f"lane change {direction} for {vid!r}: no lane there")
-        sumo.vehicle.changeLane(vid, target, sumo.simulation.getDeltaT())
+        # held long enough for the change to finish: with the sublane model SUMO moves the
+        # vehicle across at its lateral speed, over several steps
+        sumo.vehicle.changeLane(vid, target, LANE_CHANGE_HOLD_S)
 
     def _release(self, session, sumo, vid: str) -> None:
         if vid not in session.controlled:

@@ -116,23 +116,30 @@ def controlled_run(out: Path, answer, *extra: str, duration: float = 1.0):
 
 def test_poses_added_vehicles_lane_changes_and_release_are_carried_out(tmp_path):
     poses = {}  # step -> (x, y) commanded for the external vehicle "ext"
+    turn = {}  # eb.init0's lane index before and after its commanded lane change
 
     def answer(agents, step):
         ids = agents.column("agent_id").to_pylist()
         if step < 5:
             return b"[]"
-        x = 60.0 + 2.0 * (step - 5)
+        x = 600.0 + 2.0 * (step - 5)  # ahead of the initial vehicles, out of their way
         poses[step + 1] = (x, -10.25)
         commands = [{"agent_id": "ext", "x": x, "y": -10.25, "heading": 0.0, "speed": 20.0}]
         if step == 5:
             commands[0].update(add=True, kind="truck", length=10.0, width=2.5)
-        if "eb.init1" in ids and step == 6:
-            commands.append({"agent_id": "eb.init1", "speed": 5.0})
+        if "wb.init1" in ids and step == 6:
+            commands.append({"agent_id": "wb.init1", "speed": 5.0})
         if step == 20:
-            commands.append({"agent_id": "eb.init1", "release": True})
+            commands.append({"agent_id": "wb.init1", "release": True})
+        if step == 25:  # eb.init0 to a neighbouring lane, whichever side has one
+            lane = agents.column("lane").to_pylist()[ids.index("eb.init0")]
+            index = int(lane.rsplit("_", 1)[1])
+            turn["from"], turn["to"] = index, index + (1 if index == 0 else -1)
+            side = "left" if turn["to"] > index else "right"
+            commands.append({"agent_id": "eb.init0", "lane_change": side})
         return json.dumps(commands).encode()
 
-    proc = controlled_run(tmp_path, answer, duration=3.0)
+    proc = controlled_run(tmp_path, answer, duration=8.0)
     assert proc.returncode == 0, proc.stderr
     agents = read_table(tmp_path, "agents").to_pandas()
     ext = agents[agents.agent_id == "ext"].set_index("step")
@@ -141,9 +148,11 @@ def test_poses_added_vehicles_lane_changes_and_release_are_carried_out(tmp_path)
     np.testing.assert_allclose(ext.x[steps], [poses[s][0] for s in steps], atol=1e-6)
     np.testing.assert_allclose(ext.y[steps], [poses[s][1] for s in steps], atol=1e-6)
     assert ext.controlled.all() and (ext.kind == "truck").all() and (ext.length == 10.0).all()
-    slow = agents[agents.agent_id == "eb.init1"].set_index("step")
+    slow = agents[agents.agent_id == "wb.init1"].set_index("step")
     assert slow.speed[8] == pytest.approx(5.0) and slow.controlled[8]
     assert not slow.controlled[22] and slow.speed[25] > 5.0  # released: SUMO accelerates it
+    turned = agents[agents.agent_id == "eb.init0"].set_index("step").sort_index().lane.astype(str)
+    assert turned[25] == f"eb_{turn['from']}" and turned.iloc[-1] == f"eb_{turn['to']}"
 
 
 @pytest.mark.parametrize(
