@@ -160,11 +160,11 @@ def test_poses_added_vehicles_lane_changes_and_release_are_carried_out(tmp_path)
     [
         (b'[{"agent_id": "ghost", "speed": 3}]', "command for unknown agent 'ghost'"),
         (b'[{"agent_id": "eb.init1", "x": 5000, "y": 5000, "heading": 0}]', "off the network"),
-        (b"[{nope", "malformed JSON"),
         (ValueError("the planner crashed"), "answered with an error: the planner crashed"),
     ],
 )
 def test_a_bad_reply_ends_the_run_failed_with_one_line_and_readable_data(tmp_path, reply, message):
+    # (malformed JSON or Arrow takes the same way out: tests/bridge/control/test_commands.py)
     proc = controlled_run(tmp_path, lambda agents, step: reply if step >= 3 else b"[]")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

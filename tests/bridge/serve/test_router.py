@@ -51,7 +51,7 @@ def wait_until_subscribed(endpoint: str) -> None:
 def test_a_campaign_through_the_router_is_watched_by_subscribe(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     (tmp_path / "c.toml").write_text(
-        'name = "routed"\nduration = 2\nseeds = [1, 2, 3, 4]\n[[matrix]]\nscenario = "highway"\n'
+        'name = "routed"\nduration = 1\nseeds = [1, 2, 3, 4]\n[[matrix]]\nscenario = "highway"\n'
     )
     router = start("router", "--listen", endpoint)
     watcher = None
