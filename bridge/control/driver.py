@@ -36,6 +36,8 @@ class ExternalDriver:
     def apply(self, session, commands: list[Command]) -> None:
         """Carry out ``commands`` before the next step (ControlError: none is half-done
         for the failing agent; earlier ones of the list are applied)."""
+        if not commands and not session.controlled:
+            return  # the usual lock-step answer: nothing to do, not even a look at SUMO
         sumo = session.sumo
         present = set(sumo.vehicle.getIDList())
         self.pending -= present

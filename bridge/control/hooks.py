@@ -14,6 +14,7 @@ The contracts are in docs/control.md and docs/zenoh.md.
 from __future__ import annotations
 
 import collections
+import sys
 import time as wallclock
 from collections.abc import Callable
 
@@ -113,6 +114,10 @@ class ControlHook:
             pass
 
 
+#: [s] the interpreter's thread switch interval while a run is paced
+REALTIME_SWITCH_INTERVAL_S = 0.0005
+#: [s] the last part of each wait spent spinning rather than sleeping
+SPIN_S = 0.002
 #: [s] simulated time at the start during which a late step moves the schedule
 WARMUP_SIM_S = 1.0
 
@@ -136,6 +141,12 @@ class RealtimePacer:
         self.max_lag_s = 0.0
         self.lag_s = 0.0
         self._t0: float | None = None
+        # The stepping thread wakes with the GIL often held by the step finisher (the
+        # previous step's scoring and sinks), which hands it over only every switch
+        # interval (5 ms by default): measured lags came in multiples of 4 ms. A
+        # paced run is mostly idle, so a shorter interval costs little.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
 
     def before_step(self, session, step: int) -> None:
         now = wallclock.perf_counter()
@@ -144,8 +155,12 @@ class RealtimePacer:
         sim_time = session.time
         target = self._t0 + sim_time / self.factor
         if target > now:
-            wallclock.sleep(target - now)
-            now = wallclock.perf_counter()
+            # sleep wakes up to a few ms late on a busy machine: sleep to just before
+            # the target, then wait out the rest (at most SPIN_S of one core)
+            if target - now > SPIN_S:
+                wallclock.sleep(target - now - SPIN_S)
+            while (now := wallclock.perf_counter()) < target:
+                pass
         if sim_time < WARMUP_SIM_S and now > target:
             # start-up (the first steps load the compiled kernels, ~0.5 s): the
             # schedule starts again from here rather than the run racing to catch up
@@ -169,4 +184,4 @@ class RealtimePacer:
         return None
 
     def close(self, status: str) -> None:
-        return None
+        sys.setswitchinterval(self._switch_interval)
