@@ -147,8 +147,8 @@ def _control(quick: bool) -> dict:
 
     return {
         **control.serve_round_trip(queries=100 if quick else 500),
-        **control.lockstep_ratio(duration=10.0 if quick else 40.0, repeats=1 if quick else 3),
-        **control.realtime_lag(duration=10.0 if quick else 60.0),
+        **control.lockstep_ratio(duration=5.0 if quick else 40.0, repeats=1 if quick else 3),
+        **control.realtime_lag(duration=5.0 if quick else 60.0),
     }
 
 
