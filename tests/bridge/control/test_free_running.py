@@ -25,7 +25,7 @@ def free_port() -> int:
 
 def test_published_commands_drive_a_vehicle_and_realtime_reports_factor_and_lag(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = ["run", "highway", "--duration", "6", "--realtime", "2", "--run-id", "fr"]
+    args = ["run", "highway", "--duration", "10", "--realtime", "2", "--run-id", "fr"]
     args += ["--listen", endpoint, "--zenoh-budget", "1", "--out", tmp_path, "--no-progress"]
     run = subprocess.Popen(
         [sys.executable, "-m", "bridge.cli", *map(str, args)],
