@@ -41,11 +41,20 @@ class ExternalDriver:
         sumo = session.sumo
         present = set(sumo.vehicle.getIDList())
         self.pending -= present
-        for gone in [a for a in session.controlled if a not in present | self.pending]:
+        known = present | self.pending
+        for gone in [a for a in session.controlled if a not in known]:
             session.controlled.discard(gone)  # arrived or removed: nothing left to drive
             self.modes.pop(gone, None)
         for command in commands:
-            self._apply_one(session, sumo, command, present)
+            try:
+                self._apply_one(session, sumo, command, present)
+            except ControlError:
+                raise
+            except Exception as exc:  # libsumo's TraCIException: SUMO's own refusal
+                text = " ".join(str(exc).split())[:200]
+                raise ControlError(
+                    f"command for {command.agent_id!r}: SUMO refused it ({text})"
+                ) from None
             self.applied += 1
 
     def _apply_one(self, session, sumo, c: Command, present: set[str]) -> None:
@@ -56,7 +65,10 @@ class ExternalDriver:
             self._add(sumo, c)
             session.controlled.add(vid)
         elif vid not in present and vid not in self.pending:
-            raise ControlError(f"command for unknown agent {vid!r} (not in the simulation now)")
+            raise ControlError(
+                f"command for unknown agent {vid!r} (no SUMO vehicle of that id now; "
+                "persons cannot be driven)"
+            )
         elif c.release:
             self._release(session, sumo, vid)
             return
