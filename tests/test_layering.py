@@ -172,12 +172,12 @@ def test_only_the_command_line_parses_arguments_prints_with_rich_or_is_imported_
 BRIDGE_LAYERS = {
     "bridge.cli": {"bridge.benchmarks", "bridge.campaign", "bridge.sim", "bridge.events",
                    "bridge.live", "bridge.store", "bridge.report", "bridge.recordings",
-                   "bridge.dashboard"},
+                   "bridge.dashboard", "bridge.serve", "bridge.control"},
     # the browser view: reads runs from live (Zenoh) and store (Parquet), the road from sim
     "bridge.dashboard": {"bridge.sim", "bridge.live", "bridge.store"},
     "bridge.report": {"bridge.campaign", "bridge.events", "bridge.store"},
     "bridge.benchmarks": {"bridge.campaign", "bridge.sim", "bridge.events", "bridge.live",
-                          "bridge.store", "bridge.recordings"},
+                          "bridge.store", "bridge.recordings", "bridge.serve", "bridge.control"},
     "bridge.campaign": {"bridge.sim", "bridge.events", "bridge.live", "bridge.store"},
     "bridge.sim": {"bridge.events", "bridge.live", "bridge.store"},
     "bridge.events": {"bridge.store"},
@@ -186,6 +186,12 @@ BRIDGE_LAYERS = {
     # without SUMO, so it sits beside sim, not on it
     "bridge.recordings": {"bridge.live", "bridge.store"},
     "bridge.store": set(),
+    # the scoring service: the engine behind a queryable, built on the live codec and
+    # the stored schema (no SUMO); the command line and the benchmarks start it
+    "bridge.serve": {"bridge.live", "bridge.store"},
+    # external control: commands applied between steps, built on the live layer; the run
+    # gets its hooks from the command line, so only cli and benchmarks import it
+    "bridge.control": {"bridge.live", "bridge.store"},
 }  # fmt: skip
 
 

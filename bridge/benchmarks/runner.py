@@ -24,6 +24,9 @@ alternating, because these machines are shared and noisy):
   view) on one core, as recording seconds per wall second.
 - ``dashboard``: the ~380-vehicle highway drawn in headless Chromium (updates/s),
   and the run's speed with the browser stopped over with it drawing.
+- ``control``: the scoring service's round trip for a 200-agent frame, lock-step
+  control over free-running on the ~380-vehicle highway, and the lag of
+  ``--realtime 1`` over a 60 s run (``bridge.benchmarks.control``).
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -39,7 +42,7 @@ from datetime import UTC, datetime
 
 SECTIONS = (
     "engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay",
-    "dashboard",
+    "dashboard", "control",
 )  # fmt: skip
 
 # Keys every full report carries (the performance issue's contract).
@@ -157,6 +160,16 @@ def _dashboard(quick: bool) -> dict:
     return dashboard_rates(duration=10.0 if quick else 40.0, repeats=1 if quick else 3)
 
 
+def _control(quick: bool) -> dict:
+    from bridge.benchmarks import control
+
+    return {
+        **control.serve_round_trip(queries=100 if quick else 500),
+        **control.lockstep_ratio(duration=5.0 if quick else 40.0, repeats=1 if quick else 3),
+        **control.realtime_lag(duration=5.0 if quick else 60.0),
+    }
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -167,6 +180,7 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "forecast": _forecast,
     "replay": _replay,
     "dashboard": _dashboard,
+    "control": _control,
 }
 
 
@@ -210,6 +224,11 @@ TARGETS = (
     ("replay_realtime_factor", ">=", 20.0),
     ("dashboard_updates_per_s", ">=", 10.0),
     ("dashboard_paused_browser_ratio", ">=", 0.95),
+    ("serve_p50_ms", "<=", 5.0),
+    ("serve_p99_ms", "<=", 20.0),
+    ("serve_frames_per_s", ">=", 200.0),
+    ("lockstep_ratio", ">=", 0.7),
+    ("realtime_max_lag_ms", "<=", 50.0),
 )
 
 

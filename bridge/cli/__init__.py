@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KIND[:P=V,...]",
         help="inject a long-tail event, e.g. cut_in:gap=4 (see 'risknet scenarios'); repeatable",
     )
+    from bridge.cli.control_args import add_control_options
+
+    add_control_options(p)
     p.set_defaults(func=_command("run", "cmd_run"))
 
     p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
@@ -112,6 +115,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dashboard", help="the live risk map in a browser, or a stored run")
     dashboard.add_dashboard_arguments(p)
     p.set_defaults(func=_command("dashboard", "cmd_dashboard"))
+
+    from bridge.cli import serve  # argument definitions only: light to import
+
+    p = sub.add_parser("serve", help="the scoring service: frames in, pairs out, over Zenoh")
+    serve.add_serve_arguments(p)
+    p.set_defaults(func=_command("serve", "cmd_serve"))
+
+    p = sub.add_parser("router", help="a Zenoh router where runs and subscribers meet")
+    serve.add_router_arguments(p)
+    p.set_defaults(func=_command("serve", "cmd_router"))
     return parser
 
 
