@@ -41,6 +41,14 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop training after this")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads (default 1)")
     p.add_argument("--modes", type=int, default=d.model.modes, help="number of modes L")
+    p.add_argument(
+        "--calibration-batches",
+        type=int,
+        default=d.calibration_batches,
+        metavar="N",
+        help=f"batches of the calibration stage after the epochs, 0 = none "
+        f"({d.calibration_batches})",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -54,6 +62,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.epochs <= 0 or args.batch_targets <= 0 or args.modes <= 0 or args.threads <= 0:
         return _error("--epochs, --batch-targets, --modes and --threads must be positive")
+    if args.calibration_batches < 0:
+        return _error(f"--calibration-batches {args.calibration_batches}: must be 0 or more")
     try:
         parse_seeds(args.train_seeds), parse_seeds(args.val_seeds)
     except DatasetError as exc:
@@ -69,6 +79,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         threads=args.threads,
         train_seeds=args.train_seeds,
         val_seeds=args.val_seeds,
+        calibration_batches=args.calibration_batches,
         model=ModelConfig(modes=args.modes),
     )
     console = make_console(sys.stderr)

@@ -8,10 +8,10 @@ import json
 from helpers import risknet
 from synthetic import highd_vehicles, write_highd
 
+from bridge.cli import build_parser
 from bridge.recordings.highd import read_highd
 from bridge.recordings.replay import ReplaySpec, replay
-from risknet.predict.config import TrainConfig
-from risknet.predict.train import train
+from risknet.predict import checkpoint
 
 
 def test_train_and_evaluate_on_replayed_highd_recordings(tmp_path):
@@ -21,17 +21,35 @@ def test_train_and_evaluate_on_replayed_highd_recordings(tmp_path):
         recording, _ = read_highd(tmp_path / "rec", number)
         run_id = f"replay-highd-r{number:02d}"
         replay(ReplaySpec(recording, tmp_path / "data", run_id, step_length=0.2))
-    # what `risknet train --data` runs, with a short calibration stage (the command's
-    # fixed 1,000 batches take minutes)
-    cfg = TrainConfig(epochs=1, train_seeds="1", val_seeds="2", calibration_batches=2)
-    card = train(tmp_path / "data", tmp_path / "model.pt", cfg)
+    model = tmp_path / "model.pt"
+    result = risknet("train", "--data", tmp_path / "data", "--out", model, "--epochs", 1,
+                     "--train-seeds", 1, "--val-seeds", 2, "--calibration-batches", 2,
+                     "--no-progress")  # fmt: skip
+    assert result.stdout.startswith(f"wrote {model}:")
+    _, _, card = checkpoint.load(model)
     assert card["data"]["train"]["targets"] > 0
     assert len(card["data"]["train_runs"]) == 1 and card["data"]["train_runs"][0].endswith("-r01")
-    result = risknet("evaluate", "--model", str(tmp_path / "model.pt"), "--data",
-                     str(tmp_path / "data"), "--seeds", "3", "--json")  # fmt: skip
+    # the stage ran for the batches asked for: its history ends at batch 2
+    assert card["training"]["calibration_batches"] == 2
+    assert card["calibration"]["stage"][-1]["batch"] == 2
+    result = risknet("evaluate", "--model", model, "--data", tmp_path / "data", "--seeds", 3,
+                     "--json")  # fmt: skip
     report = json.loads(result.stdout)
     overall = report["overall"]["model"]
     assert overall["n"] > 0
     assert {"ade", "fde", "apde", "anll", "fnll"} <= set(overall)
     # 4 vehicles at constant speed, seen for 12 s at 5 Hz: every target is a highway one
     assert report["per_family"]["highway"]["model"]["n"] == overall["n"]
+
+
+def test_train_refuses_a_negative_calibration_stage(tmp_path, capsys):
+    # the command's own function, in this process (a fresh one only adds torch's import)
+    args = build_parser().parse_args(
+        ["train", "--data", str(tmp_path), "--out", str(tmp_path / "m.pt"),
+         "--calibration-batches", "-1"]
+    )  # fmt: skip
+    assert args.func(args) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "risknet: error: --calibration-batches -1: must be 0 or more"
+    ]
+    assert not (tmp_path / "m.pt").exists()
