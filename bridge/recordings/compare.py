@@ -8,7 +8,10 @@ other). Definitions (docs/recordings.md):
   ttc = gap / (speed_f - speed_l) when closing, +inf otherwise;
 - highD's ``dhw`` is read as the distance between the same corner of both boxes
   (``highd.DHW_REFERENCE``), so ``dhw - gap`` is one vehicle's length and highD's
-  ``thw`` = dhw / |xVelocity| is larger than ours by that length over the speed.
+  ``thw`` = dhw / |xVelocity| is larger than ours by that length over the speed;
+  its ``ttc`` divides the same ``dhw`` by the closing speed (as the published rows
+  show, docs/recordings.md), larger than ours by that length over the closing speed.
+  The ``*_same_gap_s`` figures redo highD's division with the gap converted.
 
 Which reading of ``dhw`` fits a recording is measured, not assumed: for each
 pair the distance between the boxes (from the positions) is compared with
@@ -82,8 +85,10 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
         "same corner (upper-left x)": dhw - box_gap - reference,
         "centre to centre": dhw - box_gap - 0.5 * (length_f + length_l),
     }
+    closing = speed - np.abs(own["precedingXVelocity"][row])
     with np.errstate(divide="ignore", invalid="ignore"):
         thw_same_gap = (dhw - reference) / speed
+        ttc_same_gap = (dhw - reference) / closing
     both_ttc = has & (ttc > 0) & np.isfinite(ours_ttc)
     return {
         "pairs": int(row.size),
@@ -95,6 +100,7 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
         "thw_ours_minus_highd_s": _stats((ours_thw - thw)[has & (thw > 0)]),
         "thw_ours_minus_highd_same_gap_s": _stats((ours_thw - thw_same_gap)[has & (speed > 0)]),
         "ttc_ours_minus_highd_s": _stats((ours_ttc - ttc)[both_ttc]),
+        "ttc_ours_minus_highd_same_gap_s": _stats((ours_ttc - ttc_same_gap)[both_ttc]),
         "ttc_defined_ours_not_highd": int((has & (ttc <= 0) & np.isfinite(ours_ttc)).sum()),
         "ttc_defined_highd_not_ours": int((has & (ttc > 0) & ~np.isfinite(ours_ttc)).sum()),
     }

@@ -9,7 +9,8 @@ are 1, 2, ... in order of appearance; ``NN_risknetIds.csv`` maps them back. The
 neighbour columns come from the lanes (left/right in the driving direction, the
 same carriageway); ``dhw``/``thw``/``ttc`` follow highD's reading
 (``bridge.recordings.highd.DHW_REFERENCE``): dhw = bumper gap + the reference
-length, thw = dhw / |xVelocity|, ttc = gap / closing speed, 0 where undefined.
+length, thw = dhw / |xVelocity|, ttc = dhw / closing speed (as in the published
+rows: the same distance as dhw, not the bumper gap), 0 where undefined.
 """
 
 from __future__ import annotations
@@ -126,7 +127,8 @@ def _headways(a, frame, track, direction) -> dict[str, np.ndarray]:
     closing = speed - np.abs(vx[r])
     with np.errstate(divide="ignore", invalid="ignore"):
         thw = np.where(has & (speed > 0), dhw / speed, 0.0)
-        ttc = np.where(has & (closing > 0), np.maximum(gap, 0.0) / closing, 0.0)
+        # highD's ttc divides the same distance as its dhw (docs/recordings.md), not the gap
+        ttc = np.where(has & (closing > 0), dhw / closing, 0.0)
     following = np.zeros(frame.size, dtype=np.int64)
     followers = np.flatnonzero(has)
     # the nearest follower of each leader (a leader can have more than one at a merge)

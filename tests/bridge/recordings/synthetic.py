@@ -55,9 +55,9 @@ def highd_tables(vehicles: list[dict], recording: int = 1) -> dict[str, pd.DataF
             if lead is not None:
                 x_lead = lead["x0"] + lead["v"] * ti
                 dhw = x_lead - xi  # rear to rear
-                gap = dhw - v["length"]
                 closing = v["v"] - lead["v"]
-                row.update(dhw=dhw, thw=dhw / v["v"], ttc=gap / closing if closing > 0 else 0.0,
+                # highD's ttc divides dhw itself, not the bumper gap (docs/recordings.md)
+                row.update(dhw=dhw, thw=dhw / v["v"], ttc=dhw / closing if closing > 0 else 0.0,
                            precedingId=lead["id"], precedingXVelocity=lead["v"])  # fmt: skip
             if k > 0:
                 row["followingId"] = vehicles[k - 1]["id"]

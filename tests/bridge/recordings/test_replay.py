@@ -55,7 +55,9 @@ def test_replay_writes_the_dataset_and_the_engine_scores_the_pair(tmp_path):
     # highD's thw is dhw / v: ours is shorter by the follower's 12 m over 30 m/s
     assert comparison["thw_ours_minus_highd_s"]["median_abs"] == pytest.approx(0.4, rel=1e-5)
     assert comparison["thw_ours_minus_highd_same_gap_s"]["max_abs"] < 1e-6
-    assert comparison["ttc_ours_minus_highd_s"]["max_abs"] < 1e-5
+    # highD's ttc is dhw / closing speed: ours is shorter by 12 m over 2 m/s
+    assert comparison["ttc_ours_minus_highd_s"]["median_abs"] == pytest.approx(6.0, rel=1e-5)
+    assert comparison["ttc_ours_minus_highd_same_gap_s"]["max_abs"] < 1e-5
 
 
 def test_compare_counts_only_pairs_the_recording_names(tmp_path):
