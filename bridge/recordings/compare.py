@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as ds
 
-from bridge.recordings.recording import Recording
+from bridge.recordings.recording import Recording, find_rows
 from bridge.store.layout import partition_dir
 
 TOLERANCE_M = 0.1
@@ -45,12 +45,6 @@ def _stats(diff: np.ndarray) -> dict:
     }
 
 
-def _row_of(keys: np.ndarray, order: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """The row whose key is ``wanted`` (``order`` sorts ``keys``); check equality after."""
-    pos = np.clip(np.searchsorted(keys[order], wanted), 0, max(keys.size - 1, 0))
-    return order[pos]
-
-
 def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -> dict:
     """The comparison as a dict of figures (see the module docstring)."""
     folder = partition_dir(Path(root), "pairs", scenario, run_id)
@@ -60,19 +54,16 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
         .to_pandas()
     )
     pairs = pairs[np.isfinite(pairs["thw"].to_numpy(dtype=np.float64))]
-    width = int(rec.track.max(initial=0)) + 1
-    rec_key = rec.frame * width + rec.track
     leader = rec.leader if rec.leader is not None else np.full(rec.rows, -1, dtype=np.int64)
     ego = pairs["ego_id"].astype(str).astype(np.int64).to_numpy()
     other = pairs["other_id"].astype(str).astype(np.int64).to_numpy()
-    key = pairs["step"].to_numpy(dtype=np.int64) * width + ego
-    order = np.argsort(rec_key)
-    row = _row_of(rec_key, order, key)
-    follows = (rec_key[row] == key) & (leader[row] == other)
+    row = find_rows(rec.frame, rec.track, pairs["step"].to_numpy(dtype=np.int64), ego)
+    follows = (row >= 0) & (leader[np.maximum(row, 0)] == other)
     row = row[follows]
     ours_thw = pairs["thw"].to_numpy(dtype=np.float64)[follows]
     ours_ttc = pairs["ttc"].to_numpy(dtype=np.float64)[follows]
-    lead_row = _row_of(rec_key, order, rec.frame[row] * width + leader[row])
+    # both agents of a scored pair are in its frame: the leader's row exists
+    lead_row = find_rows(rec.frame, rec.track, rec.frame[row], leader[row])
     length_f, length_l = rec.length[row], rec.length[lead_row]
     direction = own["drivingDirection"][row]
     reference = np.where(direction == 1, length_l, length_f)

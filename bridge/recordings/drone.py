@@ -18,7 +18,7 @@ import numpy as np
 from bridge.recordings.csvfiles import find_recording, one_row, read_table
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+from bridge.recordings.recording import Recording, check_unique_rows, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
@@ -109,16 +109,11 @@ def _convert(tracks, kind: np.ndarray, dataset: str) -> dict[str, np.ndarray]:
 
 
 def _lead_gaps(col: dict[str, np.ndarray], lead: np.ndarray) -> np.ndarray:
-    """[m] bumper gap to ``leadId`` along the follower's heading, NaN without one."""
-    frame, track = col["frame"], col["track"]
-    width = track.max(initial=0) + 1
-    key = frame * width + track
-    order = np.argsort(key)
-    wanted = frame * width + np.maximum(lead, 0)
-    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
-    row = order[pos] if key.size else pos
-    found = (lead >= 0) & (key[row] == wanted) if key.size else lead >= 0
-    dx, dy = col["x"][row] - col["x"], col["y"][row] - col["y"]
+    """[m] bumper gap to ``leadId`` along the follower's heading, NaN without one in the
+    same frame."""
+    row = find_rows(col["frame"], col["track"], col["frame"], lead)
+    r = np.maximum(row, 0)
+    dx, dy = col["x"][r] - col["x"], col["y"][r] - col["y"]
     along = dx * np.cos(col["heading"]) + dy * np.sin(col["heading"])
-    gap = along - 0.5 * (col["length"] + col["length"][row])
-    return np.where(found, gap, np.nan)
+    gap = along - 0.5 * (col["length"] + col["length"][r])
+    return np.where(row >= 0, gap, np.nan)

@@ -22,7 +22,7 @@ import numpy as np
 from bridge.recordings.csvfiles import find_recording, one_row, read_table
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+from bridge.recordings.recording import Recording, check_unique_rows, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
@@ -144,15 +144,11 @@ def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.nd
 
 def _gaps(track, frame, preceding, dhw, x, length, direction) -> np.ndarray:
     """[m] bumper gap to the preceding vehicle: from dhw (:data:`DHW_REFERENCE`), or
-    from the boxes where dhw is 0; NaN without a preceding vehicle."""
-    key = frame * (track.max(initial=0) + 1) + track
-    order = np.argsort(key)
-    wanted = frame * (track.max(initial=0) + 1) + preceding
-    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
-    leader_row = order[pos] if key.size else pos
-    found = (preceding > 0) & (key[leader_row] == wanted) if key.size else preceding > 0
+    from the boxes where dhw is 0; NaN without a preceding vehicle in the same frame."""
+    row = find_rows(frame, track, frame, np.where(preceding > 0, preceding, -1))
+    leader_row = np.maximum(row, 0)
     reference = np.where(direction == 1, length[leader_row], length)
     from_dhw = dhw - reference
     from_boxes = np.abs(x[leader_row] - x) - 0.5 * (length + length[leader_row])
     gap = np.where(dhw > 0, from_dhw, from_boxes)
-    return np.where(found, gap, np.nan)
+    return np.where(row >= 0, gap, np.nan)

@@ -23,6 +23,7 @@ import pandas as pd
 
 import sumo_scenarios
 from bridge.recordings.highd import RECORDING_META_COLUMNS, TRACKS_COLUMNS, TRACKS_META_COLUMNS
+from bridge.recordings.recording import find_rows
 from bridge.recordings.stored import StoredRun, track_numbers
 from bridge.recordings.writing import write_background, write_csv
 
@@ -102,21 +103,10 @@ def _lane_ids(a: pd.DataFrame) -> np.ndarray:
     return number[inverse.reshape(-1)]
 
 
-def _rows_of(frame: np.ndarray, track: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """Row of (frame, wanted track) for every row, -1 where that track is not there."""
-    width = int(track.max(initial=0)) + 1
-    key = frame * width + track
-    order = np.argsort(key)
-    want = frame * width + np.maximum(wanted, 0)
-    pos = np.clip(np.searchsorted(key[order], want), 0, max(key.size - 1, 0))
-    row = order[pos]
-    return np.where((wanted > 0) & (key[row] == want), row, -1)
-
-
 def _headways(a, frame, track, direction) -> dict[str, np.ndarray]:
     id_of = dict(zip(a["agent_id"], track, strict=False))
     leader_track = a["leader_id"].map(id_of).fillna(0).to_numpy(dtype=np.int64)
-    row = _rows_of(frame, track, leader_track)
+    row = find_rows(frame, track, frame, np.where(leader_track > 0, leader_track, -1))
     has = row >= 0
     r = np.maximum(row, 0)
     length = a["length"].to_numpy()

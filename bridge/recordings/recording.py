@@ -90,6 +90,58 @@ def frame_stride(recording: Recording, step_length: float | None) -> int:
     return stride
 
 
+def find_rows(
+    frame: np.ndarray, track: np.ndarray, want_frame: np.ndarray, want_track: np.ndarray
+) -> np.ndarray:
+    """The row of each (``want_frame``, ``want_track``) among the rows (``frame``,
+    ``track``); -1 where ``want_track`` is negative (none) or has no such row. One sort
+    and one binary search, no loop."""
+    if frame.size == 0:
+        return np.full(np.shape(want_track), -1, dtype=np.int64)
+    # the key's stride covers every id asked for, so no key spills into the next frame
+    width = int(max(track.max(), np.max(want_track, initial=0))) + 1
+    key = frame * width + track
+    order = np.argsort(key, kind="stable")
+    want = want_frame * width + np.maximum(want_track, 0)
+    row = order[np.clip(np.searchsorted(key[order], want), 0, key.size - 1)]
+    return np.where((want_track >= 0) & (key[row] == want), row, -1)
+
+
+@dataclass(frozen=True, eq=False)
+class _FrameColumns:
+    """The Frame columns that the recording does not hold as such, made once for all
+    rows (each Frame is then slices only): arrays ``[R]``."""
+
+    agent_id: np.ndarray  # object str
+    speed: np.ndarray
+    mass: np.ndarray
+    lane_pos: np.ndarray  # NaN: no lane positions in a recording
+    speed_limit: np.ndarray
+    leader_id: np.ndarray | None  # object str, "" = none; None: corridor leaders
+    leader_gap: np.ndarray | None
+
+
+def _frame_columns(rec: Recording) -> _FrameColumns:
+    ids = rec.track.astype(str).astype(object)
+    leader_id = leader_gap = None
+    if rec.leader is not None:
+        # only leaders present in the same frame count (a highD id may point outside the
+        # view); the leader's id is the same str object as its own row's id
+        row = find_rows(rec.frame, rec.track, rec.frame, rec.leader)
+        present = row >= 0
+        leader_id = np.where(present, ids[np.maximum(row, 0)], "")
+        leader_gap = np.where(present, rec.leader_gap, np.nan)
+    return _FrameColumns(
+        agent_id=ids,
+        speed=np.hypot(rec.vx, rec.vy),
+        mass=mass_for_kinds(rec.kind),
+        lane_pos=np.full(rec.rows, np.nan),
+        speed_limit=np.full(rec.rows, rec.speed_limit),
+        leader_id=leader_id,
+        leader_gap=leader_gap,
+    )
+
+
 def frames(
     recording: Recording,
     start_s: float | None = None,
@@ -110,46 +162,41 @@ def frames(
         keep &= times >= start_s - 1e-9
     if end_s is not None:
         keep &= times <= end_s + 1e-9
-    speed = np.hypot(recording.vx, recording.vy)
-    ids = recording.track.astype(str).astype(object)
-    mass = mass_for_kinds(recording.kind)
+    if not keep.any():
+        return
+    columns = _frame_columns(recording)
     for a, b, number in zip(starts[keep], ends[keep], firsts[keep], strict=True):
-        yield _frame(recording, slice(a, b), int(number), speed, ids, mass)
+        yield _frame(recording, columns, slice(a, b), int(number))
 
 
-def _frame(rec: Recording, rows: slice, number: int, speed, ids, mass) -> Frame:
-    n = rows.stop - rows.start
-    if rec.leader is not None:
-        track = rec.track[rows]
-        leader = rec.leader[rows]
-        # only leaders present in this frame count (a highD id may point outside the view)
-        present = np.isin(leader, track)
-        leader_id = np.where(present, leader.astype(str), "").astype(object)
-        leader_gap = np.where(present, rec.leader_gap[rows], np.nan)
+def _frame(rec: Recording, col: _FrameColumns, rows: slice, number: int) -> Frame:
+    if col.leader_id is not None:
+        leader_id, leader_gap = col.leader_id[rows], col.leader_gap[rows]
     else:
         index, leader_gap = corridor_leaders(
             rec.x[rows], rec.y[rows], rec.heading[rows], rec.length[rows], rec.width[rows],
             rec.kind[rows],
         )  # fmt: skip
-        leader_id = np.where(index >= 0, ids[rows][np.maximum(index, 0)], "").astype(object)
+        ids = col.agent_id[rows]
+        leader_id = np.where(index >= 0, ids[np.maximum(index, 0)], "").astype(object)
     return Frame(
         step=number,
         time=float(rec.time_of(number)),
-        agent_id=ids[rows],
+        agent_id=col.agent_id[rows],
         kind=rec.kind[rows],
         x=rec.x[rows],
         y=rec.y[rows],
         vx=rec.vx[rows],
         vy=rec.vy[rows],
         heading=rec.heading[rows],
-        speed=speed[rows],
+        speed=col.speed[rows],
         accel=rec.accel[rows],
         length=rec.length[rows],
         width=rec.width[rows],
-        mass=mass[rows],
+        mass=col.mass[rows],
         lane=rec.lane[rows],
-        lane_pos=np.full(n, np.nan),
-        speed_limit=np.full(n, rec.speed_limit),
+        lane_pos=col.lane_pos[rows],
+        speed_limit=col.speed_limit[rows],
         leader_id=leader_id,
         leader_gap=leader_gap,
     )
