@@ -9,9 +9,7 @@ from pathlib import Path
 
 from bridge.cli.common import UserError, check_writable_dir, make_console, positive_int
 from bridge.cli.live_args import add_publish_options
-
-REPLAY_FORMATS = ("highd", "ind", "round", "exid")
-EXPORT_FORMATS = ("highd", "ind", "round", "ssam")
+from bridge.recordings.formats import EXPORT_FORMATS, REPLAY_FORMATS
 
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,14 +47,11 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _read(args: argparse.Namespace):
-    from bridge.recordings.drone import read_drone
     from bridge.recordings.errors import RecordingError
-    from bridge.recordings.highd import read_highd
+    from bridge.recordings.replay import read_recording
 
     try:
-        if args.format == "highd":
-            return read_highd(args.path, args.recording)
-        return read_drone(args.path, args.format, args.recording), None
+        return read_recording(args.path, args.format, args.recording)
     except RecordingError as exc:
         raise UserError(str(exc)) from None
 
@@ -74,7 +69,7 @@ def _engine(args: argparse.Namespace):
 def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.recordings.errors import RecordingError
     from bridge.recordings.recording import frame_stride
-    from bridge.recordings.replay import ReplaySpec, new_replay_id, replay
+    from bridge.recordings.replay import ReplaySpec, new_replay_id
 
     if args.compare and args.format != "highd":
         raise UserError("--compare needs --format highd (only highD has its own thw/ttc)")
@@ -99,10 +94,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         flush_steps=args.flush_steps,
     )
-    bus, options, created = _open_live(args)
+    bus, options = _open_live(args)
     try:
-        record = _replay_with_progress(spec, bus, options, created, args.no_progress, replay)
-    except RecordingError as exc:
+        record = _replay_with_progress(spec, bus, options, args.no_progress)
+    except (RecordingError, FileExistsError) as exc:  # the latter: --run-id of a stored run
         raise UserError(str(exc)) from None
     finally:
         if bus is not None:
@@ -123,8 +118,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _open_live(args: argparse.Namespace):
-    """The Zenoh options checked and the session opened before anything is written (as
-    for 'risknet run'): ``(bus or None, options, the sinks made)``."""
+    """The Zenoh options checked and the session opened before anything is written, as
+    'risknet run' does (its own ``_open_live``, which also collects its sinks' figures):
+    ``(bus or None, options)``."""
     from bridge.cli.live_args import live_options_from_args
     from bridge.live.bus import open_bus
     from bridge.live.options import ZenohConfigError, ZenohUnavailable
@@ -136,31 +132,38 @@ def _open_live(args: argparse.Namespace):
         raise UserError(str(exc)) from None
     for warning in bus.warnings if bus is not None else ():
         print(f"risknet: warning: {warning}", file=sys.stderr)
-    return bus, options, []
+    return bus, options
 
 
-def _replay_with_progress(spec, bus, options, created, quiet: bool, replay):
+def _zenoh_sinks(bus, options) -> tuple:
+    """The replay's sink factories ``(run_id, scenario) -> Sink``: the Zenoh sink of
+    'risknet run' with its options, or none without a bus."""
+    if bus is None:
+        return ()
+    from bridge.live.sink import ZenohSink
+
+    def zenoh_sink(run_id: str, scenario: str):
+        return ZenohSink(
+            bus.session,
+            run_id,
+            scenario=scenario,
+            alerts=options.alerts,
+            queue_steps=options.queue_steps,
+            status_period_s=options.status_period_s,
+            budget=options.budget,
+            stats_dir=options.stats_dir,
+        )
+
+    return (zenoh_sink,)
+
+
+def _replay_with_progress(spec, bus, options, quiet: bool):
     from rich.progress import BarColumn, Progress, TextColumn
 
-    factories = ()
+    from bridge.recordings.replay import replay
+
+    factories = _zenoh_sinks(bus, options)
     if bus is not None:
-        from bridge.live.sink import ZenohSink
-
-        def zenoh_sink(run_id: str, scenario: str):
-            sink = ZenohSink(
-                bus.session,
-                run_id,
-                scenario=scenario,
-                alerts=options.alerts,
-                queue_steps=options.queue_steps,
-                status_period_s=options.status_period_s,
-                budget=options.budget,
-                stats_dir=options.stats_dir,
-            )
-            created.append(sink)
-            return sink
-
-        factories = (zenoh_sink,)
         print(f"zenoh: publishing risknet/{spec.run_id}/** ({bus.where()})", file=sys.stderr)
     rec = spec.recording
     total = float(rec.time_of(int(rec.frame.max()))) if rec.rows else 0.0

@@ -92,10 +92,11 @@ def read_table(
     numeric: Sequence[str],
     text: Sequence[str] = (),
     optional_numeric: Sequence[str] = (),
+    whole: Sequence[str] = (),
 ) -> pd.DataFrame:
     """The CSV at ``path`` with the ``numeric`` columns as float64 (every field a
-    number), the ``text`` columns as strings ("" where empty); other columns are kept
-    as read."""
+    number; those named in ``whole``, ids and frame numbers, whole numbers), the
+    ``text`` columns as strings ("" where empty); other columns are kept as read."""
     text_cols = {name: str for name in text}
     try:
         table = pd.read_csv(path, dtype=text_cols, keep_default_na=False, na_values=[""])
@@ -112,13 +113,13 @@ def read_table(
             header = header[:117] + "..."
         raise RecordingError(f"{path}, line 1: no column {missing[0]!r} (the header is {header})")
     for name in (*numeric, *(c for c in optional_numeric if c in table.columns)):
-        table[name] = _numbers(path, table, name)
+        table[name] = _numbers(path, table, name, name in whole)
     for name in text:  # may be empty: exiD's lanelet lists, highD's lane markings
         table[name] = table[name].fillna("")
     return table
 
 
-def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
+def _numbers(path: Path, table: pd.DataFrame, name: str, whole: bool) -> np.ndarray:
     column = table[name]
     values = pd.to_numeric(column, errors="coerce").to_numpy(dtype=np.float64)
     bad = ~np.isfinite(values)  # "inf" parses as a number, but no road user is there
@@ -132,6 +133,14 @@ def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
         raise RecordingError(
             f"{path}, line {row + 2}: column {name!r} is not a finite number: {str(raw)!r}"
         )
+    if whole:  # an id or a frame number: 1.5 would be cut to 1 without a word
+        broken = np.flatnonzero(values != np.round(values))
+        if broken.size:
+            row = int(broken[0])
+            raise RecordingError(
+                f"{path}, line {row + 2}: column {name!r} is not a whole number: "
+                f"{str(column.iloc[row])!r}"
+            )
     return values
 
 

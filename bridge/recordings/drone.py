@@ -17,8 +17,9 @@ import numpy as np
 
 from bridge.recordings.csvfiles import find_recording, one_row, read_table
 from bridge.recordings.errors import RecordingError
+from bridge.recordings.formats import DRONE_DATASETS
 from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, find_rows, sort_by_frame
+from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
@@ -30,22 +31,29 @@ TRACKS_META_COLUMNS = (
     "class",
 )  # fmt: skip
 RECORDING_META_REQUIRED = ("frameRate", "speedLimit")
-DATASETS = ("ind", "round", "exid")
 
 
 def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
-    if dataset not in DATASETS:
-        raise RecordingError(f"unknown drone dataset {dataset!r}; expected one of {DATASETS}")
+    if dataset not in DRONE_DATASETS:
+        raise RecordingError(
+            f"unknown drone dataset {dataset!r}; expected one of {', '.join(DRONE_DATASETS)}"
+        )
     files = find_recording(path, recording)
     meta = one_row(files.recording_meta, numeric=RECORDING_META_REQUIRED)
     rate = float(meta["frameRate"])
     if not rate > 0:
         raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
     numeric_meta = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
-    tracks_meta = read_table(files.tracks_meta, numeric=numeric_meta, text=("class",))
+    tracks_meta = read_table(
+        files.tracks_meta, numeric=numeric_meta, text=("class",), whole=("trackId",)
+    )
     text = ("laneletId",) if dataset == "exid" else ()
     tracks = read_table(
-        files.tracks, numeric=TRACKS_COLUMNS, text=text, optional_numeric=("leadId",)
+        files.tracks,
+        numeric=TRACKS_COLUMNS,
+        text=text,
+        optional_numeric=("leadId",),
+        whole=("trackId", "frame", "leadId"),
     )
     meta_ids = tracks_meta["trackId"].to_numpy(dtype=np.int64)
     kinds, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
@@ -64,8 +72,7 @@ def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
             f"{files.tracks}, line {int(unknown[0]) + 2}: trackId {int(ids[unknown[0]])} is not "
             f"in {files.tracks_meta.name}"
         )
-    columns = sort_by_frame(_convert(tracks, kinds[row_of], dataset))
-    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    columns = sort_by_frame(files.tracks, _convert(tracks, kinds[row_of], dataset))
     limit = float(meta["speedLimit"])
     return Recording(
         dataset=dataset,

@@ -6,11 +6,11 @@ from pathlib import Path
 
 from bridge.recordings.drone_export import write_drone
 from bridge.recordings.errors import RecordingError
+from bridge.recordings.formats import EXPORT_FORMATS
 from bridge.recordings.highd_export import write_highd
 from bridge.recordings.ssam import write_trj
 from bridge.recordings.stored import read_stored_run
 
-EXPORT_FORMATS = ("highd", "ind", "round", "ssam")
 #: runs whose roads run along x, so that highD's axis-aligned boxes describe them
 HIGHD_SCENARIOS = ("highway", "replay-highd")
 

@@ -22,7 +22,7 @@ import numpy as np
 from bridge.recordings.csvfiles import find_recording, one_row, read_table
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, find_rows, sort_by_frame
+from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
@@ -49,8 +49,11 @@ RECORDING_META_COLUMNS = (
 #: ``risknet replay --compare`` checks it on real data.
 DHW_REFERENCE = "upper-left corners"
 
-_NUMERIC_TRACKS = tuple(c for c in TRACKS_COLUMNS)
+_NUMERIC_TRACKS = TRACKS_COLUMNS
 _NUMERIC_META = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
+# ids, frame numbers and lane numbers: refused unless whole
+_WHOLE_TRACKS = ("frame", "id", "precedingId", "laneId")
+_WHOLE_META = ("id", "drivingDirection")
 
 
 def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
@@ -66,8 +69,10 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
     rate = float(meta["frameRate"])
     if not rate > 0:
         raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
-    tracks_meta = read_table(files.tracks_meta, numeric=_NUMERIC_META, text=("class",))
-    tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS)
+    tracks_meta = read_table(
+        files.tracks_meta, numeric=_NUMERIC_META, text=("class",), whole=_WHOLE_META
+    )
+    tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS, whole=_WHOLE_TRACKS)
     track_ids = tracks_meta["id"].to_numpy(dtype=np.int64)
     kind_by_row, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
     if bad >= 0:
@@ -76,6 +81,12 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
             f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
         )
     direction_by_row = tracks_meta["drivingDirection"].to_numpy(dtype=np.int64)
+    odd = np.flatnonzero((direction_by_row != 1) & (direction_by_row != 2))
+    if odd.size:
+        raise RecordingError(
+            f"{files.tracks_meta}, line {int(odd[0]) + 2}: drivingDirection "
+            f"{int(direction_by_row[odd[0]])} (expected 1, moving -x, or 2, moving +x)"
+        )
     ids = tracks["id"].to_numpy(dtype=np.int64)
     order = np.argsort(track_ids)
     pos = np.clip(np.searchsorted(track_ids[order], ids), 0, max(len(track_ids) - 1, 0))
@@ -87,8 +98,7 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
             f"{files.tracks_meta.name}"
         )
     columns = _convert(tracks, kind_by_row[row_of], direction_by_row[row_of])
-    columns = sort_by_frame(columns)
-    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    columns = sort_by_frame(files.tracks, columns)
     own = {name: columns.pop(name) for name in list(columns) if name.startswith("highd_")}
     limit = float(meta["speedLimit"])
     rec = Recording(

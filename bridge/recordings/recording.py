@@ -61,19 +61,20 @@ class Recording:
         return np.asarray(frame) / self.frame_rate
 
 
-def sort_by_frame(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The columns reordered by (frame, track)."""
+def sort_by_frame(path, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The columns (in the file's row order) reordered by (frame, track); refuses one
+    track twice in one frame, naming the lines of ``path`` (1 = the header)."""
     order = np.lexsort((columns["track"], columns["frame"]))
-    return {name: values[order] for name, values in columns.items()}
-
-
-def check_unique_rows(path, frame: np.ndarray, track: np.ndarray) -> None:
-    """Refuse a recording with one track twice in one frame (rows sorted by frame)."""
+    frame, track = columns["frame"][order], columns["track"][order]
     dup = np.flatnonzero((np.diff(frame) == 0) & (np.diff(track) == 0))
     if dup.size:
+        k = dup[0]
+        first, again = sorted((int(order[k]), int(order[k + 1])))
         raise RecordingError(
-            f"{path}: track {int(track[dup[0]])} appears twice in frame {int(frame[dup[0]])}"
+            f"{path}, line {again + 2}: track {int(track[k])} appears twice in frame "
+            f"{int(frame[k])} (also on line {first + 2})"
         )
+    return {name: values[order] for name, values in columns.items()}
 
 
 def frame_stride(recording: Recording, step_length: float | None) -> int:

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.recordings.drone import read_drone
 from bridge.recordings.errors import RecordingError
+from bridge.recordings.highd import read_highd
 from bridge.recordings.recording import Recording, frame_stride, frames
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 from bridge.store.runs import RunRecord, upsert_run
@@ -57,6 +59,14 @@ class ReplaySpec:
         return f"replay-{self.recording.dataset}"
 
 
+def read_recording(path, fmt: str, recording: int | None = None) -> tuple[Recording, dict | None]:
+    """The recording in format ``fmt`` (``formats.REPLAY_FORMATS``) at ``path``, and highD's
+    own per-row measures (``highd.read_highd``; None for the other formats)."""
+    if fmt == "highd":
+        return read_highd(path, recording)
+    return read_drone(path, fmt, recording), None
+
+
 def new_replay_id(recording: Recording) -> str:
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
     tag = f"r{recording.recording_id:02d}"
@@ -68,6 +78,12 @@ def _version(package: str) -> str:
         return metadata.version(package)
     except metadata.PackageNotFoundError:
         return ""
+
+
+def _window_end(spec: ReplaySpec) -> float:
+    """[s] the end of the replayed window: the last frame's time, or --to before it."""
+    last = float(spec.recording.time_of(int(spec.recording.frame.max())))
+    return last if spec.end_s is None else min(last, spec.end_s)
 
 
 def _first_record(spec: ReplaySpec, step_length: float, first: Frame) -> RunRecord:
@@ -86,7 +102,7 @@ def _first_record(spec: ReplaySpec, step_length: float, first: Frame) -> RunReco
         params=json.dumps(params, sort_keys=True),
         seed=rec.recording_id,
         events="[]",
-        duration_s=float(rec.time_of(int(rec.frame.max())) - first.time),
+        duration_s=_window_end(spec) - first.time,
         step_length_s=step_length,
         status="running",
         started_at=datetime.now(UTC).isoformat(timespec="seconds"),
@@ -146,7 +162,7 @@ def replay(
         if status == "completed":
             record.encounters = parquet.write_encounters()
         tally.finish(record, status, error, wallclock.perf_counter() - started)
-        _count_agents(record, spec.recording, first.time, tally.last_time, step_length)
+        _count_agents(record, spec, first.time, tally.last_time)
         upsert_run(spec.out, record)
     return record
 
@@ -196,10 +212,11 @@ class _Tally:
         record.max_field = self.max_field
 
 
-def _count_agents(record: RunRecord, rec: Recording, first_s: float, last_s: float, dt) -> None:
-    """Distinct agents of the replayed window, by kind (from the recording's columns)."""
+def _count_agents(record: RunRecord, spec: ReplaySpec, first_s: float, last_s: float) -> None:
+    """Distinct agents of the replayed frames, by kind (from the recording's columns)."""
+    rec = spec.recording
     times = rec.time_of(rec.frame)
-    stride = max(1, round(dt * rec.frame_rate))
+    stride = frame_stride(rec, spec.step_length)
     rows = (times >= first_s - 1e-9) & (times <= last_s + 1e-9) & (rec.frame % stride == 0)
     tracks, first_row = np.unique(rec.track[rows], return_index=True)
     counts = np.bincount(rec.kind[rows][first_row].astype(np.int64), minlength=len(AgentKind))

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import sumo_scenarios
+from bridge.recordings.errors import RecordingError
 from bridge.recordings.stored import StoredRun, track_numbers
 from bridge.recordings.writing import write_bytes
 
@@ -44,19 +45,18 @@ VEHICLE = np.dtype(
 
 def _links(lanes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(link number in order of first appearance, lane index <= 9) per row."""
-    edge = np.array([lane.rsplit("_", 1)[0] if "_" in lane else lane for lane in np.unique(lanes)])
-    index = np.array(
-        [
-            min(int(lane.rsplit("_", 1)[1]), 9) if _has_index(lane) else 0
-            for lane in np.unique(lanes)
-        ]
-    )
     unique, inverse = np.unique(lanes, return_inverse=True)
-    edge_of_row = edge[inverse]
-    edges, first_row, edge_inverse = np.unique(edge_of_row, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    # per distinct lane id (not per row): its edge and its index
+    edge = np.array([lane.rsplit("_", 1)[0] if "_" in lane else lane for lane in unique])
+    index = np.array([min(int(lane.rsplit("_", 1)[1]), 9) if _has_index(lane) else 0
+                      for lane in unique], dtype=np.int64)  # fmt: skip
+    edges, first_row, edge_inverse = np.unique(
+        edge[inverse], return_index=True, return_inverse=True
+    )
     rank = np.empty(edges.size, dtype=np.int64)
     rank[np.argsort(first_row, kind="stable")] = np.arange(edges.size)
-    return rank[edge_inverse.reshape(-1)], index[inverse.reshape(-1)]
+    return rank[edge_inverse.reshape(-1)], index[inverse]
 
 
 def _has_index(lane: str) -> bool:
@@ -113,7 +113,9 @@ def read_trj(path: str | Path) -> dict:
     while offset < len(data):
         tag = data[offset]
         if tag != 2:
-            raise ValueError(f"{path}: byte {offset}: expected a TIMESTEP block, found {tag}")
+            raise RecordingError(
+                f"{path}: byte {offset}: expected a TIMESTEP block (tag 2), found tag {tag}"
+            )
         time = struct.unpack_from("=f", data, offset + 1)[0]
         offset += 5
         count = 0

@@ -42,7 +42,9 @@ def read_stored_run(root: str | Path, run_id: str) -> StoredRun:
             f"{root}: no run {run_id!r} (runs: {known}{', ...' * (len(runs) > 5)})"
         )
     if row["status"] != "completed":
-        raise RecordingError(f"run {run_id} is {row['status']}, not completed")
+        raise RecordingError(
+            f"{root / 'runs.parquet'}: run {run_id} is {row['status']}, not completed"
+        )
     folder = partition_dir(root, "agents", row["scenario"], run_id)
     if not folder.is_dir():
         raise RecordingError(f"{folder}: missing (the run's agents table)")

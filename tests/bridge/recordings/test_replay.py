@@ -12,8 +12,11 @@ import pytest
 from helpers import read_table, risknet
 from synthetic import highd_vehicles, write_highd, write_ind
 
+from bridge.cli import build_parser
+from bridge.cli.common import UserError
 from bridge.recordings.compare import compare_highd
 from bridge.recordings.drone import read_drone
+from bridge.recordings.errors import RecordingError
 from bridge.recordings.highd import read_highd
 from bridge.recordings.recording import frames
 
@@ -68,6 +71,19 @@ def test_compare_counts_only_pairs_the_recording_names(tmp_path):
     record = replay(ReplaySpec(recording=rec, out=tmp_path / "out", run_id="r"))
     result = compare_highd(rec, own, tmp_path / "out", "replay-highd", record.run_id)
     assert result["pairs"] == 2 * 10  # two follower/leader pairs per frame
+
+
+def test_a_window_sets_the_run_row_duration_steps_and_agents(tmp_path):
+    write_highd(tmp_path, highd_vehicles(n_frames=50, count=2))  # frames 1-50: 0.04-2 s
+    rec, _ = read_highd(tmp_path)
+    from bridge.recordings.replay import ReplaySpec, replay
+
+    spec = ReplaySpec(rec, tmp_path / "out", "r", start_s=0.4, end_s=1.0, step_length=0.2)
+    record = replay(spec)
+    # frames 10, 15, 20, 25 (every 5th, 0.4 s to 1.0 s): the window is 0.6 s long
+    assert record.steps == 4 and record.sim_time_s == pytest.approx(1.0)
+    assert record.duration_s == pytest.approx(0.6)
+    assert record.agents == 2 and json.loads(record.agents_by_kind) == {"car": 1, "truck": 1}
 
 
 def test_ind_headings_in_degrees_sizes_for_pedestrians_and_corridor_leaders(tmp_path):
@@ -137,6 +153,34 @@ def test_bad_recordings_are_refused_in_one_line_and_nothing_is_written(tmp_path,
     assert not out.exists()
 
 
+READER_REFUSALS = {
+    "fractional frame": (
+        "01_tracks.csv", "\n1,1,", "\n1.5,1,",
+        "01_tracks.csv, line 2: column 'frame' is not a whole number: '1.5'",
+    ),
+    "twice in a frame": (
+        "01_tracks.csv", "\n2,1,", "\n1,1,",
+        "01_tracks.csv, line 3: track 1 appears twice in frame 1 (also on line 2)",
+    ),
+    "driving direction": (
+        "01_tracksMeta.csv", ",Truck,2,", ",Truck,3,",
+        "01_tracksMeta.csv, line 2: drivingDirection 3 (expected 1, moving -x, or 2",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(READER_REFUSALS))
+def test_the_highd_reader_names_the_file_and_line_of_what_it_refuses(tmp_path, case):
+    # in this process: the CLI's one-line refusal of a RecordingError is tested above
+    write_highd(tmp_path, highd_vehicles(n_frames=3, count=2))
+    name, old, new, message = READER_REFUSALS[case]
+    _break(tmp_path / "data" / name, old, new)
+    with pytest.raises(RecordingError) as caught:
+        read_highd(tmp_path)
+    assert message in str(caught.value)
+    assert str(caught.value).startswith(str(tmp_path / "data" / name))
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -153,6 +197,20 @@ def test_unknown_format_recording_or_step_is_refused(tmp_path, args, message):
                      check=False)  # fmt: skip
     assert result.returncode == 2 and message in result.stderr
     assert not out.exists()
+
+
+def test_a_run_id_already_in_the_dataset_is_refused_and_the_run_kept(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=3, count=2))
+    out = tmp_path / "out"
+    argv = ["replay", str(tmp_path / "rec"), "--format", "highd", "--out", str(out),
+            "--run-id", "r1", "--no-zenoh", "--no-progress"]  # fmt: skip
+    args = build_parser().parse_args(argv)  # the command's own function, in this process
+    assert args.func(args) == 0
+    before = pq.read_table(out / "runs.parquet").to_pylist()
+    args = build_parser().parse_args(argv)
+    with pytest.raises(UserError, match="run r1 already has data under"):
+        args.func(args)
+    assert pq.read_table(out / "runs.parquet").to_pylist() == before
 
 
 def test_a_folder_without_recordings_is_refused(tmp_path):
@@ -210,3 +268,5 @@ def test_a_replayed_highd_run_exports_back_to_highd(tmp_path):
     # the same dhw (same corner to same corner) and speeds, frame by frame
     assert again["dhw"].to_numpy() == pytest.approx(original["dhw"].to_numpy())
     assert again["xVelocity"].to_numpy() == pytest.approx(original["xVelocity"].to_numpy())
+    # and highD's ttc, dhw over the closing speed, where the pair closes in
+    assert again["ttc"].to_numpy() == pytest.approx(original["ttc"].to_numpy())
