@@ -7,7 +7,7 @@ other). Definitions (docs/recordings.md):
 - ours: gap = bumper gap (follower's front to leader's rear), thw = gap / speed,
   ttc = gap / (speed_f - speed_l) when closing, +inf otherwise;
 - highD's ``dhw`` is read as the distance between the same corner of both boxes
-  (``highd.DHW_REFERENCE``), so ``dhw - gap`` is one vehicle's length and highD's
+  (``highd.dhw_beyond_gap``), so ``dhw - gap`` is one vehicle's length and highD's
   ``thw`` = dhw / |xVelocity| is larger than ours by that length over the speed;
   its ``ttc`` divides the same ``dhw`` by the closing speed (as the published rows
   show, docs/recordings.md), larger than ours by that length over the closing speed.
@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as ds
 
+from bridge.recordings.highd import dhw_beyond_gap
 from bridge.recordings.recording import Recording, find_rows
 from bridge.store.layout import partition_dir
 
@@ -66,7 +67,7 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
     lead_row = find_rows(rec.frame, rec.track, rec.frame[row], leader[row])
     length_f, length_l = rec.length[row], rec.length[lead_row]
     direction = own["drivingDirection"][row]
-    reference = np.where(direction == 1, length_l, length_f)
+    reference = dhw_beyond_gap(direction, length_f, length_l)
     dhw, thw, ttc = own["dhw"][row], own["thw"][row], own["ttc"][row]
     speed = np.abs(own["xVelocity"][row])
     box_gap = np.abs(rec.x[lead_row] - rec.x[row]) - 0.5 * (length_f + length_l)

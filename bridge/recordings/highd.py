@@ -12,7 +12,7 @@ Conversion: centre = corner + half the box, y negated (y up); velocity and
 acceleration y negated likewise; heading = the direction of the velocity (the
 driving direction, 0 or pi, for a standing vehicle); accel = the acceleration
 along the heading. The leader is ``precedingId``; its bumper gap comes from the
-recording's ``dhw`` (:data:`DHW_REFERENCE`), from the boxes where ``dhw`` is 0.
+recording's ``dhw`` (:func:`dhw_beyond_gap`), from the boxes where ``dhw`` is 0.
 """
 
 from __future__ import annotations
@@ -41,13 +41,6 @@ RECORDING_META_COLUMNS = (
     "upperLaneMarkings", "lowerLaneMarkings",
 )  # fmt: skip
 
-#: What highD's ``dhw`` measures, as this project reads it: the distance between the
-#: same corner of the two boxes along x, i.e. between the x columns (the upper-left
-#: corners): rear to rear for drivingDirection 2 (moving +x), front to front for 1.
-#: The bumper gap is then dhw minus the follower's length (direction 2) or the
-#: leader's (direction 1). docs/recordings.md says where this comes from and how
-#: ``risknet replay --compare`` checks it on real data.
-DHW_REFERENCE = "upper-left corners"
 
 _NUMERIC_TRACKS = TRACKS_COLUMNS
 _NUMERIC_META = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
@@ -112,6 +105,20 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
     return rec, {name.removeprefix("highd_"): values for name, values in own.items()}
 
 
+def dhw_beyond_gap(direction, follower_length, leader_length) -> np.ndarray:
+    """[m] What highD's ``dhw`` holds beyond the bumper gap, as this project reads ``dhw``.
+
+    The reading: ``dhw`` is the distance between the same corner of the two boxes
+    along x, the difference of the ``x`` columns (upper-left corners): rear to rear
+    for drivingDirection 2 (moving +x), front to front for 1. So ``dhw`` = gap + the
+    follower's length (direction 2) or the leader's (direction 1). The one place of
+    this reading (the reader, the export and ``--compare`` use it); docs/recordings.md
+    says what the sources say and how ``risknet replay --compare`` checks it on real
+    data.
+    """
+    return np.where(np.asarray(direction) == 1, leader_length, follower_length)
+
+
 def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.ndarray]:
     col = {name: tracks[name].to_numpy(dtype=np.float64) for name in _NUMERIC_TRACKS}
     length, width = col["width"].copy(), col["height"].copy()
@@ -153,12 +160,11 @@ def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.nd
 
 
 def _gaps(track, frame, preceding, dhw, x, length, direction) -> np.ndarray:
-    """[m] bumper gap to the preceding vehicle: from dhw (:data:`DHW_REFERENCE`), or
+    """[m] bumper gap to the preceding vehicle: from dhw (:func:`dhw_beyond_gap`), or
     from the boxes where dhw is 0; NaN without a preceding vehicle in the same frame."""
     row = find_rows(frame, track, frame, np.where(preceding > 0, preceding, -1))
     leader_row = np.maximum(row, 0)
-    reference = np.where(direction == 1, length[leader_row], length)
-    from_dhw = dhw - reference
+    from_dhw = dhw - dhw_beyond_gap(direction, length, length[leader_row])
     from_boxes = np.abs(x[leader_row] - x) - 0.5 * (length + length[leader_row])
     gap = np.where(dhw > 0, from_dhw, from_boxes)
     return np.where(row >= 0, gap, np.nan)

@@ -7,8 +7,8 @@ of a run without one), as highD records only its ~420 m. Coordinates are shifted
 so that the segment starts at x = 0 and y (pointing down) is positive. Track ids
 are 1, 2, ... in order of appearance; ``NN_risknetIds.csv`` maps them back. The
 neighbour columns come from the lanes (left/right in the driving direction, the
-same carriageway); ``dhw``/``thw``/``ttc`` follow highD's reading
-(``bridge.recordings.highd.DHW_REFERENCE``): dhw = bumper gap + the reference
+same carriageway); ``dhw``/``thw``/``ttc`` follow this project's reading of highD
+(``bridge.recordings.highd.dhw_beyond_gap``): dhw = bumper gap + the reference
 length, thw = dhw / |xVelocity|, ttc = dhw / closing speed (as in the published
 rows: the same distance as dhw, not the bumper gap), 0 where undefined.
 """
@@ -22,7 +22,12 @@ import numpy as np
 import pandas as pd
 
 import sumo_scenarios
-from bridge.recordings.highd import RECORDING_META_COLUMNS, TRACKS_COLUMNS, TRACKS_META_COLUMNS
+from bridge.recordings.highd import (
+    RECORDING_META_COLUMNS,
+    TRACKS_COLUMNS,
+    TRACKS_META_COLUMNS,
+    dhw_beyond_gap,
+)
 from bridge.recordings.recording import find_rows
 from bridge.recordings.stored import StoredRun, track_numbers
 from bridge.recordings.writing import write_background, write_csv
@@ -112,7 +117,7 @@ def _headways(a, frame, track, direction) -> dict[str, np.ndarray]:
     length = a["length"].to_numpy()
     vx = a["vx"].to_numpy()
     gap = a["leader_gap"].to_numpy()
-    dhw = np.where(has, gap + np.where(direction == 1, length[r], length), 0.0)
+    dhw = np.where(has, gap + dhw_beyond_gap(direction, length, length[r]), 0.0)
     speed = np.abs(vx)
     closing = speed - np.abs(vx[r])
     with np.errstate(divide="ignore", invalid="ignore"):
