@@ -153,6 +153,32 @@ def _parser_message(exc: Exception) -> str:
     return text
 
 
+def meta_rows(files: RecordingFiles, tracks: pd.DataFrame, meta: pd.DataFrame, column: str):
+    """The tracksMeta row of every tracks row, joined on the id ``column`` (highD ``id``,
+    the drone datasets ``trackId``). Refuses an id twice in tracksMeta and a track that
+    tracksMeta does not know, naming the line."""
+    meta_ids = meta[column].to_numpy(dtype=np.int64)
+    ids = tracks[column].to_numpy(dtype=np.int64)
+    order = np.argsort(meta_ids, kind="stable")
+    sorted_ids = meta_ids[order]
+    twice = np.flatnonzero(np.diff(sorted_ids) == 0)
+    if twice.size:
+        first, again = sorted((int(order[twice[0]]), int(order[twice[0] + 1])))
+        raise RecordingError(
+            f"{files.tracks_meta}, line {again + 2}: {column} {int(sorted_ids[twice[0]])} "
+            f"appears twice (also on line {first + 2})"
+        )
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, max(meta_ids.size - 1, 0))
+    row = order[pos] if meta_ids.size else np.zeros_like(ids)
+    unknown = np.flatnonzero(meta_ids[row] != ids) if meta_ids.size else np.arange(ids.size)
+    if unknown.size:
+        raise RecordingError(
+            f"{files.tracks}, line {int(unknown[0]) + 2}: {column} {int(ids[unknown[0]])} is "
+            f"not in {files.tracks_meta.name}"
+        )
+    return row
+
+
 def one_row(path: Path, numeric: Sequence[str], text: Sequence[str] = ()) -> dict:
     """The single data row of a recordingMeta file, as a dict."""
     table = read_table(path, numeric, text)

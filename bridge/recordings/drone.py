@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.formats import DRONE_DATASETS
-from bridge.recordings.kinds import fill_sizes, kinds_from_classes
+from bridge.recordings.kinds import fill_sizes, kinds_of_classes
 from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
@@ -55,23 +55,8 @@ def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
         optional_numeric=("leadId",),
         whole=("trackId", "frame", "leadId"),
     )
-    meta_ids = tracks_meta["trackId"].to_numpy(dtype=np.int64)
-    kinds, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
-    if bad >= 0:
-        raise RecordingError(
-            f"{files.tracks_meta}, line {bad + 2}: unknown class "
-            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
-        )
-    ids = tracks["trackId"].to_numpy(dtype=np.int64)
-    order = np.argsort(meta_ids)
-    pos = np.clip(np.searchsorted(meta_ids[order], ids), 0, max(meta_ids.size - 1, 0))
-    row_of = order[pos] if meta_ids.size else np.zeros_like(ids)
-    unknown = np.flatnonzero(meta_ids[row_of] != ids) if meta_ids.size else np.arange(ids.size)
-    if unknown.size:
-        raise RecordingError(
-            f"{files.tracks}, line {int(unknown[0]) + 2}: trackId {int(ids[unknown[0]])} is not "
-            f"in {files.tracks_meta.name}"
-        )
+    kinds = kinds_of_classes(files.tracks_meta, tracks_meta["class"].to_numpy())
+    row_of = meta_rows(files, tracks, tracks_meta, "trackId")
     columns = sort_by_frame(files.tracks, _convert(tracks, kinds[row_of], dataset))
     limit = float(meta["speedLimit"])
     return Recording(

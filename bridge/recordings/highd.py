@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
 from bridge.recordings.errors import RecordingError
-from bridge.recordings.kinds import fill_sizes, kinds_from_classes
+from bridge.recordings.kinds import fill_sizes, kinds_of_classes
 from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
@@ -66,13 +66,7 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
         files.tracks_meta, numeric=_NUMERIC_META, text=("class",), whole=_WHOLE_META
     )
     tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS, whole=_WHOLE_TRACKS)
-    track_ids = tracks_meta["id"].to_numpy(dtype=np.int64)
-    kind_by_row, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
-    if bad >= 0:
-        raise RecordingError(
-            f"{files.tracks_meta}, line {bad + 2}: unknown class "
-            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
-        )
+    kind_by_row = kinds_of_classes(files.tracks_meta, tracks_meta["class"].to_numpy())
     direction_by_row = tracks_meta["drivingDirection"].to_numpy(dtype=np.int64)
     odd = np.flatnonzero((direction_by_row != 1) & (direction_by_row != 2))
     if odd.size:
@@ -80,16 +74,7 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
             f"{files.tracks_meta}, line {int(odd[0]) + 2}: drivingDirection "
             f"{int(direction_by_row[odd[0]])} (expected 1, moving -x, or 2, moving +x)"
         )
-    ids = tracks["id"].to_numpy(dtype=np.int64)
-    order = np.argsort(track_ids)
-    pos = np.clip(np.searchsorted(track_ids[order], ids), 0, max(len(track_ids) - 1, 0))
-    row_of = order[pos] if len(track_ids) else np.zeros_like(ids)
-    unknown = np.flatnonzero(track_ids[row_of] != ids) if len(track_ids) else np.arange(ids.size)
-    if unknown.size:
-        raise RecordingError(
-            f"{files.tracks}, line {int(unknown[0]) + 2}: id {int(ids[unknown[0]])} is not in "
-            f"{files.tracks_meta.name}"
-        )
+    row_of = meta_rows(files, tracks, tracks_meta, "id")
     columns = _convert(tracks, kind_by_row[row_of], direction_by_row[row_of])
     columns = sort_by_frame(files.tracks, columns)
     own = {name: columns.pop(name) for name in list(columns) if name.startswith("highd_")}

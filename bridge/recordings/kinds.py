@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bridge.recordings.errors import RecordingError
 from risknet.frame import AgentKind
 
 CLASS_TO_KIND: dict[str, AgentKind] = {
@@ -38,15 +39,20 @@ DEFAULT_SIZE_M: dict[AgentKind, tuple[float, float]] = {
 }
 
 
-def kinds_from_classes(classes: np.ndarray) -> tuple[np.ndarray, int]:
-    """int8 kinds for an array of class labels, and the index of the first unknown
-    label (-1 if every label is known)."""
+def kinds_of_classes(path, classes: np.ndarray) -> np.ndarray:
+    """int8 kinds for the ``class`` column of the tracksMeta file at ``path``; an unknown
+    label is refused with its line (1 = the header)."""
     labels = np.char.lower(np.asarray(classes, dtype=str))
     unique, inverse = np.unique(labels, return_inverse=True)
     table = np.array([CLASS_TO_KIND.get(str(u), -1) for u in unique], dtype=np.int16)
     kinds = table[inverse.reshape(-1)]
     bad = np.flatnonzero(kinds < 0)
-    return kinds.astype(np.int8), int(bad[0]) if bad.size else -1
+    if bad.size:
+        raise RecordingError(
+            f"{path}, line {int(bad[0]) + 2}: unknown class {str(classes[bad[0]])!r} in "
+            f"column 'class' (known: {', '.join(sorted(CLASS_TO_KIND))})"
+        )
+    return kinds.astype(np.int8)
 
 
 def fill_sizes(kind: np.ndarray, length: np.ndarray, width: np.ndarray) -> None:

@@ -162,6 +162,14 @@ READER_REFUSALS = {
         "01_tracks.csv", "\n2,1,", "\n1,1,",
         "01_tracks.csv, line 3: track 1 appears twice in frame 1 (also on line 2)",
     ),
+    "meta id twice": (
+        "01_tracksMeta.csv", "\n2,4.5,", "\n1,4.5,",
+        "01_tracksMeta.csv, line 3: id 1 appears twice (also on line 2)",
+    ),
+    "track unknown to meta": (
+        "01_tracks.csv", "\n1,2,", "\n1,9,",
+        "01_tracks.csv, line 5: id 9 is not in 01_tracksMeta.csv",
+    ),
     "driving direction": (
         "01_tracksMeta.csv", ",Truck,2,", ",Truck,3,",
         "01_tracksMeta.csv, line 2: drivingDirection 3 (expected 1, moving -x, or 2",
