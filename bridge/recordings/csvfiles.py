@@ -92,10 +92,11 @@ def read_table(
     numeric: Sequence[str],
     text: Sequence[str] = (),
     optional_numeric: Sequence[str] = (),
+    whole: Sequence[str] = (),
 ) -> pd.DataFrame:
     """The CSV at ``path`` with the ``numeric`` columns as float64 (every field a
-    number), the ``text`` columns as strings ("" where empty); other columns are kept
-    as read."""
+    number; those named in ``whole``, ids and frame numbers, whole numbers), the
+    ``text`` columns as strings ("" where empty); other columns are kept as read."""
     text_cols = {name: str for name in text}
     try:
         table = pd.read_csv(path, dtype=text_cols, keep_default_na=False, na_values=[""])
@@ -112,13 +113,13 @@ def read_table(
             header = header[:117] + "..."
         raise RecordingError(f"{path}, line 1: no column {missing[0]!r} (the header is {header})")
     for name in (*numeric, *(c for c in optional_numeric if c in table.columns)):
-        table[name] = _numbers(path, table, name)
+        table[name] = _numbers(path, table, name, name in whole)
     for name in text:  # may be empty: exiD's lanelet lists, highD's lane markings
         table[name] = table[name].fillna("")
     return table
 
 
-def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
+def _numbers(path: Path, table: pd.DataFrame, name: str, whole: bool) -> np.ndarray:
     column = table[name]
     values = pd.to_numeric(column, errors="coerce").to_numpy(dtype=np.float64)
     bad = ~np.isfinite(values)  # "inf" parses as a number, but no road user is there
@@ -132,6 +133,14 @@ def _numbers(path: Path, table: pd.DataFrame, name: str) -> np.ndarray:
         raise RecordingError(
             f"{path}, line {row + 2}: column {name!r} is not a finite number: {str(raw)!r}"
         )
+    if whole:  # an id or a frame number: 1.5 would be cut to 1 without a word
+        broken = np.flatnonzero(values != np.round(values))
+        if broken.size:
+            row = int(broken[0])
+            raise RecordingError(
+                f"{path}, line {row + 2}: column {name!r} is not a whole number: "
+                f"{str(column.iloc[row])!r}"
+            )
     return values
 
 
@@ -142,6 +151,32 @@ def _parser_message(exc: Exception) -> str:
         want, line, saw = match.groups()
         return f"line {line}: {saw} fields where the header has {want}"
     return text
+
+
+def meta_rows(files: RecordingFiles, tracks: pd.DataFrame, meta: pd.DataFrame, column: str):
+    """The tracksMeta row of every tracks row, joined on the id ``column`` (highD ``id``,
+    the drone datasets ``trackId``). Refuses an id twice in tracksMeta and a track that
+    tracksMeta does not know, naming the line."""
+    meta_ids = meta[column].to_numpy(dtype=np.int64)
+    ids = tracks[column].to_numpy(dtype=np.int64)
+    order = np.argsort(meta_ids, kind="stable")
+    sorted_ids = meta_ids[order]
+    twice = np.flatnonzero(np.diff(sorted_ids) == 0)
+    if twice.size:
+        first, again = sorted((int(order[twice[0]]), int(order[twice[0] + 1])))
+        raise RecordingError(
+            f"{files.tracks_meta}, line {again + 2}: {column} {int(sorted_ids[twice[0]])} "
+            f"appears twice (also on line {first + 2})"
+        )
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, max(meta_ids.size - 1, 0))
+    row = order[pos] if meta_ids.size else np.zeros_like(ids)
+    unknown = np.flatnonzero(meta_ids[row] != ids) if meta_ids.size else np.arange(ids.size)
+    if unknown.size:
+        raise RecordingError(
+            f"{files.tracks}, line {int(unknown[0]) + 2}: {column} {int(ids[unknown[0]])} is "
+            f"not in {files.tracks_meta.name}"
+        )
+    return row
 
 
 def one_row(path: Path, numeric: Sequence[str], text: Sequence[str] = ()) -> dict:

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
 from bridge.recordings.errors import RecordingError
-from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+from bridge.recordings.formats import DRONE_DATASETS
+from bridge.recordings.kinds import fill_sizes, kinds_of_classes
+from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "recordingId", "trackId", "frame", "trackLifetime", "xCenter", "yCenter", "heading", "width",
@@ -30,42 +31,33 @@ TRACKS_META_COLUMNS = (
     "class",
 )  # fmt: skip
 RECORDING_META_REQUIRED = ("frameRate", "speedLimit")
-DATASETS = ("ind", "round", "exid")
 
 
 def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
-    if dataset not in DATASETS:
-        raise RecordingError(f"unknown drone dataset {dataset!r}; expected one of {DATASETS}")
+    if dataset not in DRONE_DATASETS:
+        raise RecordingError(
+            f"unknown drone dataset {dataset!r}; expected one of {', '.join(DRONE_DATASETS)}"
+        )
     files = find_recording(path, recording)
     meta = one_row(files.recording_meta, numeric=RECORDING_META_REQUIRED)
     rate = float(meta["frameRate"])
     if not rate > 0:
         raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
     numeric_meta = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
-    tracks_meta = read_table(files.tracks_meta, numeric=numeric_meta, text=("class",))
+    tracks_meta = read_table(
+        files.tracks_meta, numeric=numeric_meta, text=("class",), whole=("trackId",)
+    )
     text = ("laneletId",) if dataset == "exid" else ()
     tracks = read_table(
-        files.tracks, numeric=TRACKS_COLUMNS, text=text, optional_numeric=("leadId",)
+        files.tracks,
+        numeric=TRACKS_COLUMNS,
+        text=text,
+        optional_numeric=("leadId",),
+        whole=("trackId", "frame", "leadId"),
     )
-    meta_ids = tracks_meta["trackId"].to_numpy(dtype=np.int64)
-    kinds, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
-    if bad >= 0:
-        raise RecordingError(
-            f"{files.tracks_meta}, line {bad + 2}: unknown class "
-            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
-        )
-    ids = tracks["trackId"].to_numpy(dtype=np.int64)
-    order = np.argsort(meta_ids)
-    pos = np.clip(np.searchsorted(meta_ids[order], ids), 0, max(meta_ids.size - 1, 0))
-    row_of = order[pos] if meta_ids.size else np.zeros_like(ids)
-    unknown = np.flatnonzero(meta_ids[row_of] != ids) if meta_ids.size else np.arange(ids.size)
-    if unknown.size:
-        raise RecordingError(
-            f"{files.tracks}, line {int(unknown[0]) + 2}: trackId {int(ids[unknown[0]])} is not "
-            f"in {files.tracks_meta.name}"
-        )
-    columns = sort_by_frame(_convert(tracks, kinds[row_of], dataset))
-    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    kinds = kinds_of_classes(files.tracks_meta, tracks_meta["class"].to_numpy())
+    row_of = meta_rows(files, tracks, tracks_meta, "trackId")
+    columns = sort_by_frame(files.tracks, _convert(tracks, kinds[row_of], dataset))
     limit = float(meta["speedLimit"])
     return Recording(
         dataset=dataset,
@@ -109,16 +101,11 @@ def _convert(tracks, kind: np.ndarray, dataset: str) -> dict[str, np.ndarray]:
 
 
 def _lead_gaps(col: dict[str, np.ndarray], lead: np.ndarray) -> np.ndarray:
-    """[m] bumper gap to ``leadId`` along the follower's heading, NaN without one."""
-    frame, track = col["frame"], col["track"]
-    width = track.max(initial=0) + 1
-    key = frame * width + track
-    order = np.argsort(key)
-    wanted = frame * width + np.maximum(lead, 0)
-    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
-    row = order[pos] if key.size else pos
-    found = (lead >= 0) & (key[row] == wanted) if key.size else lead >= 0
-    dx, dy = col["x"][row] - col["x"], col["y"][row] - col["y"]
+    """[m] bumper gap to ``leadId`` along the follower's heading, NaN without one in the
+    same frame."""
+    row = find_rows(col["frame"], col["track"], col["frame"], lead)
+    r = np.maximum(row, 0)
+    dx, dy = col["x"][r] - col["x"], col["y"][r] - col["y"]
     along = dx * np.cos(col["heading"]) + dy * np.sin(col["heading"])
-    gap = along - 0.5 * (col["length"] + col["length"][row])
-    return np.where(found, gap, np.nan)
+    gap = along - 0.5 * (col["length"] + col["length"][r])
+    return np.where(row >= 0, gap, np.nan)

@@ -12,17 +12,17 @@ Conversion: centre = corner + half the box, y negated (y up); velocity and
 acceleration y negated likewise; heading = the direction of the velocity (the
 driving direction, 0 or pi, for a standing vehicle); accel = the acceleration
 along the heading. The leader is ``precedingId``; its bumper gap comes from the
-recording's ``dhw`` (:data:`DHW_REFERENCE`), from the boxes where ``dhw`` is 0.
+recording's ``dhw`` (:func:`dhw_beyond_gap`), from the boxes where ``dhw`` is 0.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, one_row, read_table
+from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
 from bridge.recordings.errors import RecordingError
-from bridge.recordings.kinds import fill_sizes, kinds_from_classes
-from bridge.recordings.recording import Recording, check_unique_rows, sort_by_frame
+from bridge.recordings.kinds import fill_sizes, kinds_of_classes
+from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
 TRACKS_COLUMNS = (
     "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration",
@@ -41,16 +41,12 @@ RECORDING_META_COLUMNS = (
     "upperLaneMarkings", "lowerLaneMarkings",
 )  # fmt: skip
 
-#: What highD's ``dhw`` measures, as this project reads it: the distance between the
-#: same corner of the two boxes along x, i.e. between the x columns (the upper-left
-#: corners): rear to rear for drivingDirection 2 (moving +x), front to front for 1.
-#: The bumper gap is then dhw minus the follower's length (direction 2) or the
-#: leader's (direction 1). docs/recordings.md says where this comes from and how
-#: ``risknet replay --compare`` checks it on real data.
-DHW_REFERENCE = "upper-left corners"
 
-_NUMERIC_TRACKS = tuple(c for c in TRACKS_COLUMNS)
+_NUMERIC_TRACKS = TRACKS_COLUMNS
 _NUMERIC_META = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
+# ids, frame numbers and lane numbers: refused unless whole
+_WHOLE_TRACKS = ("frame", "id", "precedingId", "laneId")
+_WHOLE_META = ("id", "drivingDirection")
 
 
 def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
@@ -66,29 +62,21 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
     rate = float(meta["frameRate"])
     if not rate > 0:
         raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
-    tracks_meta = read_table(files.tracks_meta, numeric=_NUMERIC_META, text=("class",))
-    tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS)
-    track_ids = tracks_meta["id"].to_numpy(dtype=np.int64)
-    kind_by_row, bad = kinds_from_classes(tracks_meta["class"].to_numpy())
-    if bad >= 0:
-        raise RecordingError(
-            f"{files.tracks_meta}, line {bad + 2}: unknown class "
-            f"{tracks_meta['class'].iloc[bad]!r} in column 'class'"
-        )
+    tracks_meta = read_table(
+        files.tracks_meta, numeric=_NUMERIC_META, text=("class",), whole=_WHOLE_META
+    )
+    tracks = read_table(files.tracks, numeric=_NUMERIC_TRACKS, whole=_WHOLE_TRACKS)
+    kind_by_row = kinds_of_classes(files.tracks_meta, tracks_meta["class"].to_numpy())
     direction_by_row = tracks_meta["drivingDirection"].to_numpy(dtype=np.int64)
-    ids = tracks["id"].to_numpy(dtype=np.int64)
-    order = np.argsort(track_ids)
-    pos = np.clip(np.searchsorted(track_ids[order], ids), 0, max(len(track_ids) - 1, 0))
-    row_of = order[pos] if len(track_ids) else np.zeros_like(ids)
-    unknown = np.flatnonzero(track_ids[row_of] != ids) if len(track_ids) else np.arange(ids.size)
-    if unknown.size:
+    odd = np.flatnonzero((direction_by_row != 1) & (direction_by_row != 2))
+    if odd.size:
         raise RecordingError(
-            f"{files.tracks}, line {int(unknown[0]) + 2}: id {int(ids[unknown[0]])} is not in "
-            f"{files.tracks_meta.name}"
+            f"{files.tracks_meta}, line {int(odd[0]) + 2}: drivingDirection "
+            f"{int(direction_by_row[odd[0]])} (expected 1, moving -x, or 2, moving +x)"
         )
+    row_of = meta_rows(files, tracks, tracks_meta, "id")
     columns = _convert(tracks, kind_by_row[row_of], direction_by_row[row_of])
-    columns = sort_by_frame(columns)
-    check_unique_rows(files.tracks, columns["frame"], columns["track"])
+    columns = sort_by_frame(files.tracks, columns)
     own = {name: columns.pop(name) for name in list(columns) if name.startswith("highd_")}
     limit = float(meta["speedLimit"])
     rec = Recording(
@@ -100,6 +88,20 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
         **columns,
     )
     return rec, {name.removeprefix("highd_"): values for name, values in own.items()}
+
+
+def dhw_beyond_gap(direction, follower_length, leader_length) -> np.ndarray:
+    """[m] What highD's ``dhw`` holds beyond the bumper gap, as this project reads ``dhw``.
+
+    The reading: ``dhw`` is the distance between the same corner of the two boxes
+    along x, the difference of the ``x`` columns (upper-left corners): rear to rear
+    for drivingDirection 2 (moving +x), front to front for 1. So ``dhw`` = gap + the
+    follower's length (direction 2) or the leader's (direction 1). The one place of
+    this reading (the reader, the export and ``--compare`` use it); docs/recordings.md
+    says what the sources say and how ``risknet replay --compare`` checks it on real
+    data.
+    """
+    return np.where(np.asarray(direction) == 1, leader_length, follower_length)
 
 
 def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.ndarray]:
@@ -143,16 +145,11 @@ def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.nd
 
 
 def _gaps(track, frame, preceding, dhw, x, length, direction) -> np.ndarray:
-    """[m] bumper gap to the preceding vehicle: from dhw (:data:`DHW_REFERENCE`), or
-    from the boxes where dhw is 0; NaN without a preceding vehicle."""
-    key = frame * (track.max(initial=0) + 1) + track
-    order = np.argsort(key)
-    wanted = frame * (track.max(initial=0) + 1) + preceding
-    pos = np.clip(np.searchsorted(key[order], wanted), 0, max(key.size - 1, 0))
-    leader_row = order[pos] if key.size else pos
-    found = (preceding > 0) & (key[leader_row] == wanted) if key.size else preceding > 0
-    reference = np.where(direction == 1, length[leader_row], length)
-    from_dhw = dhw - reference
+    """[m] bumper gap to the preceding vehicle: from dhw (:func:`dhw_beyond_gap`), or
+    from the boxes where dhw is 0; NaN without a preceding vehicle in the same frame."""
+    row = find_rows(frame, track, frame, np.where(preceding > 0, preceding, -1))
+    leader_row = np.maximum(row, 0)
+    from_dhw = dhw - dhw_beyond_gap(direction, length, length[leader_row])
     from_boxes = np.abs(x[leader_row] - x) - 0.5 * (length + length[leader_row])
     gap = np.where(dhw > 0, from_dhw, from_boxes)
-    return np.where(found, gap, np.nan)
+    return np.where(row >= 0, gap, np.nan)

@@ -7,9 +7,10 @@ of a run without one), as highD records only its ~420 m. Coordinates are shifted
 so that the segment starts at x = 0 and y (pointing down) is positive. Track ids
 are 1, 2, ... in order of appearance; ``NN_risknetIds.csv`` maps them back. The
 neighbour columns come from the lanes (left/right in the driving direction, the
-same carriageway); ``dhw``/``thw``/``ttc`` follow highD's reading
-(``bridge.recordings.highd.DHW_REFERENCE``): dhw = bumper gap + the reference
-length, thw = dhw / |xVelocity|, ttc = gap / closing speed, 0 where undefined.
+same carriageway); ``dhw``/``thw``/``ttc`` follow this project's reading of highD
+(``bridge.recordings.highd.dhw_beyond_gap``): dhw = bumper gap + the reference
+length, thw = dhw / |xVelocity|, ttc = dhw / closing speed (as in the published
+rows: the same distance as dhw, not the bumper gap), 0 where undefined.
 """
 
 from __future__ import annotations
@@ -21,7 +22,13 @@ import numpy as np
 import pandas as pd
 
 import sumo_scenarios
-from bridge.recordings.highd import RECORDING_META_COLUMNS, TRACKS_COLUMNS, TRACKS_META_COLUMNS
+from bridge.recordings.highd import (
+    RECORDING_META_COLUMNS,
+    TRACKS_COLUMNS,
+    TRACKS_META_COLUMNS,
+    dhw_beyond_gap,
+)
+from bridge.recordings.recording import find_rows
 from bridge.recordings.stored import StoredRun, track_numbers
 from bridge.recordings.writing import write_background, write_csv
 
@@ -101,32 +108,22 @@ def _lane_ids(a: pd.DataFrame) -> np.ndarray:
     return number[inverse.reshape(-1)]
 
 
-def _rows_of(frame: np.ndarray, track: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """Row of (frame, wanted track) for every row, -1 where that track is not there."""
-    width = int(track.max(initial=0)) + 1
-    key = frame * width + track
-    order = np.argsort(key)
-    want = frame * width + np.maximum(wanted, 0)
-    pos = np.clip(np.searchsorted(key[order], want), 0, max(key.size - 1, 0))
-    row = order[pos]
-    return np.where((wanted > 0) & (key[row] == want), row, -1)
-
-
 def _headways(a, frame, track, direction) -> dict[str, np.ndarray]:
     id_of = dict(zip(a["agent_id"], track, strict=False))
     leader_track = a["leader_id"].map(id_of).fillna(0).to_numpy(dtype=np.int64)
-    row = _rows_of(frame, track, leader_track)
+    row = find_rows(frame, track, frame, np.where(leader_track > 0, leader_track, -1))
     has = row >= 0
     r = np.maximum(row, 0)
     length = a["length"].to_numpy()
     vx = a["vx"].to_numpy()
     gap = a["leader_gap"].to_numpy()
-    dhw = np.where(has, gap + np.where(direction == 1, length[r], length), 0.0)
+    dhw = np.where(has, gap + dhw_beyond_gap(direction, length, length[r]), 0.0)
     speed = np.abs(vx)
     closing = speed - np.abs(vx[r])
     with np.errstate(divide="ignore", invalid="ignore"):
         thw = np.where(has & (speed > 0), dhw / speed, 0.0)
-        ttc = np.where(has & (closing > 0), np.maximum(gap, 0.0) / closing, 0.0)
+        # highD's ttc divides the same distance as its dhw (docs/recordings.md), not the gap
+        ttc = np.where(has & (closing > 0), dhw / closing, 0.0)
     following = np.zeros(frame.size, dtype=np.int64)
     followers = np.flatnonzero(has)
     # the nearest follower of each leader (a leader can have more than one at a merge)
