@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import highway, intersection, roundabout
+from . import city, highway, intersection, roundabout
 from ._types import ParamSpec, ScenarioError, ScenarioFamily
 from .netbuild import ensure_net
 
 FAMILIES: dict[str, ScenarioFamily] = {
-    f.name: f for f in (highway.FAMILY, intersection.FAMILY, roundabout.FAMILY)
+    f.name: f for f in (highway.FAMILY, intersection.FAMILY, roundabout.FAMILY, city.FAMILY)
 }
 
 ROUTES_NAME = "routes.rou.xml"

@@ -13,7 +13,7 @@ import pytest
 import sumo_scenarios as sc
 from sumo_scenarios import netbuild
 
-FAMS = ("highway", "intersection", "roundabout")
+FAMS = ("highway", "intersection", "roundabout", "city")
 
 
 def test_families_and_specs():
@@ -174,3 +174,6 @@ def test_sumo_runs_10s(family, cache, tmp_path):
         assert "truck" in classes.split(",") and int(n) > 50
     if family == "intersection":
         assert int(persons) > 0 and "bicycle" in classes.split(",")
+    if family == "city":
+        # 150 road users asked for at once: the fill gets most of them in within 10 s
+        assert int(n) >= 100 and int(persons) > 0 and "bicycle" in classes.split(",")
