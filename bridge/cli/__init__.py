@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("info", "cmd_measures"))
 
     p = sub.add_parser("run", help="one headless simulation, scored every step, into Parquet")
-    p.add_argument("scenario", help="scenario family: highway, intersection or roundabout")
+    p.add_argument("scenario", help="scenario family: highway, intersection, roundabout or city")
     run.add_run_options(p, duration=60.0)
     p.add_argument("--run-id", help="run id (default: scenario, seed, time stamp)")
     p.add_argument(

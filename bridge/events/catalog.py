@@ -75,11 +75,31 @@ class EventKind:
 
 
 def _signal_only(family: str, params: Mapping[str, object]) -> str | None:
+    if family == "city":
+        if _city_controls(params).count("signal") == 0:
+            return "needs signalised junctions (--param signal_share above 0); this city has none"
+        return None
     if params.get("control") != "signal":
         return (
             f"needs a signalised intersection (--param control=signal); "
             f"this one has control={params.get('control')}"
         )
+    return None
+
+
+def _city_controls(params: Mapping[str, object]) -> list[str]:
+    from sumo_scenarios.city import layout
+
+    return list(layout(params).values())
+
+
+def _crossings(family: str, params: Mapping[str, object]) -> str | None:
+    if family != "city":
+        return None
+    if not params.get("pedestrians"):
+        return "needs sidewalks and crossings (--param pedestrians=true)"
+    if all(c == "roundabout" for c in _city_controls(params)):
+        return "needs a junction with crossings; every junction of this city is a roundabout"
     return None
 
 
@@ -282,16 +302,17 @@ _register(
         "vehicle crossing the main road (priority control) or a left-turner across oncoming "
         "traffic; at the roundabout an entering vehicle against circulating traffic. Its speed "
         "is steered so that it reaches the conflict point at the foe's time plus time_gap",
-        ("intersection", "roundabout"),
+        ("intersection", "roundabout", "city"),
         (
             _at(),
             ParamSpec(
                 "variant",
                 str,
                 "auto",
-                "intersection only: 'minor' (minor road vs main road, needs control=priority), "
-                "'turn' (left turn vs oncoming), 'auto' = minor with priority control, turn "
-                "with signals; the roundabout always uses entry vs ring",
+                "intersection and city: 'minor' (minor road vs main road, at a priority "
+                "junction), 'turn' (left turn vs oncoming), 'auto' = minor with priority "
+                "control, turn with signals; the roundabout always uses entry vs ring (in the "
+                "city the event happens at the grid's crossings, not at its roundabouts)",
                 choices=("auto", "minor", "turn"),
             ),
             ParamSpec(
@@ -321,7 +342,7 @@ _register(
         "red_light_run",
         "a vehicle approaching a red signal drives through it into crossing traffic that has "
         "green; its speed is steered to meet a chosen foe at the conflict point",
-        ("intersection",),
+        ("intersection", "city"),
         (
             _at(),
             ParamSpec(
@@ -342,7 +363,7 @@ _register(
         "pedestrian_emergence",
         "a pedestrian steps onto the road at the crossing, against its right of way, in front "
         "of an approaching vehicle and walks (or runs) across",
-        ("intersection",),
+        ("intersection", "city"),
         (
             _at(),
             ParamSpec(
@@ -370,6 +391,7 @@ _register(
             ),
         ),
         roles="actor: the pedestrian (created by the event); target: the approaching vehicle",
+        fits=_crossings,
     )
 )
 
@@ -377,6 +399,12 @@ _register(
 def _failed_yield_check(family: str, params: Mapping[str, object], ev: Mapping) -> str | None:
     if family == "intersection" and ev["variant"] == "minor" and params["control"] != "priority":
         return "variant=minor needs control=priority (with signals use variant=turn)"
+    if family == "city":
+        controls = _city_controls(params)
+        if ev["variant"] == "minor" and "priority" not in controls:
+            return "variant=minor needs a priority junction; this city has none"
+        if all(c == "roundabout" for c in controls):
+            return "it happens at the city's crossings, and every junction here is a roundabout"
     if family == "roundabout" and ev["variant"] not in ("auto",):
         return "the roundabout has one variant (entry vs ring); leave variant=auto"
     return None

@@ -28,6 +28,7 @@ import math
 
 import numpy as np
 
+from bridge.events.approaches import Approaches
 from bridge.events.base import MOTOR_KINDS, Event, View
 
 ARM_DIRS = {"W": (-1.0, 0.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "S": (0.0, -1.0)}
@@ -103,13 +104,26 @@ class _JunctionEvent(Event):
             self._shape_cache = _Shapes(lib)
         return self._shape_cache
 
+    def _approaches(self) -> Approaches:
+        if not hasattr(self, "_approach_cache"):
+            self._approach_cache = Approaches(self.ctx.family, self.ctx.scenario_params)
+        return self._approach_cache
+
+    def _lanes(self, lib, edges) -> set[str]:
+        # looked up once per edge list: a city has hundreds of approach edges
+        cache = self.__dict__.setdefault("_lane_cache", {})
+        key = tuple(edges)
+        if key not in cache:
+            cache[key] = {f"{e}_{k}" for e in edges for k in range(lib.edge.getLaneNumber(e))}
+        return cache[key]
+
     def _approaching(self, lib, view: View, edges, min_speed=2.0, d_range=(8.0, 70.0)):
-        """Motor vehicles on the given approach edges, first in their lane, with their info."""
+        """Motor vehicles on the given approach edges, first in their lane, with their info
+        and the junction, the arm they come from (``arm``) and the arm they take
+        (``dest``)."""
         sh = self._shapes(lib)
-        lanes = set()
-        for e in edges:
-            for k in range(lib.edge.getLaneNumber(e)):
-                lanes.add(f"{e}_{k}")
+        lanes = self._lanes(lib, edges)
+        appr = self._approaches()
         out = []
         for a in view.on_lanes(lanes, MOTOR_KINDS):
             if a["speed"] < min_speed:
@@ -128,6 +142,11 @@ class _JunctionEvent(Event):
             if idx + 1 >= len(route):
                 continue
             a = dict(a, d_stop=d_stop, edge=route[idx], next_edge=route[idx + 1])
+            if self.ctx.family != "roundabout":  # its entries lead onto the ring, not an arm
+                come, go = appr.arm_in(route[idx]), appr.arm_out(route[idx + 1])
+                if come is None or go is None or come[0] != go[0]:
+                    continue
+                a.update(junction=come[0], arm=come[1], dest=go[1])
             out.append(a)
         return out
 
@@ -226,28 +245,32 @@ class FailedYield(_JunctionEvent):
             return self._select_roundabout(lib, view, t)
         return self._select_intersection(lib, view, t)
 
-    def _variant(self) -> str:
+    def _variant(self, control: str) -> str:
         v = self.p["variant"]
         if v == "auto":
-            return "minor" if self.ctx.scenario_params.get("control") == "priority" else "turn"
+            return "minor" if control == "priority" else "turn"
         return v
 
     def _select_intersection(self, lib, view, t):
         limit = float(self.ctx.scenario_params.get("speed_limit", 13.89))
         self.v_max = 1.2 * limit
-        arms = [a for a in ARM_DIRS if a != "S" or int(self.ctx.scenario_params["arms"]) == 4]
+        appr = self._approaches()
         # actors may be waiting at the stop line (they then dart out); foes must be moving
-        cars = self._approaching(lib, view, [f"{a}_in" for a in arms], 0.0, (0.0, 70.0))
+        cars = self._approaching(lib, view, appr.in_edges(), 0.0, (0.0, 70.0))
         sh = self._shapes(lib)
-        variant = self._variant()
-        signals = self.ctx.scenario_params.get("control") == "signal"
-        if signals:
-            # with signals a failed yield happens on green: both must have it
-            cars = [a for a in cars if _signal(lib, a["id"]) in ("G", "g")]
+        # with signals a failed yield happens on green: both must have it
+        cars = [
+            a
+            for a in cars
+            if appr.control[a["junction"]] != "signal" or _signal(lib, a["id"]) in ("G", "g")
+        ]
         pairs = []
         for actor in cars:
-            arm = actor["edge"][:-3]
-            dest = actor["next_edge"][:-4]
+            arm, dest = actor["arm"], actor["dest"]
+            control = appr.control[actor["junction"]]
+            variant = self._variant(control)
+            if variant == "minor" and control != "priority":
+                continue  # a city's signalised junction: no main road to fail to yield to
             turn = _turn(arm, dest)
             if variant == "minor":
                 if arm not in ("N", "S") or turn == "right":
@@ -266,8 +289,10 @@ class FailedYield(_JunctionEvent):
                 except Exception:
                     continue
             for foe in cars:
-                foe_arm = foe["edge"][:-3]
-                if foe_arm not in foe_arms or foe["next_edge"] != f"{OPPOSITE[foe_arm]}_out":
+                foe_arm = foe["arm"]
+                if foe["junction"] != actor["junction"] or foe_arm not in foe_arms:
+                    continue
+                if foe["dest"] != OPPOSITE[foe_arm]:
                     continue
                 point = _cross(*line, *sh.end_line(foe["lane"]))
                 if point is None:
@@ -348,24 +373,24 @@ class RedLightRun(_JunctionEvent):
     def select(self, lib, view, t):
         limit = float(self.ctx.scenario_params.get("speed_limit", 13.89))
         self.v_max = 1.2 * limit
-        arms = [a for a in ARM_DIRS if a != "S" or int(self.ctx.scenario_params["arms"]) == 4]
+        edges = self._approaches().in_edges(("signal",))
         # a runner approaching the red, or one that jumps it from the stop line
-        cars = self._approaching(lib, view, [f"{a}_in" for a in arms], 0.0, (0.0, 80.0))
+        cars = self._approaching(lib, view, edges, 0.0, (0.0, 80.0))
         sh = self._shapes(lib)
         state = {a["id"]: _signal(lib, a["id"]) for a in cars}
         pairs = []
         for actor in cars:
             if state.get(actor["id"]) not in ("r", "y", "u"):
                 continue
-            arm = actor["edge"][:-3]
-            turn = _turn(arm, actor["next_edge"][:-4])
+            arm = actor["arm"]
+            turn = _turn(arm, actor["dest"])
             if turn == "right":
                 continue
             for foe in cars:
-                foe_arm = foe["edge"][:-3]
+                foe_arm = foe["arm"]
                 if state.get(foe["id"]) not in ("G", "g") or foe_arm in (arm, OPPOSITE[arm]):
                     continue
-                if foe["next_edge"] != f"{OPPOSITE[foe_arm]}_out":
+                if foe["junction"] != actor["junction"] or foe["dest"] != OPPOSITE[foe_arm]:
                     continue
                 if turn == "left":
                     # a left-turner crosses only the near lane before turning
@@ -427,14 +452,15 @@ class PedestrianEmergence(Event):
         return best
 
     def select(self, lib, view, t):
-        sp = self.ctx.scenario_params
-        arms = [a for a in ARM_DIRS if a != "S" or int(sp["arms"]) == 4]
-        lanes = set()
-        for a in arms:
-            for k in range(lib.edge.getLaneNumber(f"{a}_in")):
-                allowed = lib.lane.getAllowed(f"{a}_in_{k}")
-                if "passenger" in allowed:
-                    lanes.add(f"{a}_in_{k}")
+        if not hasattr(self, "_road_lanes"):
+            edges = Approaches(self.ctx.family, self.ctx.scenario_params).in_edges()
+            self._road_lanes = {
+                f"{e}_{k}"
+                for e in edges
+                for k in range(lib.edge.getLaneNumber(e))
+                if "passenger" in lib.lane.getAllowed(f"{e}_{k}")
+            }
+        lanes = self._road_lanes
         walk = float(self.p["walk_speed"])
         tta = float(self.p["time_to_arrival"])
         cands = []

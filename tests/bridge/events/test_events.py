@@ -18,8 +18,12 @@ from helpers import kill_run_when, read_table, risknet
 
 from bridge.events import EventError, catalogue, parse_event, resolve_events
 from bridge.events.geometry import box_gap, box_ttc
+from sumo_scenarios import resolve_params
 
 HIGHWAY = {"lanes": 3}
+CITY_NO_SIGNALS = resolve_params("city", {"signal_share": 0, "pedestrians": False})
+CITY_ALL_ROUNDABOUTS = resolve_params("city", {"signal_share": 0, "roundabout_share": 1})
+CITY_ALL_SIGNALS = resolve_params("city", {"signal_share": 1, "roundabout_share": 0})
 
 
 # -- catalogue and input checks (no SUMO) ---------------------------------------
@@ -35,7 +39,7 @@ def test_catalogue_lists_every_kind_with_families_and_params():
         "red_light_run",
         "pedestrian_emergence",
     }
-    assert cat["failed_yield"]["families"] == ["intersection", "roundabout"]
+    assert cat["failed_yield"]["families"] == ["intersection", "roundabout", "city"]
     gap = cat["cut_in"]["params"]["gap"]
     assert gap["default"] == 5.0 and gap["minimum"] == 1.0 and gap["maximum"] == 40.0
     for entry in cat.values():
@@ -59,6 +63,10 @@ def test_resolve_fills_defaults_and_coerces():
         ("highway", HIGHWAY, "cut_in:gap=0.2", "expected a float in [1, 40]"),
         ("highway", HIGHWAY, "cut_in:gap", "expected param=value"),
         ("highway", HIGHWAY, "cutin", "unknown event kind"),
+        ("city", CITY_NO_SIGNALS, "red_light_run", "signal_share"),
+        ("city", CITY_NO_SIGNALS, "pedestrian_emergence", "pedestrians=true"),
+        ("city", CITY_ALL_ROUNDABOUTS, "failed_yield", "every junction here is a roundabout"),
+        ("city", CITY_ALL_SIGNALS, "failed_yield:variant=minor", "priority junction"),
     ],
 )
 def test_resolve_refuses_bad_events(family, params, text, message):
