@@ -20,6 +20,12 @@ alternating, because these machines are shared and noisy):
 - ``predict``: trajectory-predictor inference for a 200-agent step;
 - ``forecast``: runs with risk forecasting (learned, cv) against bare stepping on
   the ~380-vehicle highway, and one forecast step of 1,000 agents.
+- ``families``: every family at its defaults against bare stepping
+  (``e2e_ratio_by_family``) and the start of a one-step ``risknet run`` to its
+  exit (``first_step_s``);
+- ``city``: the city with ~5,000 road users at once, bare, SSM and full
+  (``city_vehicles_per_step``, ``city_step_ms_*``, what each adds per
+  vehicle-step), and, in the full bench only, with ~10,000 (``city_10k_*``).
 
 ``--quick`` shortens every section (under a minute on 2 cores).
 """
@@ -33,13 +39,15 @@ import traceback
 from collections.abc import Callable
 from datetime import UTC, datetime
 
-SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast")
+SECTIONS = ("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "families",
+            "city")  # fmt: skip
 
 # Keys every full report carries (the performance issue's contract).
 REQUIRED_KEYS = (
     "field_pairs_per_s", "all_measures_pairs_per_s", "step_ms_10k_agents", "scaling_exponent",
     "e2e_ratio_vs_bare", "ssm_speedup", "zenoh_p50_ms", "zenoh_p99_ms", "slow_subscriber_ratio",
     "campaign_speedup_2w",
+    "e2e_ratio_by_family", "city_vehicles_per_step", "city_step_ms_full", "city_step_ms_bare",
 )  # fmt: skip
 
 
@@ -73,8 +81,9 @@ def _sumo(quick: bool) -> dict:
     from bridge.benchmarks.sumo import compare
 
     # 5 alternating repeats: with 3, the median ratio moved by +-0.04 between full
-    # runs on this shared machine
-    return compare(duration=10.0 if quick else 60.0, repeats=1 if quick else 5)
+    # runs on this shared machine. 60 s simulated in the quick bench too: with 10 s,
+    # start-up decided what risknet and SSM add per vehicle-step.
+    return compare(duration=60.0, repeats=1 if quick else 5)
 
 
 def _zenoh(quick: bool) -> dict:
@@ -138,6 +147,26 @@ def _forecast(quick: bool) -> dict:
     }
 
 
+def _families(quick: bool) -> dict:
+    from bridge.benchmarks.families import first_step_s, ratio_by_family
+
+    # 300 s simulated: small scenes step in ~1 ms, so a shorter run measures mostly
+    # the fixed start-up (docs/performance.md, "small scenes")
+    return {
+        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 3),
+        **first_step_s(repeats=3),
+    }
+
+
+def _city(quick: bool) -> dict:
+    from bridge.benchmarks.families import CITY_10K, city_at_scale
+
+    out = city_at_scale(duration=60.0, repeats=1 if quick else 3)
+    if not quick:
+        out.update(city_at_scale(duration=30.0, repeats=1, params=CITY_10K, prefix="city_10k"))
+    return out
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -146,6 +175,8 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "campaign": _campaign,
     "predict": _predict,
     "forecast": _forecast,
+    "families": _families,
+    "city": _city,
 }
 
 
@@ -179,13 +210,23 @@ TARGETS = (
     ("step_ms_10k_agents", "<=", 100.0),
     ("scaling_exponent", "<=", 1.2),
     ("e2e_ratio_vs_bare", ">=", 0.8),
-    ("ssm_speedup", ">=", 3.0),
     ("slow_subscriber_ratio", ">=", 0.95),
     ("zenoh_p99_ms", "<=", 50.0),
     ("predict_ms_200_agents", "<=", 50.0),
     ("forecast_learned_ratio_vs_bare", ">=", 0.5),
     ("forecast_cv_ratio_vs_bare", ">=", 0.75),
     ("forecast_step_ms_1000_agents", "<=", 150.0),
+    # the traffic-scale issue: ssm_speedup >= 3 cannot hold (a co-simulation is not
+    # faster than bare SUMO), so what each adds to bare stepping is compared instead
+    ("e2e_ratio_highway", ">=", 0.85),
+    ("e2e_ratio_intersection", ">=", 0.6),
+    ("e2e_ratio_roundabout", ">=", 0.6),
+    ("e2e_ratio_city", ">=", 0.6),
+    ("city_e2e_ratio_vs_bare", ">=", 0.8),
+    ("full_over_ssm_added", "<=", 1 / 3),
+    ("city_full_over_ssm_added", "<=", 1 / 3),
+    ("full_over_bare_memory", "<=", 2.0),
+    ("first_step_s", "<=", 1.0),
 )
 
 

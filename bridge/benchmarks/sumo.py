@@ -200,4 +200,11 @@ def compare(
         if mode in modes and "bare" in modes:
             extra = 1e6 * (1.0 / rate[mode] - 1.0 / rate["bare"])
             out[f"{mode}_added_us_per_vehicle_step"] = round(extra, 2)
+    if "full" in modes and "ssm" in modes and "bare" in modes:
+        ssm_us = out["ssm_added_us_per_vehicle_step"]
+        out["full_over_ssm_added"] = (
+            round(out["full_added_us_per_vehicle_step"] / ssm_us, 3) if ssm_us > 0 else None
+        )
+    if "full" in modes and "bare" in modes:
+        out["full_over_bare_memory"] = round(memory["full"] / memory["bare"], 2)
     return out

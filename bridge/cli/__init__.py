@@ -37,12 +37,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("info", "cmd_scenarios"))
 
     p = sub.add_parser("bench", help="performance figures, as ratios measured in one run")
-    p.add_argument("--quick", action="store_true", help="short version, under a minute")
+    p.add_argument("--quick", action="store_true", help="short version, a few minutes")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument(
         "--only",
         action="append",
-        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast"),
+        choices=("engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast")
+        + ("families", "city"),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=_command("bench", "cmd_bench"))
