@@ -125,19 +125,18 @@ class _TopPairs:
     def __init__(self, measure: str = "field", keep: int = 10) -> None:
         self.measure, self.keep = measure, keep
         self.best: dict[tuple[str, str], TopPair] = {}
+        # the k-th best value so far, kept between steps: sorting the entries on every
+        # step cost more than the rest of this method (profile in docs/performance.md)
+        self.floor = -np.inf
 
     def update(self, scores) -> None:
         values = scores.measures.get(self.measure)
         if values is None or values.size == 0:
             return
-        values = np.nan_to_num(values, nan=-np.inf)
         # Only pairs above the current k-th best can enter: usually none, so
         # the per-pair bookkeeping below runs on a handful of rows at most.
-        if len(self.best) >= self.keep:
-            floor = sorted(t.value for t in self.best.values())[-self.keep]
-            candidates = np.flatnonzero(values > floor)
-        else:
-            candidates = np.arange(values.size)
+        # An undefined value (NaN) compares false: it never ranks.
+        candidates = np.flatnonzero(values > self.floor)
         if candidates.size == 0:
             return
         if candidates.size > 2 * self.keep:
@@ -163,6 +162,8 @@ class _TopPairs:
             )
         if len(self.best) > 5 * self.keep:
             self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].value)[: self.keep])
+        if len(self.best) >= self.keep:
+            self.floor = sorted(t.value for t in self.best.values())[-self.keep]
 
     def result(self) -> list[TopPair]:
         return sorted(self.best.values(), key=lambda t: -t.value)[: self.keep]
