@@ -161,9 +161,12 @@ def _families(quick: bool) -> dict:
 def _city(quick: bool) -> dict:
     from bridge.benchmarks.families import CITY_10K, city_at_scale
 
-    out = city_at_scale(duration=60.0, repeats=1 if quick else 3)
+    # SUMO itself steps 5,000 vehicles in ~0.25 s on the 2-core machine, so a 60 s
+    # run takes minutes: the quick bench runs 20 s (its added-us figures are then
+    # start-up heavy; the >= 60 s ones are the full bench's)
+    out = city_at_scale(duration=20.0 if quick else 60.0, repeats=1 if quick else 2)
     if not quick:
-        out.update(city_at_scale(duration=30.0, repeats=1, params=CITY_10K, prefix="city_10k"))
+        out.update(city_at_scale(duration=20.0, repeats=1, params=CITY_10K, prefix="city_10k"))
     return out
 
 
