@@ -21,7 +21,7 @@ import tempfile
 
 from bridge.benchmarks.sumo import measure
 
-FAMILIES = ("highway", "intersection", "roundabout")
+FAMILIES = ("highway", "intersection", "roundabout", "city")
 
 
 def main() -> None:
