@@ -83,13 +83,19 @@ def test_option_sumo_rejects(tmp_path):
 
 def test_scenarios_lists_families_with_defaults():
     proc = risknet("scenarios")
-    for family in ("highway", "intersection", "roundabout"):
+    for family in ("highway", "intersection", "roundabout", "city"):
         assert family in proc.stdout
     import json
 
     listing = json.loads(risknet("scenarios", "--json").stdout)
     assert listing["highway"]["params"]["lanes"]["default"] in (2, 3)
     assert "radius" in listing["roundabout"]["params"]
+    assert listing["city"]["params"]["demand"]["maximum"] == 40_000
+    assert set(listing["city"]["events"]) == {
+        "failed_yield",
+        "red_light_run",
+        "pedestrian_emergence",
+    }
 
 
 def test_measures_lists_units_directions_and_parameters():
