@@ -27,7 +27,8 @@ alternating, because these machines are shared and noisy):
   (``city_vehicles_per_step``, ``city_step_ms_*``, what each adds per
   vehicle-step), and, in the full bench only, with ~10,000 (``city_10k_*``).
 
-``--quick`` shortens every section (under a minute on 2 cores).
+``--quick`` shortens every section (the city section still steps 5,000 vehicles for 20 s:
+minutes on 2 cores).
 """
 
 from __future__ import annotations
