@@ -151,8 +151,9 @@ def _forecast(quick: bool) -> dict:
 def _families(quick: bool) -> dict:
     from bridge.benchmarks.families import first_step_s, ratio_by_family
 
-    # 300 s simulated: small scenes step in ~1 ms, so a shorter run measures mostly
-    # the fixed start-up (docs/performance.md, "small scenes")
+    # 300 s simulated: a small scene's bare run of 60 s lasts ~0.5 s, about what the
+    # full run's start-up (kernel loading) takes, so start-up would weigh as much as
+    # the steps (docs/performance.md, "Small scenes")
     return {
         **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 3),
         **first_step_s(repeats=3),
