@@ -21,14 +21,21 @@ alternating, because these machines are shared and noisy):
 - ``forecast``: runs with risk forecasting (learned, cv) against bare stepping on
   the ~380-vehicle highway, and one forecast step of 1,000 agents;
 - ``replay``: ``risknet replay`` of a highD-sized recording (25 Hz, ~60 vehicles in
-  view) on one core, as recording seconds per wall second.
+  view) on one core, as recording seconds per wall second;
 - ``dashboard``: the ~380-vehicle highway drawn in headless Chromium (updates/s),
-  and the run's speed with the browser stopped over with it drawing.
+  and the run's speed with the browser stopped over with it drawing;
 - ``control``: the scoring service's round trip for a 200-agent frame, lock-step
   control over free-running on the ~380-vehicle highway, and the lag of
-  ``--realtime 1`` over a 60 s run (``bridge.benchmarks.control``).
+  ``--realtime 1`` over a 60 s run (``bridge.benchmarks.control``);
+- ``families``: every family at its defaults against bare stepping
+  (``e2e_ratio_by_family``) and the start of a one-step ``risknet run`` to its
+  exit (``first_step_s``);
+- ``city``: the city with ~5,000 road users at once, bare, SSM and full
+  (``city_vehicles_per_step``, ``city_step_ms_*``, what each adds per
+  vehicle-step), and, in the full bench only, with ~10,000 (``city_10k_*``).
 
-``--quick`` shortens every section (under a minute on 2 cores).
+``--quick`` shortens every section (the city section still steps 5,000 vehicles for 20 s:
+minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ from datetime import UTC, datetime
 
 SECTIONS = (
     "engine", "scaling", "sumo", "zenoh", "campaign", "predict", "forecast", "replay",
-    "dashboard", "control",
+    "dashboard", "control", "families", "city",
 )  # fmt: skip
 
 # Keys every full report carries (the performance issue's contract).
@@ -50,6 +57,7 @@ REQUIRED_KEYS = (
     "field_pairs_per_s", "all_measures_pairs_per_s", "step_ms_10k_agents", "scaling_exponent",
     "e2e_ratio_vs_bare", "ssm_speedup", "zenoh_p50_ms", "zenoh_p99_ms", "slow_subscriber_ratio",
     "campaign_speedup_2w",
+    "e2e_ratio_by_family", "city_vehicles_per_step", "city_step_ms_full", "city_step_ms_bare",
 )  # fmt: skip
 
 
@@ -83,8 +91,9 @@ def _sumo(quick: bool) -> dict:
     from bridge.benchmarks.sumo import compare
 
     # 5 alternating repeats: with 3, the median ratio moved by +-0.04 between full
-    # runs on this shared machine
-    return compare(duration=10.0 if quick else 60.0, repeats=1 if quick else 5)
+    # runs on this shared machine. 60 s simulated in the quick bench too: with 10 s,
+    # start-up decided what risknet and SSM add per vehicle-step.
+    return compare(duration=60.0, repeats=1 if quick else 5)
 
 
 def _zenoh(quick: bool) -> dict:
@@ -170,6 +179,30 @@ def _control(quick: bool) -> dict:
     }
 
 
+def _families(quick: bool) -> dict:
+    from bridge.benchmarks.families import first_step_s, ratio_by_family
+
+    # 300 s simulated: a small scene's bare run of 60 s lasts ~0.5 s, about what the
+    # full run's start-up (kernel loading) takes, so start-up would weigh as much as
+    # the steps (docs/performance.md, "Small scenes")
+    return {
+        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 3),
+        **first_step_s(repeats=3),
+    }
+
+
+def _city(quick: bool) -> dict:
+    from bridge.benchmarks.families import CITY_10K, city_at_scale
+
+    # SUMO itself steps 5,000 vehicles in ~0.25 s on the 2-core machine, so a 60 s
+    # run takes minutes: the quick bench runs 20 s (its added-us figures are then
+    # start-up heavy; the >= 60 s ones are the full bench's)
+    out = city_at_scale(duration=20.0 if quick else 60.0, repeats=1 if quick else 2)
+    if not quick:
+        out.update(city_at_scale(duration=20.0, repeats=1, params=CITY_10K, prefix="city_10k"))
+    return out
+
+
 _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "engine": _engine,
     "scaling": _scaling,
@@ -181,6 +214,8 @@ _RUNNERS: dict[str, Callable[[bool], dict]] = {
     "replay": _replay,
     "dashboard": _dashboard,
     "control": _control,
+    "families": _families,
+    "city": _city,
 }
 
 
@@ -214,7 +249,6 @@ TARGETS = (
     ("step_ms_10k_agents", "<=", 100.0),
     ("scaling_exponent", "<=", 1.2),
     ("e2e_ratio_vs_bare", ">=", 0.8),
-    ("ssm_speedup", ">=", 3.0),
     ("slow_subscriber_ratio", ">=", 0.95),
     ("zenoh_p99_ms", "<=", 50.0),
     ("predict_ms_200_agents", "<=", 50.0),
@@ -229,6 +263,17 @@ TARGETS = (
     ("serve_frames_per_s", ">=", 200.0),
     ("lockstep_ratio", ">=", 0.7),
     ("realtime_max_lag_ms", "<=", 50.0),
+    # the traffic-scale issue: ssm_speedup >= 3 cannot hold (a co-simulation is not
+    # faster than bare SUMO), so what each adds to bare stepping is compared instead
+    ("e2e_ratio_highway", ">=", 0.85),
+    ("e2e_ratio_intersection", ">=", 0.6),
+    ("e2e_ratio_roundabout", ">=", 0.6),
+    ("e2e_ratio_city", ">=", 0.6),
+    ("city_e2e_ratio_vs_bare", ">=", 0.8),
+    ("full_over_ssm_added", "<=", 1 / 3),
+    ("city_full_over_ssm_added", "<=", 1 / 3),
+    ("full_over_bare_memory", "<=", 2.0),
+    ("first_step_s", "<=", 1.0),
 )
 
 

@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("info", "cmd_scenarios"))
 
     p = sub.add_parser("bench", help="performance figures, as ratios measured in one run")
-    p.add_argument("--quick", action="store_true", help="short version, under a minute")
+    p.add_argument("--quick", action="store_true", help="short version, a few minutes")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument(
         "--only",
@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("info", "cmd_measures"))
 
     p = sub.add_parser("run", help="one headless simulation, scored every step, into Parquet")
-    p.add_argument("scenario", help="scenario family: highway, intersection or roundabout")
+    p.add_argument("scenario", help="scenario family: highway, intersection, roundabout or city")
     run.add_run_options(p, duration=60.0)
     p.add_argument("--run-id", help="run id (default: scenario, seed, time stamp)")
     p.add_argument(
