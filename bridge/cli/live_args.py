@@ -162,3 +162,23 @@ def live_options_from_args(args):
         budget=args.zenoh_budget,
         stats_dir=os.environ.get(STATS_ENV) or None,
     )
+
+
+def open_live(args: argparse.Namespace):
+    """Check the Zenoh options of a publishing command and open its session before
+    anything is written: ``(bus, options)``, bus None with --no-zenoh; warnings of
+    the session (e.g. an endpoint not reached yet) go to stderr as one line each."""
+    import sys
+
+    from bridge.cli.common import UserError
+    from bridge.live.bus import open_bus
+    from bridge.live.options import ZenohConfigError, ZenohUnavailable
+
+    try:
+        options = live_options_from_args(args)
+        bus = open_bus(options)
+    except (ZenohConfigError, ZenohUnavailable) as exc:
+        raise UserError(str(exc)) from None
+    for warning in bus.warnings if bus is not None else ():
+        print(f"risknet: warning: {warning}", file=sys.stderr)
+    return bus, options

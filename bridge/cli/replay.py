@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from bridge.cli.common import UserError, check_writable_dir, make_console, positive_int
-from bridge.cli.live_args import add_publish_options
+from bridge.cli.live_args import add_publish_options, open_live
 from bridge.recordings.formats import EXPORT_FORMATS, REPLAY_FORMATS
 
 
@@ -94,7 +94,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         flush_steps=args.flush_steps,
     )
-    bus, options = _open_live(args)
+    bus, options = open_live(args)
     try:
         record = _replay_with_progress(spec, bus, options, args.no_progress)
     except (RecordingError, FileExistsError) as exc:  # the latter: --run-id of a stored run
@@ -115,24 +115,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         result = compare_highd(recording, own, out, spec.scenario, record.run_id)
         print(json.dumps(result, indent=2))
     return 0
-
-
-def _open_live(args: argparse.Namespace):
-    """The Zenoh options checked and the session opened before anything is written, as
-    'risknet run' does (its own ``_open_live``, which also collects its sinks' figures):
-    ``(bus or None, options)``."""
-    from bridge.cli.live_args import live_options_from_args
-    from bridge.live.bus import open_bus
-    from bridge.live.options import ZenohConfigError, ZenohUnavailable
-
-    try:
-        options = live_options_from_args(args)
-        bus = open_bus(options)
-    except (ZenohConfigError, ZenohUnavailable) as exc:
-        raise UserError(str(exc)) from None
-    for warning in bus.warnings if bus is not None else ():
-        print(f"risknet: warning: {warning}", file=sys.stderr)
-    return bus, options
 
 
 def _zenoh_sinks(bus, options) -> tuple:

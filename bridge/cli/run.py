@@ -16,7 +16,7 @@ from bridge.cli.common import (
     positive_int,
 )
 from bridge.cli.control_args import control_hooks
-from bridge.cli.live_args import add_publish_options, live_options_from_args
+from bridge.cli.live_args import add_publish_options, open_live
 from bridge.sim.spec import DEFAULT_OUT, DEFAULT_STEP_LENGTH_S, FORECAST_MODELS
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 
@@ -191,26 +191,6 @@ def _top_table(summaries, which: str, title: str, value: str):
     return top
 
 
-def _open_live(args: argparse.Namespace):
-    """Check the Zenoh options and open the session before anything is written.
-
-    Returns ``(bus, options, sinks)``: bus is None with --no-zenoh; ``sinks``
-    collects the ZenohSinks made by the factory, for their figures.
-    """
-    from bridge.live.bus import open_bus
-    from bridge.live.options import ZenohConfigError, ZenohUnavailable
-
-    try:
-        options = live_options_from_args(args)
-        bus = open_bus(options)
-    except (ZenohConfigError, ZenohUnavailable) as exc:
-        raise UserError(str(exc)) from None
-    if bus is not None:
-        for warning in bus.warnings:
-            print(f"risknet: warning: {warning}", file=sys.stderr)
-    return bus, options, []
-
-
 def _live_sink_factories(bus, options, created) -> tuple:
     from bridge.live.sink import zenoh_sink_factory
     from bridge.sim.network import network_sink_factory
@@ -269,7 +249,8 @@ def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
     check_writable_dir(Path(args.out))
     forecast_hooks = _forecast_hooks(args, specs)
-    bus, live_options, live_sinks = _open_live(args)
+    bus, live_options = open_live(args)
+    live_sinks: list = []  # the ZenohSinks the factory makes, for their figures
     try:
         console = make_console()
         stdout = make_console(sys.stdout)

@@ -174,3 +174,16 @@ def test_the_run_row_names_the_checkpoint_by_its_hash(tmp_path):
     digest = hashlib.sha256(mine.read_bytes()).hexdigest()[:12]
     row = pq.read_table(tmp_path / "o" / "runs.parquet").to_pylist()[0]
     assert row["forecast"] == f"learned:{digest}" and row["status"] == "completed"
+
+
+def test_grid_steps_seen_counts_each_agent_of_the_last_frame(frame_factory):
+    from bridge.sim.forecast import grid_steps_seen
+
+    def frame(*ids):
+        return frame_factory([dict(id=a, x=float(k), y=0.0, heading=0.0, speed=1.0)
+                              for k, a in enumerate(ids)])  # fmt: skip
+
+    frames = [frame("a", "b"), frame("b", "c"), frame("c", "a", "d")]
+    # a: frames 1 and 3; c: 2 and 3; d: only the last; b is not in the last frame
+    assert grid_steps_seen(frames).tolist() == [2, 2, 1]
+    assert grid_steps_seen(frames[-1:]).tolist() == [1, 1, 1]
