@@ -184,11 +184,25 @@ def test_data_mode_slider_shows_the_stored_steps(live, browser):
 
 
 def check_zoom_and_follow(browser):
-    """Zoom, click an agent to select it, follow it along the slider."""
+    """Zoom, pan by dragging, click an agent to select it, follow it along the slider."""
     state = "window.__risknet.state"
     scale = browser.evaluate(f"{state}.view.scale")
     browser.evaluate("document.getElementById('zoom-in').click()")
     assert browser.evaluate(f"{state}.view.scale") == pytest.approx(1.5 * scale)
+    before = browser.evaluate(f"[{state}.view.cx, {state}.view.cy]")
+    browser.evaluate(  # a drag of 60 px right and 40 px down, in three moves
+        "(() => { const c = document.getElementById('map'), r = c.getBoundingClientRect();"
+        " const at = (dx, dy) => ({bubbles: true, clientX: r.left + 100 + dx,"
+        " clientY: r.top + 100 + dy});"
+        " c.dispatchEvent(new MouseEvent('mousedown', at(0, 0)));"
+        " for (const [dx, dy] of [[20, 10], [40, 25], [60, 40]])"
+        "   c.dispatchEvent(new MouseEvent('mousemove', at(dx, dy)));"
+        " c.dispatchEvent(new MouseEvent('mouseup', at(60, 40))); })()"
+    )
+    after = browser.evaluate(f"[{state}.view.cx, {state}.view.cy, {state}.view.scale]")
+    # the map follows the pointer: the centre moves the other way in x, y up is north
+    assert after[0] == pytest.approx(before[0] - 60 / after[2])
+    assert after[1] == pytest.approx(before[1] + 40 / after[2])
     agent = browser.evaluate(
         f"(() => {{ const f = {state}.frame, i = f.top[0].a, c = document.getElementById('map');"
         f" {state}.view.cx = f.agents.x[i]; {state}.view.cy = f.agents.y[i];"
