@@ -18,7 +18,7 @@ import pandas as pd
 
 from bridge.recordings.drone import TRACKS_COLUMNS, TRACKS_META_COLUMNS
 from bridge.recordings.stored import StoredRun, track_numbers
-from bridge.recordings.writing import write_background, write_csv
+from bridge.recordings.writing import write_recording
 
 RECORDING_META_COLUMNS = (
     "recordingId", "locationId", "frameRate", "speedLimit", "weekday", "startTime", "duration",
@@ -106,11 +106,4 @@ def _recording_meta(run: StoredRun, recording: int, tracks, meta) -> pd.DataFram
 
 
 def write_drone(run: StoredRun, out: Path, recording: int) -> list[Path]:
-    tables = drone_tables(run, recording)
-    data = Path(out) / "data"
-    written = [
-        write_csv(tables[name], data / f"{recording:02d}_{name}.csv")
-        for name in ("tracks", "tracksMeta", "recordingMeta", "risknetIds")
-    ]
-    written.append(write_background(data / f"{recording:02d}_background.png"))
-    return written
+    return write_recording(drone_tables(run, recording), out, recording, "background")

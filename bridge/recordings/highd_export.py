@@ -30,7 +30,7 @@ from bridge.recordings.highd import (
 )
 from bridge.recordings.recording import find_rows
 from bridge.recordings.stored import StoredRun, track_numbers
-from bridge.recordings.writing import write_background, write_csv
+from bridge.recordings.writing import write_recording
 
 LANE_HALF_WIDTH_M = 1.75  # for the lane markings of a carriageway with one lane
 
@@ -247,11 +247,4 @@ def _started(text: str) -> datetime:
 
 
 def write_highd(run: StoredRun, out: Path, recording: int) -> list[Path]:
-    tables = highd_tables(run, recording)
-    data = Path(out) / "data"
-    written = [
-        write_csv(tables[name], data / f"{recording:02d}_{name}.csv")
-        for name in ("tracks", "tracksMeta", "recordingMeta", "risknetIds")
-    ]
-    written.append(write_background(data / f"{recording:02d}_highway.png"))
-    return written
+    return write_recording(highd_tables(run, recording), out, recording, "highway")

@@ -55,3 +55,16 @@ def write_bytes(data: bytes, path: Path) -> Path:
     tmp.write_bytes(data)
     os.replace(tmp, path)
     return path
+
+
+def write_recording(tables: dict, out: Path, recording: int, background: str) -> list[Path]:
+    """One exported recording in the leveLXData layout: ``data/NN_tracks.csv``,
+    ``NN_tracksMeta.csv``, ``NN_recordingMeta.csv``, our ``NN_risknetIds.csv`` (the
+    numeric ids back to the run's agent ids) and ``NN_<background>.png``."""
+    data = Path(out) / "data"
+    written = [
+        write_csv(tables[name], data / f"{recording:02d}_{name}.csv")
+        for name in ("tracks", "tracksMeta", "recordingMeta", "risknetIds")
+    ]
+    written.append(write_background(data / f"{recording:02d}_{background}.png"))
+    return written
