@@ -7,11 +7,13 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from bridge.cli.common import UserError
 from bridge.sim.spec import FORECAST_MODELS, ForecastError
+
+if TYPE_CHECKING:  # numpy is imported where it is used: the parser stays light
+    import numpy as np
 
 
 def add_riskmap_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,6 +33,8 @@ def add_riskmap_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_riskmap(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from bridge.sim.riskmap import RiskMapError, moment
     from risknet.probabilistic import risk_map
 
@@ -70,12 +74,16 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
 
 
 def _box(x, y, heading, length, width) -> np.ndarray:
+    import numpy as np
+
     c, s = np.cos(heading), np.sin(heading)
     local = np.array([(1, 1), (-1, 1), (-1, -1), (1, -1), (1, 1)]) * (length / 2, width / 2)
     return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])
 
 
 def _ellipse(mean, cov, points: int = 40) -> np.ndarray:
+    import numpy as np
+
     values, vectors = np.linalg.eigh(cov)
     angle = np.linspace(0, 2 * np.pi, points)
     circle = np.stack([np.cos(angle), np.sin(angle)], -1)
@@ -86,6 +94,7 @@ def draw(m, ego: int, grid, out: Path) -> None:
     """The scene, the modes of the ego's partners with 1-sigma ellipses every second,
     and the ego's risk map as a heat layer (transparent where it is negligible)."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
