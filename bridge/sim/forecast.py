@@ -86,26 +86,9 @@ class Forecaster:
             made = kinematic_forecast(frame, self.model, self.family, self.covariances)
             return ModeForecast.from_prediction(frame, made)
         made = self.predictor.predict(frames, family=self.family)
-        keep = np.flatnonzero(grid_steps_seen(frames) >= MIN_HISTORY_STEPS)
+        # the predictor's own count of the history it was given for each agent
+        keep = np.flatnonzero(made.history_steps >= MIN_HISTORY_STEPS)
         return ModeForecast.from_prediction(frame, made, keep)
-
-
-def grid_steps_seen(frames) -> np.ndarray:
-    """For each agent of the last of ``frames``: on how many of them it appears.
-
-    The ids are coded to integers once (a hash table over all frames, 0.6 ms for
-    15 frames of 1,000 agents) instead of comparing strings frame by frame
-    (``np.isin`` on 1,000 string ids sorts them: 146 ms for the same frames).
-    """
-    import pandas as pd
-
-    codes, uniques = pd.factorize(np.concatenate([f.agent_id for f in frames]))
-    ends = np.cumsum([f.n for f in frames])
-    present = np.zeros((len(frames), len(uniques)), dtype=bool)
-    starts = ends - np.array([f.n for f in frames])
-    for k, (lo, hi) in enumerate(zip(starts, ends, strict=True)):
-        present[k, codes[lo:hi]] = True
-    return present[:, codes[starts[-1] :]].sum(axis=0)
 
 
 class ForecastHook:

@@ -58,7 +58,9 @@ def _history_frames(frames: Sequence[Frame]) -> list[Frame | None]:
 
 
 def scene_from_frames(frames: Sequence[Frame], family: str | None = None, lane_offsets=None):
-    """``(raw [N, 15, C], kind [N], neighbours [N, 11], bandwidth [N])``, last frame's agents."""
+    """``(raw [N, 15, C], kind [N], neighbours [N, 11], bandwidth [N], seen [N])`` for the
+    last frame's agents; ``seen``: on how many of the 15 history steps each one appears
+    (before the family's history cut)."""
     if not frames:
         raise ValueError("predict needs at least one Frame")
     last = frames[-1]
@@ -95,10 +97,11 @@ def scene_from_frames(frames: Sequence[Frame], family: str | None = None, lane_o
     for v, a in ((R_VX, R_AX), (R_VY, R_AY)):
         diff = (raw[:, 1:, v] - raw[:, :-1, v]) / DT
         raw[:, 1:, a] = np.where(both, diff, raw[:, 1:, a])
+    seen = raw[:, :, R_PRESENT].sum(axis=1).astype(np.int64)
     cfg = family_config(family or "")
     raw, nb = scene_nodes(raw, cfg)
     bandwidth = np.full(n, cfg.bandwidth_m, np.float32)
-    return raw, last.kind.astype(np.int64), nb, bandwidth
+    return raw, last.kind.astype(np.int64), nb, bandwidth, seen
 
 
 class TrajectoryPredictor:
@@ -122,7 +125,7 @@ class TrajectoryPredictor:
     def predict(
         self, frames: Sequence[Frame], family: str | None = None, lane_offsets=None
     ) -> Forecast:
-        raw, kind, nb, bw = scene_from_frames(frames, family, lane_offsets)
+        raw, kind, nb, bw, seen = scene_from_frames(frames, family, lane_offsets)
         last = frames[-1]
         n, c = raw.shape[0], self.model.cfg
         if n == 0:
@@ -130,6 +133,7 @@ class TrajectoryPredictor:
             return Forecast(
                 last.agent_id, last.time, DT * np.arange(1, c.horizon + 1),
                 z((0, c.modes, c.horizon, 2)), z((0, c.modes, c.horizon, 2, 2)), z((0, c.modes)),
+                seen,
             )  # fmt: skip
         raw_t = torch.from_numpy(raw)
         pos, cov, logits = self.model(
@@ -150,4 +154,5 @@ class TrajectoryPredictor:
             positions=world.numpy().astype(np.float64),
             covariances=world_cov.numpy().astype(np.float64),
             probabilities=torch.softmax(logits, -1).numpy().astype(np.float64),
+            history_steps=seen,
         )

@@ -38,6 +38,9 @@ class Forecast:
     positions: np.ndarray  # [N, L, H, 2] m
     covariances: np.ndarray  # [N, L, H, 2, 2] m^2
     probabilities: np.ndarray  # [N, L]
+    # [N] how many of the 0.2 s history steps (t included) each agent was seen on, as
+    # the predictor was given them; None for the kinematic forecasts (no history)
+    history_steps: np.ndarray | None = None
 
 
 def shipped_baseline_cov_path() -> Path:

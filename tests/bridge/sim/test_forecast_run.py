@@ -176,14 +176,15 @@ def test_the_run_row_names_the_checkpoint_by_its_hash(tmp_path):
     assert row["forecast"] == f"learned:{digest}" and row["status"] == "completed"
 
 
-def test_grid_steps_seen_counts_each_agent_of_the_last_frame(frame_factory):
-    from bridge.sim.forecast import grid_steps_seen
+def test_the_predictor_counts_the_history_steps_of_each_agent(frame_factory):
+    from risknet.predict.api import TrajectoryPredictor
 
-    def frame(*ids):
-        return frame_factory([dict(id=a, x=float(k), y=0.0, heading=0.0, speed=1.0)
-                              for k, a in enumerate(ids)])  # fmt: skip
+    def frame(k, *ids):
+        return frame_factory([dict(id=a, x=float(i), y=0.0, heading=0.0, speed=1.0)
+                              for i, a in enumerate(ids)], step=2 * k, time=0.2 * k)  # fmt: skip
 
-    frames = [frame("a", "b"), frame("b", "c"), frame("c", "a", "d")]
+    frames = [frame(0, "a", "b"), frame(1, "b", "c"), frame(2, "c", "a", "d")]
+    predictor = TrajectoryPredictor.load()
     # a: frames 1 and 3; c: 2 and 3; d: only the last; b is not in the last frame
-    assert grid_steps_seen(frames).tolist() == [2, 2, 1]
-    assert grid_steps_seen(frames[-1:]).tolist() == [1, 1, 1]
+    assert predictor.predict(frames).history_steps.tolist() == [2, 2, 1]
+    assert predictor.predict(frames[-1:]).history_steps.tolist() == [1, 1, 1]
