@@ -364,11 +364,13 @@ def _pair_terms(
     if not reference:
         from risknet.fast import forecast_kernel
 
-        motion = [np.ascontiguousarray(a, dtype=np.float64) for a in (*ego, *other)]
-        ego_args = [motion[k] for k in (1, 2, 3, 4, 5, 6, 7, 0)]  # x .. hy, then prob
-        other_args = [motion[8 + k] for k in (1, 2, 3, 4, 5, 6, 7, 0)]
+        def kernel_args(m: _Motion) -> list[np.ndarray]:  # the kernel's order, contiguous
+            names = ("x", "y", "vx", "vy", "speed", "hx", "hy", "prob")
+            return [np.ascontiguousarray(getattr(m, k), dtype=np.float64) for k in names]
+
         forecast_kernel(
-            i, j, np.ascontiguousarray(coef, dtype=np.float64), *ego_args, *other_args,
+            i, j, np.ascontiguousarray(coef, dtype=np.float64),
+            *kernel_args(ego), *kernel_args(other),
             params.wave_speed_mps, params.beta, params.angle == "bearing", params.min_distance_m,
             out, out_closing,
         )  # fmt: skip
