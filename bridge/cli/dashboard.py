@@ -10,7 +10,7 @@ import sys
 import urllib.parse
 
 from bridge.cli.common import UserError
-from bridge.live.options import DEFAULT_PORT, PORT_ENV
+from bridge.cli.live_args import add_watch_options
 
 DEFAULT_HTTP = "127.0.0.1:8050"
 
@@ -23,22 +23,7 @@ def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
         help=f"where the page is served (default {DEFAULT_HTTP}, this machine only; "
         "port 0: a free one)",
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        default=None,
-        help=f"endpoint of a run or router (default tcp/127.0.0.1:{DEFAULT_PORT}, or "
-        f"${PORT_ENV}); repeatable",
-    )
-    p.add_argument(
-        "--listen",
-        action="append",
-        metavar="ENDPOINT",
-        default=[],
-        help="listen for runs started with --connect ENDPOINT; repeatable",
-    )
-    p.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh config file")
+    add_watch_options(p)
     p.add_argument(
         "--data", metavar="DIR", help="show a stored run of this dataset instead (no Zenoh)"
     )

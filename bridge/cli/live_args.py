@@ -78,14 +78,8 @@ def _budget(text: str) -> float:
     return value
 
 
-def add_subscribe_arguments(p) -> None:
-    p.add_argument(
-        "keyexpr",
-        nargs="?",
-        default=DEFAULT_KEYEXPR,
-        help="what to watch (default risknet/**; one run: risknet/RUN_ID/**; "
-        "by prefix: 'risknet/highway-$*/**')",
-    )
+def add_watch_options(p) -> None:
+    """How a process that watches runs (``subscribe``, ``dashboard``) reaches them."""
     p.add_argument(
         "--connect",
         action="append",
@@ -102,6 +96,17 @@ def add_subscribe_arguments(p) -> None:
         help="listen for runs started with --connect ENDPOINT; repeatable",
     )
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh config file")
+
+
+def add_subscribe_arguments(p) -> None:
+    p.add_argument(
+        "keyexpr",
+        nargs="?",
+        default=DEFAULT_KEYEXPR,
+        help="what to watch (default risknet/**; one run: risknet/RUN_ID/**; "
+        "by prefix: 'risknet/highway-$*/**')",
+    )
+    add_watch_options(p)
     p.add_argument(
         "--json", action="store_true", help="one JSON line per message on stdout, for piping"
     )
