@@ -378,15 +378,32 @@ class _Run:
     def loop(self) -> RunSummary:
         """Step to the spec's duration; wrap up whatever happens."""
         session, finisher = self.session, self.finisher
+        # A lock-step run hands each scored step to the finisher only after the hooks'
+        # next before_step (a controller's query, the events' actions), just before
+        # SUMO's GIL-free step: the sinks then run beside SUMO's step instead of
+        # holding the GIL while the stepping thread encodes and sends the query
+        # (docs/performance.md, "Where a lock-step step goes"). Order and results
+        # are the same.
+        pending = None
         try:
             step = 0
             while session.time + 0.5 * session.step_length < self.spec.duration:
-                for hook in self.hooks:
-                    hook.before_step(session, step)
+                try:
+                    for hook in self.hooks:
+                        hook.before_step(session, step)
+                finally:
+                    if pending is not None:  # a failed query still leaves its step on disk
+                        finisher.submit(*pending)
+                        pending = None
                 state = session.step()
                 step += 1
-                done = self._score(state) if self.lockstep else (state, None)
-                finisher.submit(*done, session.last_sumo_cpu_s)
+                if self.lockstep:
+                    pending = (*self._score(state), session.last_sumo_cpu_s)
+                else:
+                    finisher.submit(state, None, session.last_sumo_cpu_s)
+            if pending is not None:
+                finisher.submit(*pending)
+                pending = None
             finisher.close()
             self.status = "completed"
         except KeyboardInterrupt:
@@ -396,6 +413,9 @@ class _Run:
             self.error = f"{type(exc).__name__}: {exc}"
             raise
         finally:
+            if pending is not None:  # interrupted between scoring a step and handing it on
+                with contextlib.suppress(Exception):
+                    finisher.submit(*pending)
             finisher.close(raise_error=False)
             session.close()
             by_kind = self._wrap_up()
