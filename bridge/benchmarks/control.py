@@ -2,7 +2,8 @@
 
 - :func:`serve_round_trip`: one 200-agent frame to ``risknet serve`` in another
   process and its pairs back, again and again from one client (p50/p99 of the
-  round trip, and frames/s one client gets one after the other).
+  round trip one query at a time; frames/s with a few queries in flight, and one
+  by one).
 - :func:`lockstep_ratio`: ``risknet run`` on the ~380-vehicle highway with a trivial
   lock-step controller (another process that answers every step with no command)
   over the same run free-running; alternating, medians of steps/s.
@@ -65,7 +66,17 @@ def highway_frame(agents: int = 200, seed: int = 0) -> dict:
     }
 
 
-def serve_round_trip(agents: int = 200, queries: int = 300, warmup: int = 20) -> dict:
+def serve_round_trip(
+    agents: int = 200, queries: int = 300, warmup: int = 20, in_flight: int = 4
+) -> dict:
+    """Latency (one query at a time) and throughput (``in_flight`` queries at a time).
+
+    A client that waits for each reply before it sends the next query gets 1/latency
+    frames/s (``serve_frames_per_s_one_by_one``); a service's throughput is what it
+    answers while queries queue up, as they do with several clients or one client
+    that keeps a few queries in flight (``serve_frames_per_s``: ``in_flight``
+    threads of one client session, ``queries`` in all).
+    """
     from risknet.client import ScoreClient
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -83,7 +94,8 @@ def serve_round_trip(agents: int = 200, queries: int = 300, warmup: int = 20) ->
                 t0 = wallclock.perf_counter()
                 client.score(frame)
                 times.append(wallclock.perf_counter() - t0)
-            total = wallclock.perf_counter() - t_all
+            one_by_one = queries / (wallclock.perf_counter() - t_all)
+            pipelined = _pipelined_rate(client, frame, queries, in_flight)
     finally:
         service.terminate()
         service.wait(timeout=30)
@@ -93,8 +105,41 @@ def serve_round_trip(agents: int = 200, queries: int = 300, warmup: int = 20) ->
         "serve_pairs_per_frame": pairs,
         "serve_p50_ms": round(float(np.percentile(ms, 50)), 3),
         "serve_p99_ms": round(float(np.percentile(ms, 99)), 3),
-        "serve_frames_per_s": round(queries / total, 1),
+        "serve_frames_per_s": round(pipelined, 1),
+        "serve_in_flight": in_flight,
+        "serve_frames_per_s_one_by_one": round(one_by_one, 1),
     }
+
+
+def _pipelined_rate(client, frame, queries: int, in_flight: int) -> float:
+    """frames/s answered with ``in_flight`` queries outstanding (each thread sends its
+    next query when its reply is in); every reply is checked to be a pairs table."""
+    start = threading.Barrier(in_flight + 1)
+    rows: list[int] = []
+    errors: list[BaseException] = []
+
+    def worker(n: int) -> None:
+        start.wait()
+        try:
+            for _ in range(n):
+                rows.append(client.score(frame).num_rows)
+        except BaseException as exc:  # reported below, not lost in a thread
+            errors.append(exc)
+
+    shares = [queries // in_flight + (k < queries % in_flight) for k in range(in_flight)]
+    threads = [threading.Thread(target=worker, args=(n,)) for n in shares]
+    for thread in threads:
+        thread.start()
+    start.wait()
+    t0 = wallclock.perf_counter()
+    for thread in threads:
+        thread.join()
+    elapsed = wallclock.perf_counter() - t0
+    if errors:
+        raise RuntimeError(f"pipelined queries failed: {errors[0]}")
+    if len(rows) != queries or len(set(rows)) != 1:
+        raise RuntimeError(f"pipelined queries: {len(rows)} replies of {queries}, rows {set(rows)}")
+    return queries / elapsed
 
 
 def _run_rate(out: Path, args: list[str]) -> float:
