@@ -354,8 +354,41 @@ def _idx(pairs):
     return pairs.i, pairs.j  # int32: half the memory traffic of int64 indices
 
 
+def _per_agent(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """cos and sin of the heading, half the box diagonal and the kind as int64, per
+    agent: what several kernels take, computed once per frame and kept on it (a
+    Frame's arrays are not changed once it is built). On a small scene the numpy
+    calls around the kernels, not the kernels, are most of a step's scoring."""
+    derived = frame.__dict__.get("_fast_per_agent")
+    if derived is None:
+        derived = (
+            np.cos(frame.heading),
+            np.sin(frame.heading),
+            0.5 * np.hypot(frame.length, frame.width),
+            frame.kind.astype(np.int64),
+        )
+        frame.__dict__["_fast_per_agent"] = derived  # frozen dataclass: not via setattr
+    return derived
+
+
+_TABLES: dict[tuple[str, int], tuple[object, np.ndarray]] = {}
+
+
+def _by_kind(name: str, params, build) -> np.ndarray:
+    """``build(params)`` (a table indexed by AgentKind), kept while ``params`` is the
+    same object: parameter sets live as long as a run or a service."""
+    key = (name, id(params))
+    hit = _TABLES.get(key)
+    if hit is None or hit[0] is not params:
+        if len(_TABLES) > 64:  # a process that makes many parameter sets
+            _TABLES.clear()
+        hit = _TABLES[key] = (params, build(params))
+    return hit[1]
+
+
 def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
+    cos_h, sin_h, _, kind = _per_agent(frame)
     if params.lane_boundary_factor != 1.0:
         lanes = frame.lane.astype(str)
         _, lane_code = np.unique(lanes, return_inverse=True)
@@ -366,10 +399,10 @@ def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         speeding = (limit > 0.0) & (frame.speed > limit)  # NaN limit: no speeding factor
         factor = np.where(speeding, 1.0 + params.speeding_gain * (frame.speed / limit - 1.0), 1.0)
-    other_gain = params.k_table()[frame.kind.astype(np.int64)] * factor
+    other_gain = _by_kind("k", params, type(params).k_table)[kind] * factor
     out = _out(pairs.size, 5)
     field_kernel(
-        i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
+        i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
         frame.speed, frame.mass, other_gain, lane_code,
         params.wave_speed_mps, params.beta, params.angle == "bearing",
         params.lane_boundary_factor, params.min_distance_m, *out,
@@ -387,54 +420,72 @@ def lane_columns(frame, pairs, lead) -> dict[str, np.ndarray]:
 
 def ttc2d_columns(frame, pairs) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
+    cos_h, sin_h, half_diag, _ = _per_agent(frame)
     (out,) = _out(pairs.size, 1)
-    ttc2d_kernel(i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading),
-                 np.sin(frame.heading), frame.length, frame.width,
-                 0.5 * np.hypot(frame.length, frame.width), out)  # fmt: skip
+    ttc2d_kernel(i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h, frame.length,
+                 frame.width, half_diag, out)  # fmt: skip
     return {"ttc_2d": out}
 
 
-def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
+def _rss_tables(p) -> np.ndarray:
+    """The per-agent inputs of ``rss_kernel`` by AgentKind (pedestrian or vehicle
+    values; 1/(2b) precomputed), one row per input."""
     from risknet.frame import AgentKind
 
-    i, j = _idx(pairs)
-    ped = frame.kind == AgentKind.PEDESTRIAN
+    ped = np.array([k == AgentKind.PEDESTRIAN for k in AgentKind])
 
     def pick(ped_value, vehicle_value):
         return np.where(ped, ped_value, vehicle_value).astype(np.float64)
 
-    bmin = pick(p.ped_brake_min, p.brake_min)
     rho_ego = pick(p.ped_response_time_s, p.response_time_s)
     lat_acc = pick(p.ped_accel_max, p.lat_accel_max)
     inv_2lat_b = 0.5 / pick(p.ped_brake_min, p.lat_brake_min)
     # the ego's own lateral move toward the other, from rest: a per-agent constant
     resp = rho_ego * lat_acc
     ego_lat_disp = 0.5 * lat_acc * rho_ego * rho_ego + np.abs(resp) * resp * inv_2lat_b
-    out = _out(pairs.size, 4)
-    rss_kernel(
-        i, j, frame.x, frame.y, frame.vx, frame.vy, np.cos(frame.heading), np.sin(frame.heading),
-        frame.speed, frame.length, frame.width, rho_ego,
+    return np.stack([
+        rho_ego,
         pick(p.ped_response_time_s, p.response_time_other_s),
         pick(p.ped_accel_max, p.accel_max),
-        0.5 / bmin,
+        0.5 / pick(p.ped_brake_min, p.brake_min),
         0.5 / pick(p.ped_brake_max, p.brake_max),
         0.5 / pick(p.ped_brake_min, p.brake_min_correct),
+        lat_acc,
+        inv_2lat_b,
+        ego_lat_disp,
+    ])  # fmt: skip
+
+
+def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
+    i, j = _idx(pairs)
+    cos_h, sin_h, _, kind = _per_agent(frame)
+    # one gather for every per-agent input: rows of a C-ordered array are contiguous
+    (rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b,
+     ego_lat_disp) = _by_kind("rss", p, _rss_tables)[:, kind]  # fmt: skip
+    out = _out(pairs.size, 4)
+    rss_kernel(
+        i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
+        frame.speed, frame.length, frame.width, rho_ego, rho_other, acc,
+        inv_2bmin, inv_2bmax, inv_2bmin_correct,
         lat_acc, inv_2lat_b, ego_lat_disp, p.lat_fluctuation_margin, *out,
     )  # fmt: skip
     names = ("rss_lon", "rss_lat", "rss_lon_margin", "rss_lat_margin")
     return dict(zip(names, out, strict=True))
 
 
-def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
+def _drf_costs(p) -> np.ndarray:
     from risknet.frame import AgentKind
 
+    return np.array([p.cost_by_kind[k.label] for k in AgentKind], dtype=np.float64)
+
+
+def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
+    cos_h, sin_h, half_diag, kind = _per_agent(frame)
     (out,) = _out(pairs.size, 1)
-    cost = np.array([p.cost_by_kind[k.label] for k in AgentKind], dtype=np.float64)
-    drf_kernel(i, j, frame.x, frame.y, np.cos(frame.heading), np.sin(frame.heading), frame.speed,
-               frame.length, frame.width, 0.5 * np.hypot(frame.length, frame.width),
-               frame.kind.astype(np.int64), cost, p.p, p.t_la_s, p.c_m, p.m, p.min_lookahead_m,
-               out)  # fmt: skip
+    drf_kernel(i, j, frame.x, frame.y, cos_h, sin_h, frame.speed, frame.length, frame.width,
+               half_diag, kind, _by_kind("drf", p, _drf_costs), p.p, p.t_la_s, p.c_m, p.m,
+               p.min_lookahead_m, out)  # fmt: skip
     return {"drf": out}
 
 
@@ -506,39 +557,55 @@ def _grid_pairs(
     return total
 
 
-def grid_pairs(frame, params):
-    """Ordered pairs (i, j) sorted by (i, j); the same set as ``neighbors._reference_pairs``."""
-    from risknet.frame import AgentKind, PairIndex
-
-    n = frame.n
-    if n < 2:
-        return PairIndex.empty()
-    r = float(params.radius_m)
-    cell_x = np.floor((frame.x - frame.x.min()) / r).astype(np.int64)
-    cell_y = np.floor((frame.y - frame.y.min()) / r).astype(np.int64)
-    ny = int(cell_y.max()) + 1
+@njit(cache=True, nogil=True)
+def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff):
+    """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32."""
+    n = x.shape[0]
+    x0 = x.min()
+    y0 = y.min()
+    cell_x = np.empty(n, dtype=np.int64)
+    cell_y = np.empty(n, dtype=np.int64)
+    for a in range(n):
+        cell_x[a] = int(math.floor((x[a] - x0) / radius))
+        cell_y[a] = int(math.floor((y[a] - y0) / radius))
+    ny = cell_y.max() + 1
     keys = cell_x * ny + cell_y
-    order = np.argsort(keys, kind="stable").astype(np.int64)
+    order = np.argsort(keys, kind="mergesort")  # stable: equal cells keep agent order
     sorted_keys = keys[order]
-    cos_h, sin_h = np.cos(frame.heading), np.sin(frame.heading)
-    is_road = frame.kind != AgentKind.PEDESTRIAN
-    use_cut = params.opposing_lateral_cutoff_m is not None
-    cutoff = float(params.opposing_lateral_cutoff_m) if use_cut else 0.0
-    cos_opposing = float(np.cos(np.deg2rad(params.opposing_angle_deg)))
-    args = (frame.x, frame.y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, r,
-            use_cut, cos_opposing, cutoff)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
     # denser frames overflow it and take the count-then-fill pair of passes.
     starts = np.zeros(n + 1, dtype=np.int64)
     starts[n] = -1
     out_j = np.empty(64 * n, dtype=np.int32)
-    total = _grid_pairs(*args, False, starts, out_j)
+    total = _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
+                        radius, use_cut, cos_opposing, cutoff, False, starts, out_j)  # fmt: skip
     if total < 0:
         starts = np.zeros(n + 1, dtype=np.int64)
-        _grid_pairs(*args, True, starts, out_j[:0])
-        out_j = np.empty(starts[-1], dtype=np.int32)
-        _grid_pairs(*args, False, starts, out_j)
+        _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
+                    radius, use_cut, cos_opposing, cutoff, True, starts, out_j[:0])  # fmt: skip
+        out_j = np.empty(starts[n], dtype=np.int32)
+        _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
+                    radius, use_cut, cos_opposing, cutoff, False, starts, out_j)  # fmt: skip
     else:
         out_j = out_j[:total].copy()
-    out_i = np.repeat(np.arange(n, dtype=np.int32), np.diff(starts))
+    out_i = np.empty(out_j.shape[0], dtype=np.int32)
+    for a in range(n):
+        out_i[starts[a] : starts[a + 1]] = a
+    return out_i, out_j
+
+
+def grid_pairs(frame, params):
+    """Ordered pairs (i, j) sorted by (i, j); the same set as ``neighbors._reference_pairs``."""
+    from risknet.frame import AgentKind, PairIndex
+
+    if frame.n < 2:
+        return PairIndex.empty()
+    cos_h, sin_h, _, _ = _per_agent(frame)
+    use_cut = params.opposing_lateral_cutoff_m is not None
+    out_i, out_j = _grid_index(
+        frame.x, frame.y, cos_h, sin_h, frame.kind != AgentKind.PEDESTRIAN,
+        float(params.radius_m), use_cut,
+        float(np.cos(np.deg2rad(params.opposing_angle_deg))),
+        float(params.opposing_lateral_cutoff_m) if use_cut else 0.0,
+    )  # fmt: skip
     return PairIndex(out_i, out_j)

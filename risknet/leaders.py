@@ -29,15 +29,13 @@ class Leaders:
 
 
 def _from_ids(frame: Frame) -> Leaders:
-    ids = frame.agent_id.astype(str)
-    wanted = frame.leader_id.astype(str)
-    order = np.argsort(ids, kind="stable")
-    pos = np.searchsorted(ids[order], wanted)
-    pos = np.clip(pos, 0, max(frame.n - 1, 0))
-    index = order[pos] if frame.n else np.empty(0, dtype=np.int64)
-    found = (wanted != "") & (ids[index] == wanted) if frame.n else np.empty(0, dtype=bool)
-    index = np.where(found, index, -1).astype(np.int64)
-    gap = np.where(found, frame.leader_gap, np.nan)
+    # A dict from id to row: ids are unique in a valid Frame, and hashing the few to
+    # thousands of id strings costs less than sorting them as numpy strings.
+    # (a leader's id is one of the frame's ids, taken from the same source)
+    row = {agent: k for k, agent in enumerate(frame.agent_id.tolist())}
+    wanted = frame.leader_id.tolist()
+    index = np.fromiter((row.get(w, -1) for w in wanted), dtype=np.int64, count=frame.n)
+    gap = np.where(index >= 0, frame.leader_gap, np.nan)
     return Leaders(index=index, gap=gap)
 
 
