@@ -226,7 +226,7 @@ class Frame:
             raise ValueError("Frame.length and Frame.width must be > 0")
         if (self.mass <= 0).any():
             raise ValueError("Frame.mass must be > 0")
-        if n and np.unique(self.agent_id.astype(str)).shape[0] != n:
+        if n and len(set(map(str, self.agent_id.tolist()))) != n:  # a set: no string sort
             raise ValueError("Frame.agent_id holds duplicate ids")
 
 

@@ -134,8 +134,11 @@ def _floats(batch: pa.RecordBatch, name: str, *, required: bool) -> np.ndarray:
         raise QueryError(f"column {name!r} must be numeric, got {array.type}")
     if array.null_count and required:
         raise QueryError(f"column {name!r} has {array.null_count} null value(s)")
-    values = pc.cast(array, pa.float64()).to_numpy(zero_copy_only=False)
-    values = np.array(values, dtype=np.float64)  # writable, nulls are NaN
+    if array.type == pa.float64() and not array.null_count:  # what the client sends
+        values = np.array(array.to_numpy(zero_copy_only=True), dtype=np.float64)  # writable
+    else:
+        values = pc.cast(array, pa.float64()).to_numpy(zero_copy_only=False)
+        values = np.array(values, dtype=np.float64)  # writable, nulls are NaN
     if required and not np.isfinite(values).all():
         first = int(np.flatnonzero(~np.isfinite(values))[0])
         raise QueryError(f"column {name!r} is not finite in row {first}: {values[first]}")
