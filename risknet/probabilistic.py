@@ -173,7 +173,9 @@ def kinematic_means(frame: Frame, steps: int, dt_s: float, accel: bool) -> np.nd
     standstill instead of reversing."""
     t = dt_s * np.arange(1, steps + 1)  # [H] s
     v = np.stack([frame.vx, frame.vy], -1)[:, None]  # [N, 1, 2]
-    a = frame.accel if accel else np.zeros(frame.n)  # [m/s^2] along the heading
+    if not accel:  # constant velocity: x + v t, exactly
+        return np.stack([frame.x, frame.y], -1)[:, None] + v * t[None, :, None]
+    a = frame.accel  # [m/s^2] along the heading
     t_stop = np.where(a < 0, frame.speed / np.maximum(-a, 1e-12), np.inf)
     te = np.minimum(t[None], t_stop[:, None])[..., None]  # [N, H, 1]
     a_vec = (a[:, None] * np.stack([np.cos(frame.heading), np.sin(frame.heading)], -1))[:, None]

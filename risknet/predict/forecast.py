@@ -74,6 +74,25 @@ def load_baseline_covariances(path: str | Path | None = None) -> np.ndarray:
     return cov
 
 
+def _rotated(local: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """``R(heading) @ local @ R(heading)^T`` for every agent and horizon step:
+    ``[H, 2, 2]`` covariances in the heading frame -> ``[N, H, 2, 2]`` in the world
+    frame, written out element by element (a stack of 2x2 matrix products through
+    ``@`` costs about a millisecond for 380 agents x 25 steps, this a tenth)."""
+    c = np.cos(heading)[:, None]  # [N, 1]
+    s = np.sin(heading)[:, None]
+    l00, l01, l10, l11 = local[:, 0, 0], local[:, 0, 1], local[:, 1, 0], local[:, 1, 1]  # [H]
+    # R @ L, row by row, then times R^T = [[c, s], [-s, c]]
+    a00, a01 = c * l00 - s * l10, c * l01 - s * l11  # [N, H]
+    a10, a11 = s * l00 + c * l10, s * l01 + c * l11
+    out = np.empty((heading.shape[0], local.shape[0], 2, 2))
+    out[..., 0, 0] = a00 * c - a01 * s
+    out[..., 0, 1] = a00 * s + a01 * c
+    out[..., 1, 0] = a10 * c - a11 * s
+    out[..., 1, 1] = a10 * s + a11 * c
+    return out
+
+
 def kinematic_forecast(
     frame: Frame,
     model: str = "cv",
@@ -94,9 +113,7 @@ def kinematic_forecast(
 
     t = DT * np.arange(1, HORIZON + 1)  # [H]
     pos = kinematic_means(frame, HORIZON, DT, accel=model == "ca")
-    c, s = np.cos(frame.heading), np.sin(frame.heading)
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # [N, 2, 2]
-    world = rot[:, None] @ local[None] @ np.swapaxes(rot, -1, -2)[:, None]  # [N, H, 2, 2]
+    world = _rotated(local, frame.heading)  # [N, H, 2, 2]
     return Forecast(
         agent_id=frame.agent_id,
         time=float(frame.time),
