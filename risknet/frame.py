@@ -93,7 +93,11 @@ _FLOAT_FIELDS = (
 
 @dataclass(frozen=True, eq=False)
 class Frame:
-    """All agents at one time step; every array has shape ``[N]``."""
+    """All agents at one time step; every array has shape ``[N]``.
+
+    A Frame's arrays are not changed once it is built (make a new Frame with
+    ``dataclasses.replace``): the engine keeps values derived from them on the
+    Frame (``risknet.fast``)."""
 
     step: int
     time: float  # [s] simulation time
