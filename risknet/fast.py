@@ -572,20 +572,19 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     keys = cell_x * ny + cell_y
     order = np.argsort(keys, kind="mergesort")  # stable: equal cells keep agent order
     sorted_keys = keys[order]
+    args = (x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, radius,
+            use_cut, cos_opposing, cutoff)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
     # denser frames overflow it and take the count-then-fill pair of passes.
     starts = np.zeros(n + 1, dtype=np.int64)
     starts[n] = -1
     out_j = np.empty(64 * n, dtype=np.int32)
-    total = _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
-                        radius, use_cut, cos_opposing, cutoff, False, starts, out_j)  # fmt: skip
+    total = _grid_pairs(*args, False, starts, out_j)
     if total < 0:
         starts = np.zeros(n + 1, dtype=np.int64)
-        _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
-                    radius, use_cut, cos_opposing, cutoff, True, starts, out_j[:0])  # fmt: skip
+        _grid_pairs(*args, True, starts, out_j[:0])
         out_j = np.empty(starts[n], dtype=np.int32)
-        _grid_pairs(x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny,
-                    radius, use_cut, cos_opposing, cutoff, False, starts, out_j)  # fmt: skip
+        _grid_pairs(*args, False, starts, out_j)
     else:
         out_j = out_j[:total].copy()
     out_i = np.empty(out_j.shape[0], dtype=np.int32)
