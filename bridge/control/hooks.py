@@ -62,7 +62,11 @@ class ControlHook:
     def before_step(self, session, step: int) -> None:
         while self._inbox:
             payload, encoding = self._inbox.popleft()
-            self.driver.apply(session, parse_commands(payload, encoding))
+            commands = parse_commands(payload, encoding)
+            if getattr(session, "remote", False):  # SUMO in its own process applies them
+                session.send_commands(commands)
+            else:
+                self.driver.apply(session, commands)
         if self._latest is not None:
             scores, self._latest = self._latest, None
             self.driver.apply(session, self.ask(scores))
