@@ -6,9 +6,7 @@
   by one).
 - :func:`lockstep_ratio`: ``risknet run`` on the ~380-vehicle highway with a trivial
   lock-step controller (another process that answers every step with no command)
-  over the same run free-running as the command line runs it (SUMO in its own
-  process), and over free-running in one process as lock-step runs;
-  alternating, medians of steps/s.
+  over the same run free-running; alternating, medians of steps/s.
 - :func:`realtime_lag`: ``risknet run --realtime 1`` on the default highway; the
   largest lag behind the wall clock and the achieved factor from its status
   messages.
@@ -169,30 +167,23 @@ def lockstep_ratio(duration: float = 40.0, repeats: int = 3) -> dict:
         text=True,
     )
     common = [*param_args(HIGHWAY_400), "--duration", f"{duration:g}", "--no-progress"]
-    # free-running as the command line runs it (SUMO in its own process), and in one
-    # process like a lock-step run, which needs the scores before SUMO's next step
-    rates: dict[str, list[float]] = {"free": [], "free_one_process": [], "lockstep": []}
+    rates: dict[str, list[float]] = {"free": [], "lockstep": []}
     try:
         controller.stdout.readline()  # ready
         with tempfile.TemporaryDirectory(prefix="risknet-bench-lockstep-") as tmp:
             for k in range(repeats):
                 free_args = [*common, "--listen", f"tcp/127.0.0.1:{_free_port()}"]
                 rates["free"].append(_run_rate(Path(tmp) / f"free{k}", free_args))
-                free_args = [*common, "--listen", f"tcp/127.0.0.1:{_free_port()}", "--one-process"]
-                rates["free_one_process"].append(_run_rate(Path(tmp) / f"one{k}", free_args))
                 locked = [*common, "--connect", endpoint, "--controller", "bench/ctl"]
                 rates["lockstep"].append(_run_rate(Path(tmp) / f"lock{k}", locked))
     finally:
         controller.terminate()
         controller.wait(timeout=30)
     free, locked = statistics.median(rates["free"]), statistics.median(rates["lockstep"])
-    one = statistics.median(rates["free_one_process"])
     return {
         "lockstep_free_steps_per_s": round(free, 1),
-        "lockstep_free_one_process_steps_per_s": round(one, 1),
         "lockstep_steps_per_s": round(locked, 1),
         "lockstep_ratio": round(locked / free, 3),
-        "lockstep_ratio_vs_one_process": round(locked / one, 3),
         "lockstep_ratio_per_repeat": [
             round(b / a, 3) for a, b in zip(rates["free"], rates["lockstep"], strict=True)
         ],

@@ -73,8 +73,7 @@ def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> d
     return {"wall_s": time.perf_counter() - t0, "agent_steps": agent_steps, "steps": steps}
 
 
-def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True,
-          forecast=None, sumo_process=True):  # fmt: skip
+def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True, forecast=None):
     import pyarrow.parquet as pq
 
     # Imports are not run cost: ``bare`` imports libsumo and the stepper before its
@@ -92,7 +91,7 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=T
     t0 = time.perf_counter()
     spec = RunSpec(family, params=dict(params), seed=seed, duration=duration,
                    step_length=step_length, out=out, release_gil=release_gil,
-                   forecast=forecast, sumo_process=sumo_process)  # fmt: skip
+                   forecast=forecast)  # fmt: skip
     bus = None
     try:
         if zenoh:
@@ -109,8 +108,7 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=T
         raise RuntimeError(f"risknet run ended {summary.status}")
     row = pq.read_table(out / "runs.parquet").to_pylist()[0]
     return {"wall_s": wall, "agent_steps": row["agent_steps"], "steps": row["steps"],
-            "pairs": row["pairs_scored"],
-            "sumo_process_peak_rss_mb": summary.sumo_process_peak_rss_mb}  # fmt: skip
+            "pairs": row["pairs_scored"]}  # fmt: skip
 
 
 def _child(mode, family, params, seed, duration, step_length, zenoh, release_gil, queue):
@@ -118,18 +116,15 @@ def _child(mode, family, params, seed, duration, step_length, zenoh, release_gil
     import io
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
-        run_mode = mode.removesuffix("_one_process")
-        if run_mode == "full" or run_mode.startswith("forecast_"):
-            forecast = run_mode.removeprefix("forecast_") if run_mode != "full" else None
+        if mode == "full" or mode.startswith("forecast_"):
+            forecast = mode.removeprefix("forecast_") if mode != "full" else None
             result = _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil,
-                           forecast, sumo_process=run_mode == mode)  # fmt: skip
+                           forecast)  # fmt: skip
         else:
             extra = (*SSM_ARGS, "--device.ssm.file", str(Path(tmp) / "ssm.xml"))
             result = _stepping(family, params, seed, duration, step_length,
                                extra if mode == "ssm" else (), tmp)  # fmt: skip
-    # SUMO's own process, where the run had one, counts too: the sum of the two peaks
-    # (an upper bound of the peak of their sum)
-    result["peak_rss_mb"] = _peak_rss_mb() + (result.pop("sumo_process_peak_rss_mb", None) or 0.0)
+    result["peak_rss_mb"] = _peak_rss_mb()
     queue.put(result)
 
 
@@ -143,10 +138,8 @@ def measure(
     zenoh: bool = True,
     release_gil: bool = True,
 ) -> dict:
-    """One run of ``mode`` (bare, ssm, full, forecast_learned, forecast_cv, forecast_ca)
-    in a fresh spawned process (``release_gil``: RunSpec's). The full and forecast
-    modes step SUMO in a process of its own, as the command line does; with the
-    suffix ``_one_process`` (``full_one_process``) they keep it in the run's."""
+    """One run of ``mode`` (bare, ssm, full, forecast_learned, forecast_cv, forecast_ca) in
+    a fresh spawned process (``release_gil``: RunSpec's)."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     proc = ctx.Process(target=_child, args=(mode, family, dict(params or {}), seed, duration,

@@ -64,7 +64,6 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
             events=events,
             flush_steps=args.flush_steps,
             release_gil=os.environ.get(SWIG_STEP_ENV) != "1",
-            sumo_process=not getattr(args, "one_process", False),
             forecast=args.forecast_model if args.forecast else None,
             forecast_checkpoint=args.forecast_checkpoint,
             store_forecasts=args.store_forecasts,
@@ -235,18 +234,13 @@ def _print_profile(console, summaries) -> None:
         rows["other (start, loop, progress)"] = s.wall_time_s - stepping - finish
         for name, seconds in rows.items():
             share = seconds / s.wall_time_s if s.wall_time_s else 0.0
-            where = "SUMO process" if s.sumo_process else "2nd thread"
-            label = f"{name} ({where})" if name in s.background_phases else name
+            label = f"{name} (2nd thread)" if name in s.background_phases else name
             table.add_row(label, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
         table.caption = (
             f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
             "engine includes loading the compiled kernels, once per process (~0.4 s)"
-            + (
-                "; SUMO stepped in a process of its own, beside the scoring"
-                if s.sumo_process
-                else f"; {s.background_steps} of {s.steps} steps finished on the 2nd thread"
-                + (", overlapping SUMO's steps" if s.background_phases else "")
-            )
+            + f"; {s.background_steps} of {s.steps} steps finished on the 2nd thread"
+            + (", overlapping SUMO's steps" if s.background_phases else "")
         )
         console.print(table)
 
@@ -353,12 +347,6 @@ def add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         "holds 4 row groups, so a killed run loses at most 4x this many steps",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--one-process",
-        action="store_true",
-        help="step SUMO in this process instead of a process of its own beside the "
-        "scoring (runs with events, --controller or --realtime always do)",
-    )
     p.add_argument(
         "--profile",
         action="store_true",

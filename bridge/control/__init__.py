@@ -30,9 +30,6 @@ def control_hook_factory(
             created.append(hook)
         return hook
 
-    # Free-running commands reach SUMO in its own process too (forwarded by the
-    # hook); lock-step needs the scores before SUMO's next step, in one process.
-    factory.acts_on_sumo = controller is not None
     return factory
 
 
@@ -40,13 +37,7 @@ def realtime_hook_factory(factor: float, report: Callable[[dict], None] | None =
     """A hook factory for ``execute_run`` pacing the run to ``factor`` x real time."""
     from bridge.control.hooks import RealtimePacer
 
-    def factory(context):
-        return RealtimePacer(factor, report)
-
-    # Pacing holds SUMO's own steps to the clock: a SUMO process computing steps
-    # ahead would put the simulation ahead of the clock by as many steps.
-    factory.acts_on_sumo = True
-    return factory
+    return lambda context: RealtimePacer(factor, report)
 
 
 __all__ = ["control_hook_factory", "realtime_hook_factory"]

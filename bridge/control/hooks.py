@@ -62,11 +62,7 @@ class ControlHook:
     def before_step(self, session, step: int) -> None:
         while self._inbox:
             payload, encoding = self._inbox.popleft()
-            commands = parse_commands(payload, encoding)
-            if getattr(session, "remote", False):  # SUMO in its own process applies them
-                session.send_commands(commands)
-            else:
-                self.driver.apply(session, commands)
+            self.driver.apply(session, parse_commands(payload, encoding))
         if self._latest is not None:
             scores, self._latest = self._latest, None
             self.driver.apply(session, self.ask(scores))

@@ -130,8 +130,6 @@ class ForecastHookFactory:
     forecaster first, before anything of the run is written, so a checkpoint that does
     not load fails the run cleanly."""
 
-    acts_on_sumo = False  # the forecast reads the steps only (bridge.sim.run)
-
     def __init__(self, forecaster: Forecaster, store: bool) -> None:
         self.forecaster, self.store = forecaster, store
 

@@ -29,7 +29,7 @@ from bridge.sim.spec import RunSpec
 from bridge.store.layout import INPUTS_DIR
 from bridge.store.runs import RunRecord, upsert_run
 from bridge.store.sinks import ParquetSink, Sink
-from risknet.engine import score_frame, warm_up
+from risknet.engine import score_frame
 from risknet.frame import AgentKind, PairScores
 
 
@@ -103,16 +103,10 @@ class RunSummary:
     # "waiting for the finisher" (the stepping thread, when the second thread lagged)
     phase_time_s: dict[str, float] = field(default_factory=dict)
     # the phases that ran on the second thread, overlapping SUMO's steps (for most
-    # steps: ``background_steps`` of them; see bridge.sim.finisher for when it is used),
-    # or in SUMO's own process (``sumo_process``)
+    # steps: ``background_steps`` of them; see bridge.sim.finisher for when it is used)
     background_phases: tuple[str, ...] = ()
     background_steps: int = 0
     top_forecast_pairs: list[TopPair] = field(default_factory=list)  # by risk_forecast
-    # SUMO ran in a process of its own (RunSpec.sumo_process): then the background
-    # phases are "sumo" and "state", which ran there, and this is that process's peak
-    # resident memory [MiB]
-    sumo_process: bool = False
-    sumo_process_peak_rss_mb: float | None = None
 
     @property
     def agents(self) -> int:
@@ -318,32 +312,11 @@ class _Run:
             duration=spec.duration,
             extra_args=spec.sumo_args,
         )
-        self.remote = spec.sumo_process and self._may_step_elsewhere()
-        if self.remote:
-            from bridge.sim.sumo_process import SumoProcess
-
-            self.session = SumoProcess(
-                command,
-                log_path=self.inputs / "sumo.log",
-                release_gil=spec.release_gil,
-                duration=spec.duration,
-            )
-        else:
-            self.session = SumoSession(
-                command, log_path=self.inputs / "sumo.log", release_gil=spec.release_gil
-            )
+        self.session = SumoSession(
+            command, log_path=self.inputs / "sumo.log", release_gil=spec.release_gil
+        )
         try:
-            if self.remote:
-                # SUMO starts in its process (~0.5 s) while this one loads the kernels
-                self.session.launch()
-                try:
-                    warm_up(spec.engine)
-                except BaseException:
-                    self.session.close()
-                    raise
-                self.session.wait_started()  # closes the child if SUMO refused
-            else:
-                self.session.start()
+            self.session.start()
         except SumoError:
             # A refused start leaves nothing behind: no inputs, no empty folders.
             shutil.rmtree(self.inputs, ignore_errors=True)
@@ -376,18 +349,6 @@ class _Run:
         self.lockstep = any(getattr(hook, "lockstep", True) for hook in self.hooks)
         self.finisher = StepFinisher(self._finish_step, background=self.session.releases_gil)
         self.session.on_fatal.append(self._on_sumo_failure)
-
-    def _may_step_elsewhere(self) -> bool:
-        """Whether SUMO may run in a process of its own: no hook acts on it between
-        steps. Hook factories say so with ``acts_on_sumo`` (default: they do); the
-        events do only when there are events."""
-        for factory in self.hook_factories:
-            if isinstance(factory, EventHookFactory):
-                if factory.events:
-                    return False
-            elif getattr(factory, "acts_on_sumo", True):
-                return False
-        return True
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:
         t0 = wallclock.perf_counter()
@@ -477,8 +438,6 @@ class _Run:
         tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         if session.releases_gil:
             tally.phase["waiting for the finisher"] = self.finisher.wait_s
-        if self.remote:
-            tally.phase["waiting for the SUMO process"] = session.wait_s
         by_kind = {
             k.label: session.departed_by_kind[int(k)]
             for k in AgentKind
@@ -502,15 +461,11 @@ class _Run:
 
     def _summary(self, by_kind: dict[str, int]) -> RunSummary:
         tally, finisher = self.tally, self.finisher
-        if self.remote:  # SUMO's step and reading it ran in the other process
-            background, steps = ("sumo", "state"), tally.steps
-        else:
-            background = (
-                *(() if self.lockstep else ("engine", "hooks")),
-                *(type(sink).__name__ for sink in self.sinks),
-                "bookkeeping",
-            )
-            steps = finisher.background_steps
+        background = (
+            *(() if self.lockstep else ("engine", "hooks")),
+            *(type(sink).__name__ for sink in self.sinks),
+            "bookkeeping",
+        )
         return RunSummary(
             run_id=self.run_id,
             scenario=self.spec.scenario,
@@ -527,10 +482,8 @@ class _Run:
             top_forecast_pairs=tally.top_forecast.result(),
             out=self.root,
             phase_time_s=tally.phase,
-            background_phases=background if 2 * steps > tally.steps else (),
-            background_steps=steps,
-            sumo_process=self.remote,
-            sumo_process_peak_rss_mb=getattr(self.session, "child_peak_rss_mb", None),
+            background_phases=background if 2 * finisher.background_steps > tally.steps else (),
+            background_steps=finisher.background_steps,
         )
 
 

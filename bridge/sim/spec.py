@@ -63,12 +63,6 @@ class RunSpec:
     # False: the SWIG wrapper's call, which holds the GIL (and raises SumoError in
     # this process instead of ending it when SUMO fails inside a step)
     release_gil: bool = True
-    # SUMO in a child process (bridge.sim.sumo_process), the run scoring and writing
-    # beside it, when no hook acts on SUMO (events, a lock-step controller and
-    # real-time pacing need it in this process; the run then stays in one). The
-    # command line asks for it for its runs; a campaign's workers already keep the
-    # cores busy, so they step in their own process.
-    sumo_process: bool = False
 
     def __post_init__(self) -> None:
         import sumo_scenarios

@@ -135,28 +135,23 @@ def test_bad_set_override(tmp_path, override, message):
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("mode", ["sumo-process", "gil-free", "swig"])
-def test_profile_shows_where_the_time_went(tmp_path, mode):
+@pytest.mark.parametrize("swig_step", [False, True])
+def test_profile_shows_where_the_time_went(tmp_path, swig_step):
     # the e2e highway: SUMO's steps (~15 ms) are far above the second thread's
     # threshold (bridge/sim/finisher.py); the default highway's early ones are near it
     proc = risknet("run", "highway", "--duration", 5, "--out", tmp_path / "d", "--no-progress",
                    "--no-zenoh", "--profile", *param_args(HIGHWAY_400),
-                   *([] if mode == "sumo-process" else ["--one-process"]),
-                   env={"RISKNET_SWIG_STEP": "1" if mode == "swig" else "0"})  # fmt: skip
+                   env={"RISKNET_SWIG_STEP": "1" if swig_step else "0"})  # fmt: skip
     out = proc.stdout
     for phase in ("sumo", "state", "engine", "ParquetSink", "after the last step"):
         assert phase in out, out
     rows = dict(re.findall(r"│ ([A-Za-z (),.0-9]+?) +│ +[0-9.]+ │ +([0-9.]+)% │", out))
-    where = "(SUMO process)" if mode == "sumo-process" else "(2nd thread)"
-    serial = {name: float(v) for name, v in rows.items() if where not in name}
+    serial = {name: float(v) for name, v in rows.items() if "(2nd thread)" not in name}
     # the stepping thread's rows add up to the wall time less what came after the last step
     assert 75.0 <= sum(serial.values()) <= 100.5, rows
-    if mode == "swig":  # everything on one thread, as before SUMO's step released the GIL
+    if swig_step:  # everything on one thread, as before SUMO's step released the GIL
         assert len(rows) == 7 and len(serial) == 7, rows
-    elif mode == "gil-free":  # no events: scoring, sinks and the tally on the second thread
+    else:  # no events: scoring, sinks and the tally run on the second thread
         background = {"engine", "hooks", "bookkeeping", "ParquetSink"}
         assert {f"{name} (2nd thread)" for name in background} <= rows.keys(), rows
         assert "waiting for the finisher" in serial, rows
-    else:  # SUMO's step and reading it in the other process, the rest here
-        assert {"sumo (SUMO process)", "state (SUMO process)"} <= rows.keys(), rows
-        assert {"engine", "ParquetSink", "waiting for the SUMO process"} <= serial.keys(), rows

@@ -148,8 +148,7 @@ def test_the_second_thread_changes_no_result(tmp_path, events):
     for name, swig in (("free", "0"), ("swig", "1")):
         proc = risknet("run", "highway", "--duration", 12, "--seed", 4, *events,
                        *param_args(HIGHWAY_400), "--out", tmp_path / name, "--no-progress",
-                       "--no-zenoh", "--profile", "--one-process",
-                       env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
+                       "--no-zenoh", "--profile", env={"RISKNET_SWIG_STEP": swig})  # fmt: skip
         caption = re.search(r"(\d+) of (\d+) steps finished on the 2nd thread", proc.stdout)
         finished_there[name] = int(caption.group(1))
     # the e2e highway's SUMO steps (~15 ms) are far above the 2nd thread's threshold
