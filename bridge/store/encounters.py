@@ -471,6 +471,42 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
 
+@njit(cache=True, nogil=True)
+def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
+                 s_vals, bounds, times, n_min, arg_cols, gap):  # fmt: skip
+    """:func:`_track_step` for several steps in a row: step k's rows are
+    ``s_keys[bounds[k]:bounds[k + 1]]`` (sorted within the step), ``order`` holding
+    their rows of ``s_kinds``/``s_vals``. Returns the open encounters after the last
+    step and the rows of those that closed on the way, in the order they closed."""
+    cap = o_keys.shape[0] + s_keys.shape[0]  # each closed row was open once
+    c_keys = np.empty(cap, np.int64)
+    c_times = np.empty((cap, 2))
+    c_steps = np.empty(cap, np.int64)
+    c_kinds = np.empty((cap, 2), np.int64)
+    c_agg = np.empty((cap, o_agg.shape[1]))
+    c_arg = np.empty((cap, o_arg.shape[1]))
+    n_closed = 0
+    for k in range(times.shape[0]):
+        a, b = bounds[k], bounds[k + 1]
+        n_keys, n_times, n_steps, n_kinds, n_agg, n_arg, closed = _track_step(
+            o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys[a:b], order[a:b],
+            s_kinds, s_vals, n_min, arg_cols, times[k], gap)  # fmt: skip
+        for i in range(closed.shape[0]):
+            if closed[i]:
+                c_keys[n_closed] = o_keys[i]
+                c_times[n_closed] = o_times[i]
+                c_steps[n_closed] = o_steps[i]
+                c_kinds[n_closed] = o_kinds[i]
+                c_agg[n_closed] = o_agg[i]
+                c_arg[n_closed] = o_arg[i]
+                n_closed += 1
+        o_keys, o_times, o_steps, o_kinds, o_agg, o_arg = (
+            n_keys, n_times, n_steps, n_kinds, n_agg, n_arg)  # fmt: skip
+    return (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, c_keys[:n_closed],
+            c_times[:n_closed], c_steps[:n_closed], c_kinds[:n_closed], c_agg[:n_closed],
+            c_arg[:n_closed])  # fmt: skip
+
+
 class EncounterTracker:
     """Groups the scored pairs into encounters step by step (what ``find_encounters``
     does on a stored pairs table, with the same result; a test holds it to that).
@@ -478,7 +514,10 @@ class EncounterTracker:
     Per step: the pairs' unordered keys are sorted, then one compiled merge pass
     reduces them (both orders of a pair fold into one encounter), extends or
     opens encounters, and closes those not seen for more than ``gap_s``. Memory
-    holds the open encounters and one row per closed one, not the pairs."""
+    holds the open encounters and one row per closed one, not the pairs.
+    :meth:`update_steps` does the same for many steps at once (the run's Parquet
+    sink hands it each row group): one sort and one compiled call instead of a
+    few dozen numpy calls per step."""
 
     _N_MIN = len(_MIN_COLUMNS)
     _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
@@ -513,6 +552,40 @@ class EncounterTracker:
         if closed.any():
             self._closed.append(tuple(v[closed] for v in self._state()))
         self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = state
+
+    def update_steps(self, chunks) -> None:
+        """Several steps in order, each a dict of ``time`` and the :meth:`update`
+        arguments as columns (``ego_id``, ``other_id``, ``ego_kind``, ``other_kind``
+        and the measures); a step without rows changes nothing, as in ``update``."""
+        chunks = [c for c in chunks if len(c["time"])]
+        if not chunks:
+            return
+        sizes = np.array([len(c["time"]) for c in chunks], np.int64)
+        bounds = np.zeros(len(chunks) + 1, np.int64)
+        np.cumsum(sizes, out=bounds[1:])
+        times = np.array([float(c["time"][0]) for c in chunks])
+
+        def column(name, dtype):
+            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
+
+        ego, other = column("ego_id", np.int64), column("other_id", np.int64)
+        lower = ego <= other
+        key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
+        # sorted by key within each step, ties in row order (as update's stable sort)
+        order = np.lexsort((key, np.repeat(np.arange(len(chunks)), sizes)))
+        nan = np.full(len(ego), np.nan, np.float32)
+        vals = np.stack([
+            column(c, np.float32) if c in chunks[0] else nan
+            for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)
+        ])  # fmt: skip
+        ego_kind, other_kind = column("ego_kind", np.int64), column("other_kind", np.int64)
+        kinds = np.stack([np.where(lower, ego_kind, other_kind),
+                          np.where(lower, other_kind, ego_kind)])  # fmt: skip
+        out = _track_steps(*self._state(), key[order], order, kinds, vals, bounds, times,
+                           self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
+        if out[6].shape[0]:
+            self._closed.append(out[6:])
+        self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = out[:6]
 
     def _state(self):
         return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg

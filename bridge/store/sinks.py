@@ -278,11 +278,7 @@ class ParquetSink:
             self.writers["collisions"].append(collisions_columns(state.collisions))
 
     def _track(self, chunks: list[dict[str, np.ndarray]]) -> None:
-        for c in chunks:
-            if len(c["time"]):
-                self.encounters.update(
-                    c["time"][0], c["ego_id"], c["other_id"], c["ego_kind"], c["other_kind"], c
-                )
+        self.encounters.update_steps(chunks)
 
     def write_encounters(self) -> int:
         """After ``close``: the run's encounters table (PET from the agents on disk)."""

@@ -41,8 +41,33 @@ def tracked_encounters(pairs, vocabulary, step_length, params):
     return tracker.result(np.array(["B", "A"], dtype=object))
 
 
+def tracked_in_groups(pairs, vocabulary, step_length, params):
+    """The same, the way the run's Parquet sink feeds it: several steps at a time
+    (``update_steps``), here 3 per call so that calls begin and end inside encounters,
+    with an empty step among them."""
+    codes = {"B": 0, "A": 1}
+    rows = pairs.to_pandas()
+    tracker = EncounterTracker(step_length, params)
+    kinds = {k: i for i, k in enumerate(KIND_LABELS)}
+    chunks = [{
+        "time": step.time.to_numpy(np.float64),
+        "ego_id": step.ego_id.map(codes).to_numpy(),
+        "other_id": step.other_id.map(codes).to_numpy(),
+        "ego_kind": step.ego_kind.map(kinds).to_numpy(np.int8),
+        "other_kind": step.other_kind.map(kinds).to_numpy(np.int8),
+        **{c: step[c].to_numpy(np.float32) for c in MEASURES},
+    } for _, step in rows.groupby("step", sort=True)]  # fmt: skip
+    if chunks:
+        chunks.insert(1, {k: v[:0] for k, v in chunks[0].items()})
+    for k in range(0, len(chunks), 3):
+        tracker.update_steps(chunks[k : k + 3])
+    return tracker.result(np.array(["B", "A"], dtype=object))
+
+
 MEASURES = ("distance", "ttc", "ttc_2d", "field", "drac", "rss_lon_margin", "rss_lat_margin")
-GROUPERS = pytest.mark.parametrize("group", [find_encounters, tracked_encounters])
+GROUPERS = pytest.mark.parametrize(
+    "group", [find_encounters, tracked_encounters, tracked_in_groups]
+)
 
 
 def crossing_agents():
