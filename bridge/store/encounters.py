@@ -399,6 +399,18 @@ def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
 
 
 @njit(cache=True, nogil=True)
+def _copy_encounter(to, k, source, i):
+    """Row ``i`` of the encounter arrays ``source`` into row ``k`` of ``to`` (each a
+    tuple: keys, times, steps, kinds, agg, arg)."""
+    to[0][k] = source[0][i]
+    to[1][k] = source[1][i]
+    to[2][k] = source[2][i]
+    to[3][k] = source[3][i]
+    to[4][k] = source[4][i]
+    to[5][k] = source[5][i]
+
+
+@njit(cache=True, nogil=True)
 def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
                 s_vals, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
@@ -437,12 +449,8 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
             if time - o_times[io, 1] > gap:
                 closed[io] = True
             else:
-                keys[out] = o_keys[io]
-                times[out] = o_times[io]
-                steps[out] = o_steps[io]
-                kinds[out] = o_kinds[io]
-                agg[out] = o_agg[io]
-                arg[out] = o_arg[io]
+                _copy_encounter((keys, times, steps, kinds, agg, arg), out,
+                                (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg), io)  # fmt: skip
                 out += 1
             io += 1
             continue
@@ -493,12 +501,8 @@ def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order,
             s_kinds, s_vals, n_min, arg_cols, times[k], gap)  # fmt: skip
         for i in range(closed.shape[0]):
             if closed[i]:
-                c_keys[n_closed] = o_keys[i]
-                c_times[n_closed] = o_times[i]
-                c_steps[n_closed] = o_steps[i]
-                c_kinds[n_closed] = o_kinds[i]
-                c_agg[n_closed] = o_agg[i]
-                c_arg[n_closed] = o_arg[i]
+                _copy_encounter((c_keys, c_times, c_steps, c_kinds, c_agg, c_arg), n_closed,
+                                (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg), i)  # fmt: skip
                 n_closed += 1
         o_keys, o_times, o_steps, o_kinds, o_agg, o_arg = (
             n_keys, n_times, n_steps, n_kinds, n_agg, n_arg)  # fmt: skip
