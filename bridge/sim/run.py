@@ -388,13 +388,11 @@ class _Run:
         try:
             step = 0
             while session.time + 0.5 * session.step_length < self.spec.duration:
-                try:
-                    for hook in self.hooks:
-                        hook.before_step(session, step)
-                finally:
-                    if pending is not None:  # a failed query still leaves its step on disk
-                        finisher.submit(*pending)
-                        pending = None
+                for hook in self.hooks:
+                    hook.before_step(session, step)
+                if pending is not None:
+                    finisher.submit(*pending)
+                    pending = None
                 state = session.step()
                 step += 1
                 if self.lockstep:
@@ -413,7 +411,9 @@ class _Run:
             self.error = f"{type(exc).__name__}: {exc}"
             raise
         finally:
-            if pending is not None:  # interrupted between scoring a step and handing it on
+            # a step scored but not handed on (a failed query, an interruption) is
+            # still written: what the run had is on disk
+            if pending is not None:
                 with contextlib.suppress(Exception):
                     finisher.submit(*pending)
             finisher.close(raise_error=False)

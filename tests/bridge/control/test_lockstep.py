@@ -171,7 +171,9 @@ def test_a_bad_reply_ends_the_run_failed_with_one_line_and_readable_data(tmp_pat
     assert len(lines) == 1 and message in lines[0], proc.stderr
     runs = ds.dataset(tmp_path / "runs.parquet").to_table().to_pylist()
     assert [r["status"] for r in runs] == ["failed"] and message in runs[0]["error"]
-    assert read_table(tmp_path, "agents").num_rows > 0  # what was stepped is on disk
+    # what was stepped is on disk, down to the step the failing query carried
+    steps = read_table(tmp_path, "agents").column("step").to_numpy()
+    assert sorted(set(steps)) == [1, 2, 3]
 
 
 def test_no_controller_in_time_ends_the_run_failed(tmp_path):
