@@ -539,28 +539,20 @@ class EncounterTracker:
 
     def update(self, time: float, ego, other, ego_kind, other_kind, measures) -> None:
         """One step: id codes and kinds of the pairs (any order, both orders allowed)
-        and their measure columns (a missing measure counts as NaN)."""
-        ego, other = np.asarray(ego, np.int64), np.asarray(other, np.int64)
-        lower = ego <= other
-        key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
-        order = np.argsort(key, kind="stable")
-        nan = np.full(len(ego), np.nan, np.float32)
-        vals = np.stack(
-            [np.asarray(measures.get(c, nan), np.float32) for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)]
-        )
-        kinds = np.stack([np.where(lower, ego_kind, other_kind),
-                          np.where(lower, other_kind, ego_kind)]).astype(np.int64)  # fmt: skip
-        *state, closed = _track_step(*self._state(), key[order], order, kinds, vals,
-                                     self._N_MIN, self._ARG_COLS, float(time),
-                                     self._gap)  # fmt: skip
-        if closed.any():
-            self._closed.append(tuple(v[closed] for v in self._state()))
-        self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = state
+        and their measure columns (a missing measure counts as NaN); the one-step case
+        of :meth:`update_steps`."""
+        rows = len(ego)
+        self.update_steps([{
+            **measures, "time": np.full(rows, float(time)), "ego_id": ego, "other_id": other,
+            "ego_kind": ego_kind, "other_kind": other_kind,
+        }])  # fmt: skip
 
     def update_steps(self, chunks) -> None:
         """Several steps in order, each a dict of ``time`` and the :meth:`update`
         arguments as columns (``ego_id``, ``other_id``, ``ego_kind``, ``other_kind``
-        and the measures); a step without rows changes nothing, as in ``update``."""
+        and the measures). A step without rows is skipped: an encounter it would have
+        closed closes at the pair's next rows or stays in the result as it is, the same
+        encounter either way."""
         chunks = [c for c in chunks if len(c["time"])]
         if not chunks:
             return
