@@ -299,29 +299,30 @@ def forecast_kernel(
 ):  # fmt: skip
     # The forecast field of ``risknet.probabilistic`` (eq. 26-30), fused per pair:
     # ego arrays [N, K, H] (K ego modes), the others' [N, L, H], probabilities
-    # [N, K] and [N, L]; writes pi_j^l sum_k pi_i^k F^{kl}(h), [P, L, H], for the
-    # paper's energy and the closing-energy variant (the numpy reference,
-    # ``probabilistic._mode_terms``, is the definition). A missing forecast has NaN
-    # probabilities and positions, which carry through to NaN.
+    # [N, K] and [N, L]; adds pi_j^l sum_k pi_i^k F^{kl}(h) into ``out`` [P, L, H],
+    # for the paper's energy and the closing-energy variant (the numpy reference,
+    # ``probabilistic._mode_terms``, is the definition); an ``out`` of [P, 1, H]
+    # gets the sum over l instead. The caller zeroes ``out``. A missing forecast has
+    # NaN probabilities and positions, which carry through to NaN. The step loop is
+    # innermost: it runs over contiguous memory and writes each value once.
     n_ego, n_modes, n_steps = ego_x.shape[1], x.shape[1], x.shape[2]
+    per_mode = out.shape[1] > 1
     for p in range(i.shape[0]):
         a = i[p]
         b = j[p]
         for m in range(n_modes):
-            for h in range(n_steps):
-                xj, yj, sj = x[b, m, h], y[b, m, h], speed[b, m, h]
-                vxj, vyj = vx[b, m, h], vy[b, m, h]
-                paper = 0.0
-                closing = 0.0
-                for k in range(n_ego):
-                    dx = xj - ego_x[a, k, h]
-                    dy = yj - ego_y[a, k, h]
+            slot = m if per_mode else 0
+            for k in range(n_ego):
+                weight = ego_prob[a, k] * prob[b, m] * coef[p]
+                for h in range(n_steps):
+                    dx = x[b, m, h] - ego_x[a, k, h]
+                    dy = y[b, m, h] - ego_y[a, k, h]
                     r = math.sqrt(dx * dx + dy * dy)
-                    rx, ry = 1.0, 0.0  # atan2(0, 0) = 0 where they coincide
-                    if r > 0.0:
-                        rx, ry = dx / r, dy / r
-                    dvx = ego_vx[a, k, h] - vxj
-                    dvy = ego_vy[a, k, h] - vyj
+                    inv_r = 1.0 / r if r > 0.0 else 0.0
+                    rx = dx * inv_r if r > 0.0 else 1.0  # atan2(0, 0) = 0 where they coincide
+                    ry = dy * inv_r
+                    dvx = ego_vx[a, k, h] - vx[b, m, h]
+                    dvy = ego_vy[a, k, h] - vy[b, m, h]
                     relative = dvx * dvx + dvy * dvy
                     c = max(dvx * rx + dvy * ry, 0.0)
                     c = c * c if r >= min_distance else relative
@@ -332,15 +333,13 @@ def forecast_kernel(
                     hxi, hyi = ego_hx[a, k, h], ego_hy[a, k, h]
                     ct = ux * hxi + uy * hyi
                     st = uy * hxi - ux * hyi
-                    den = wave_speed - sj * ct
+                    den = wave_speed - speed[b, m, h] * ct
                     w = 0.0
                     if den > 0.0:
                         w = max((wave_speed + ego_speed[a, k, h] * ct) / den, 0.0)
-                    w *= math.exp(-beta * st * st) * coef[p] / max(r, min_distance)
-                    paper += ego_prob[a, k] * relative * w
-                    closing += ego_prob[a, k] * c * w
-                out[p, m, h] = paper * prob[b, m]
-                out_closing[p, m, h] = closing * prob[b, m]
+                    w *= math.exp(-beta * st * st) * weight / max(r, min_distance)
+                    out[p, slot, h] += relative * w
+                    out_closing[p, slot, h] += c * w
 
 
 # -- glue: Frame + pairs + parameters -> columns ---------------------------------
@@ -558,20 +557,29 @@ def _grid_pairs(
 
 
 @njit(cache=True, nogil=True)
-def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff):
-    """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32."""
+def _cells(x, y, size):
+    """Square cells of ``size``: each agent's cell (x, y), the agents sorted by cell,
+    their sorted cell keys (x * ny + y) and ny; an agent's neighbours within ``size``
+    lie in the 3 x 3 cells around its own."""
     n = x.shape[0]
     x0 = x.min()
     y0 = y.min()
     cell_x = np.empty(n, dtype=np.int64)
     cell_y = np.empty(n, dtype=np.int64)
     for a in range(n):
-        cell_x[a] = int(math.floor((x[a] - x0) / radius))
-        cell_y[a] = int(math.floor((y[a] - y0) / radius))
+        cell_x[a] = int(math.floor((x[a] - x0) / size))
+        cell_y[a] = int(math.floor((y[a] - y0) / size))
     ny = cell_y.max() + 1
     keys = cell_x * ny + cell_y
     order = np.argsort(keys, kind="mergesort")  # stable: equal cells keep agent order
-    sorted_keys = keys[order]
+    return cell_x, cell_y, order, keys[order], ny
+
+
+@njit(cache=True, nogil=True)
+def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff):
+    """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32."""
+    n = x.shape[0]
+    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius)
     args = (x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, radius,
             use_cut, cos_opposing, cutoff)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
@@ -591,6 +599,66 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     for a in range(n):
         out_i[starts[a] : starts[a + 1]] = a
     return out_i, out_j
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _nearer(d, b, d_other, b_other):
+    """Whether (distance d, index b) comes before (d_other, b_other): nearer, then lower index."""
+    return d < d_other or (d == d_other and b < b_other)
+
+
+@njit(cache=True, nogil=True)
+def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
+    """The predictor's graph (``risknet.predict.dataset.select_neighbours``): writes
+    ``out [N, 1 + k]``, each agent itself, then the k nearest others within ``radius``
+    (distance <= radius), nearest first, ties by index, -1 where there are fewer;
+    with ``same_direction`` only others heading within 90 degrees (cos of the heading
+    difference > 0)."""
+    n = x.shape[0]
+    k = out.shape[1] - 1
+    if n == 0:
+        return
+    # cells a little wider than the radius, so that rounding in the cell index never
+    # puts a neighbour two cells away
+    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius * (1.0 + 1e-6) + 1e-9)
+    best_d = np.empty(max(k, 1))
+    best_j = np.empty(max(k, 1), dtype=np.int64)
+    for a in range(n):
+        m = 0
+        for gx in range(cell_x[a] - 1, cell_x[a] + 2):
+            for gy in range(cell_y[a] - 1, cell_y[a] + 2):
+                if gy < 0 or gy >= ny or gx < 0:
+                    continue
+                key = gx * ny + gy
+                lo = np.searchsorted(sorted_keys, key, side="left")
+                hi = np.searchsorted(sorted_keys, key, side="right")
+                for s in range(lo, hi):
+                    b = order[s]
+                    if b == a:
+                        continue
+                    dx = x[b] - x[a]
+                    dy = y[b] - y[a]
+                    d = math.sqrt(dx * dx + dy * dy)
+                    if d > radius:
+                        continue
+                    if same_direction and cos_h[a] * cos_h[b] + sin_h[a] * sin_h[b] <= 0.0:
+                        continue
+                    if m == k:  # full: b must come before the last kept
+                        if k == 0 or not _nearer(d, b, best_d[k - 1], best_j[k - 1]):
+                            continue
+                        w = k - 1
+                    else:
+                        w = m
+                        m += 1
+                    while w > 0 and _nearer(d, b, best_d[w - 1], best_j[w - 1]):
+                        best_d[w] = best_d[w - 1]
+                        best_j[w] = best_j[w - 1]
+                        w -= 1
+                    best_d[w] = d
+                    best_j[w] = b
+        out[a, 0] = a
+        for u in range(k):
+            out[a, 1 + u] = best_j[u] if u < m else -1
 
 
 def grid_pairs(frame, params):

@@ -345,11 +345,12 @@ def _pair_terms(
     params: FieldParams,
     fparams: ForecastParams,
     reference: bool,
+    sum_modes: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """pi_j^l E_{l_i}[F_ij^l(p)] for every pair, mode of j and step, ``[P, L, H]``: the
     paper's and the closing-energy variant's; the compiled kernel
     (:func:`risknet.fast.forecast_kernel`) unless ``reference``, the numpy
-    definition below (:func:`_mode_terms`)."""
+    definition below (:func:`_mode_terms`). ``sum_modes``: summed over l, ``[P, H]``."""
     if not np.isclose(forecast.dt_s, fparams.dt_s):
         raise ValueError(f"forecast step {forecast.dt_s} s differs from dt_s = {fparams.dt_s} s")
     if forecast.steps < fparams.steps:
@@ -361,10 +362,11 @@ def _pair_terms(
     coef = 0.5 * k_j * environment_factor(frame, pairs, params)
     if fparams.mass == "reduced":
         coef = coef * frame.mass[i] * frame.mass[j] / (frame.mass[i] + frame.mass[j])
-    out = np.empty((pairs.size, forecast.modes, fparams.steps))
-    out_closing = np.empty_like(out)
     if not reference:
         from risknet.fast import forecast_kernel
+
+        shape = (pairs.size, 1 if sum_modes else forecast.modes, fparams.steps)
+        out, out_closing = np.zeros(shape), np.zeros(shape)
 
         def kernel_args(m: _Motion) -> list[np.ndarray]:  # the kernel's order, contiguous
             names = ("x", "y", "vx", "vy", "speed", "hx", "hy", "prob")
@@ -376,12 +378,14 @@ def _pair_terms(
             params.wave_speed_mps, params.beta, params.angle == "bearing", params.min_distance_m,
             out, out_closing,
         )  # fmt: skip
-        return out, out_closing
+        return (out[:, 0], out_closing[:, 0]) if sum_modes else (out, out_closing)
+    out = np.empty((pairs.size, forecast.modes, fparams.steps))
+    out_closing = np.empty_like(out)
     block = max(1, _BLOCK_ELEMENTS // (ego.prob.shape[1] * forecast.modes * fparams.steps))
     for s in range(0, pairs.size, block):  # blocks of pairs, to bound the memory
         b = slice(s, s + block)
         out[b], out_closing[b] = _mode_terms(ego, other, i[b], j[b], coef[b], params)
-    return out, out_closing
+    return (out.sum(axis=1), out_closing.sum(axis=1)) if sum_modes else (out, out_closing)
 
 
 def forecast_risk(
@@ -403,7 +407,9 @@ def forecast_risk(
     """
     params = params or FieldParams()
     fparams = fparams or ForecastParams()
-    terms, terms_closing = _pair_terms(frame, pairs, forecast, params, fparams, reference)
+    expected, expected_closing = _pair_terms(
+        frame, pairs, forecast, params, fparams, reference, sum_modes=True
+    )
     omega = omega_weights(fparams)
     missing = None
     if fparams.ego == "modes":
@@ -418,7 +424,6 @@ def forecast_risk(
             agent[missing] = np.nan
         return risk, agent
 
-    expected, expected_closing = terms.sum(axis=1), terms_closing.sum(axis=1)
     risk, agent = totals(expected)
     risk_closing, agent_closing = totals(expected_closing)
     return {

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from risknet.frame import Frame
@@ -64,11 +65,21 @@ def scene_from_frames(frames: Sequence[Frame], family: str | None = None, lane_o
     if not frames:
         raise ValueError("predict needs at least one Frame")
     last = frames[-1]
-    ids = [str(a) for a in last.agent_id]
-    pos = {a: i for i, a in enumerate(ids)}
-    n = len(ids)
+    n = last.n
     raw = np.zeros((n, MAX_HISTORY, len(RAW)), dtype=np.float32)
     hist = _history_frames(frames)
+    # every history frame's row in the last frame (-1: gone since), from one
+    # factorisation of all their ids together (ids compared as strings)
+    used = [f for f in hist if f is not None]
+    codes, uniques = pd.factorize(
+        np.concatenate([np.asarray(f.agent_id, dtype=object).astype(str) for f in used + [last]])
+    )
+    row_of_code = np.full(len(uniques), -1, dtype=np.int64)
+    row_of_code[codes[len(codes) - n :]] = np.arange(n)
+    ends = np.cumsum([f.n for f in used])
+    frame_rows = {
+        id(f): row_of_code[codes[end - f.n : end]] for f, end in zip(used, ends, strict=True)
+    }
     offsets = {}
     if lane_offsets is not None:
         offsets = {
@@ -78,7 +89,7 @@ def scene_from_frames(frames: Sequence[Frame], family: str | None = None, lane_o
     for s, f in enumerate(hist):
         if f is None:
             continue
-        cols = np.array([pos.get(str(a), -1) for a in f.agent_id], dtype=np.int64)
+        cols = frame_rows[id(f)]
         ok = cols >= 0
         c = cols[ok]
         raw[c, s, R_X], raw[c, s, R_Y] = f.x[ok], f.y[ok]
@@ -140,19 +151,28 @@ class TrajectoryPredictor:
             raw_t, torch.from_numpy(kind), torch.from_numpy(nb), torch.from_numpy(bw),
             torch.arange(n),
         )  # fmt: skip
-        # target frame -> world frame
-        psi = raw_t[:, -1, R_HEAD]
-        cs, sn = torch.cos(psi), torch.sin(psi)
-        rot = torch.stack([torch.stack([cs, -sn], -1), torch.stack([sn, cs], -1)], -2)  # [N, 2, 2]
-        r = rot[:, None, None]
-        world = (r @ pos[..., None]).squeeze(-1) + raw_t[:, None, None, -1, [R_X, R_Y]]
-        world_cov = r @ cov @ r.transpose(-1, -2)
+        # target frame -> world frame, element by element (R p + x_t and R C R^T with
+        # R the rotation by the heading at t; a stack of 2 x 2 products costs more)
+        psi = raw[:, -1, R_HEAD].astype(np.float64)
+        cs, sn = np.cos(psi)[:, None, None], np.sin(psi)[:, None, None]
+        p = pos.numpy().astype(np.float64)
+        px, py = p[..., 0], p[..., 1]
+        world = np.empty_like(p)
+        world[..., 0] = cs * px - sn * py + raw[:, None, None, -1, R_X]
+        world[..., 1] = sn * px + cs * py + raw[:, None, None, -1, R_Y]
+        cv = cov.numpy().astype(np.float64)
+        a, b, d = cv[..., 0, 0], cv[..., 0, 1], cv[..., 1, 1]
+        cc, ss, cs2 = cs * cs, sn * sn, cs * sn
+        world_cov = np.empty_like(cv)
+        world_cov[..., 0, 0] = cc * a - 2.0 * cs2 * b + ss * d
+        world_cov[..., 1, 1] = ss * a + 2.0 * cs2 * b + cc * d
+        world_cov[..., 0, 1] = world_cov[..., 1, 0] = cs2 * (a - d) + (cc - ss) * b
         return Forecast(
             agent_id=last.agent_id,
             time=float(last.time),
             horizon_s=DT * np.arange(1, c.horizon + 1),
-            positions=world.numpy().astype(np.float64),
-            covariances=world_cov.numpy().astype(np.float64),
+            positions=world,
+            covariances=world_cov,
             probabilities=torch.softmax(logits, -1).numpy().astype(np.float64),
             history_steps=seen,
         )

@@ -338,7 +338,26 @@ def empty_sceneset() -> SceneSet:
 def select_neighbours(
     xy: np.ndarray, heading: np.ndarray, cfg: FamilyConfig, k: int = MAX_NEIGHBOURS
 ) -> np.ndarray:
-    """``[N, 1 + k]`` local indices: self, then the k nearest within the radius (-1 = none)."""
+    """``[N, 1 + k]`` local indices: self, then the k nearest within the radius, nearest
+    first (-1 = none); a grid kernel (``risknet.fast.nearest_neighbours``), linear in N,
+    with :func:`select_neighbours_reference` as its definition."""
+    from risknet.fast import nearest_neighbours
+
+    xy = np.asarray(xy, dtype=np.float64)
+    heading = np.asarray(heading, dtype=np.float64)
+    out = np.empty((xy.shape[0], 1 + k), dtype=np.int64)
+    nearest_neighbours(
+        np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+        np.cos(heading), np.sin(heading), float(cfg.radius_m), bool(cfg.same_direction), out,
+    )  # fmt: skip
+    return out
+
+
+def select_neighbours_reference(
+    xy: np.ndarray, heading: np.ndarray, cfg: FamilyConfig, k: int = MAX_NEIGHBOURS
+) -> np.ndarray:
+    """The dense numpy definition of :func:`select_neighbours` (N x N distances); the
+    same sets, with ties at the k-th distance broken in no particular order."""
     n = xy.shape[0]
     out = np.full((n, 1 + k), -1, dtype=np.int64)
     out[:, 0] = np.arange(n)

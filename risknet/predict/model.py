@@ -231,6 +231,13 @@ class Predictor(nn.Module):
         frame (origin at its position at t, x along its heading), ``logits [B, L]``.
         """
         c = self.cfg
+        # History steps before anyone's first presence (the front that a family's
+        # shorter history masks) leave every encoder state at zero and are masked out
+        # of the decoder's attention: dropping them changes nothing but the cost.
+        present = (raw[:, :, R_PRESENT] > 0.5).any(0)
+        first = int(present.to(torch.int8).argmax()) if bool(present.any()) else 0
+        if first:
+            raw = raw[:, first:]
         feats, mask, weight = edge_features(raw, kind, nb, bandwidth)
         states = self.encoder(feats, mask, weight, nb)  # [M, T, H]
         last = states[:, -1]
@@ -258,13 +265,15 @@ class Predictor(nn.Module):
         neg = (~hist_mask)[:, None, :] * -1e9  # [B, 1, T]
         scale = 1.0 / math.sqrt(c.attention)
         out_pos, out_noise = [], []
+        state_t = self.dec_state.weight.t()
         q = self.out(d)[:, 5:]
         for _ in range(-(-c.horizon // c.control_every)):
             score = torch.bmm(q.view(b, lm, -1), keys_t) * scale + neg  # [B, L, T]
             att = _softmax(score)  # (20)
             # (21): the attention-weighted encoder state, through the cell's input map
             gi = torch.bmm(att, hist_in).reshape(b * lm, -1)
-            gi = gi + self.dec_state(torch.cat([pos / POS_SCALE, vel / VEL_SCALE], -1))
+            # + dec_state(pos, vel), accumulated into gi by the matmul itself
+            gi = torch.addmm(gi, torch.cat([pos / POS_SCALE, vel / VEL_SCALE], -1), state_t)
             gh = self.dec_hidden(d)
             hd = d.shape[-1]
             rz = torch.sigmoid(gi[:, : 2 * hd] + gh[:, : 2 * hd])

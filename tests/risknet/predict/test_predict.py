@@ -23,6 +23,7 @@ from risknet.predict.dataset import (
     load_scenes,
     scenes_from_run,
     select_neighbours,
+    select_neighbours_reference,
     tracks_from_frame,
 )
 from risknet.predict.losses import gaussian_log_prob, mixture_nll
@@ -141,6 +142,31 @@ def test_neighbours_nearest_within_radius_and_direction():
     assert nb[0].tolist() == [0, 1, 2, -1]  # 300 m away and the oncoming car are out
     nb_any = select_neighbours(xy, heading, FAMILIES["roundabout"], k=3)
     assert nb_any[0].tolist() == [0, 4, 1, 2]  # nearest first, any direction within 50 m
+
+
+@pytest.mark.parametrize("family", ["highway", "intersection"])
+def test_neighbour_kernel_matches_the_dense_definition(family):
+    """The grid kernel and the N x N reference pick the same neighbours, nearest first,
+    on scenes from sparse to denser than k within the radius (random positions: no
+    ties), with radius-edge and same-place cases added."""
+    cfg = FAMILIES[family]
+    rng = np.random.default_rng(3)
+    for n, extent in ((1, 10.0), (2, 10.0), (40, 2000.0), (300, 400.0), (600, 150.0)):
+        xy = rng.uniform(-extent, extent, (n, 2))
+        heading = rng.uniform(-math.pi, math.pi, n)
+        if n == 40:  # sparse: one exactly at the radius of agent 0 (kept), one just beyond
+            xy[0] = 0.0
+            xy[1] = [cfg.radius_m, 0.0]
+            xy[2] = [0.0, -np.nextafter(cfg.radius_m, np.inf)]
+            heading[1:3] = heading[0]
+        fast = select_neighbours(xy, heading, cfg)
+        ref = select_neighbours_reference(xy, heading, cfg)
+        np.testing.assert_array_equal(fast, ref)
+        if n == 40:
+            assert 1 in fast[0] and 2 not in fast[0]
+        have = fast[:, 1:] >= 0
+        assert (have[:, :-1] >= have[:, 1:]).all()  # the -1 padding comes last
+    assert select_neighbours(np.zeros((0, 2)), np.zeros(0), cfg).shape == (0, 1 + MAX_NEIGHBOURS)
 
 
 def test_masked_steps_do_not_change_the_prediction():
