@@ -14,13 +14,19 @@ from risknet.predict.dataset import DT, HORIZON
 
 @dataclass(frozen=True)
 class ModelConfig:
+    # The shipped sizes are set by cost as much as by accuracy: a run forecasts every
+    # agent every 0.2 s, and the forward pass is bound by element-wise work on
+    # [agents x neighbours x attention] and [agents x modes x decoder] tensors, not by
+    # the GRU widths. Three modes, a 16-wide attention and a control held for 1 s
+    # (5 decoder steps instead of 13) cost half of six modes, 32 and 0.4 s, with the
+    # held-out accuracy in docs/predictor.md.
     hidden: int = 64  # encoder GRU state
     decoder_hidden: int = 32
-    attention: int = 32  # attention key size (graph and temporal)
-    modes: int = 6  # L
+    attention: int = 16  # attention key size (graph and temporal)
+    modes: int = 3  # L
     horizon: int = HORIZON
     max_accel: float = 10.0  # [m/s^2] bound of the control input
-    control_every: int = 2  # decoder steps emit a control held over this many 0.2 s steps
+    control_every: int = 5  # decoder steps emit a control held over this many 0.2 s steps
     # Lambda_0, the uncertainty of the observed state at t (EKF initial covariance).
     # It is a floor under every predicted covariance, so it must stay below the errors
     # of the most predictable agents: a velocity std of 0.02 m/s alone spreads 0.1 m
