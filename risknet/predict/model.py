@@ -92,30 +92,27 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     dpsi = sender[..., R_HEAD] - last[:, None, None, R_HEAD]
     present = sender[..., R_PRESENT] * valid[..., None]
     onehot = nn.functional.one_hot(_gather(kind, j), N_KINDS).to(raw.dtype)  # [M, K1, K]
-    t = raw.shape[1]
-    feats = torch.cat(
+    # channels stacked first and masked there (contiguous), then moved last: several
+    # times faster than stacking along the last axis
+    chans = torch.stack(
         [
-            torch.stack(
-                [
-                    px / POS_SCALE,
-                    py / POS_SCALE,
-                    vx / VEL_SCALE,
-                    vy / VEL_SCALE,
-                    ax / ACC_SCALE,
-                    ay / ACC_SCALE,
-                    torch.cos(dpsi),
-                    torch.sin(dpsi),
-                    sender[..., R_LOFF] / LANE_SCALE,
-                    sender[..., R_LKNOWN],
-                ],
-                -1,
-            ),
-            onehot[:, :, None, :].expand(m, k1, t, N_KINDS),
-            present[..., None],
+            px / POS_SCALE,
+            py / POS_SCALE,
+            vx / VEL_SCALE,
+            vy / VEL_SCALE,
+            ax / ACC_SCALE,
+            ay / ACC_SCALE,
+            torch.cos(dpsi),
+            torch.sin(dpsi),
+            sender[..., R_LOFF] / LANE_SCALE,
+            sender[..., R_LKNOWN],
+            present,
         ],
-        -1,
+        0,
     )
-    feats = feats * present[..., None]
+    chans = (chans * present).permute(1, 2, 3, 0)  # [M, K1, T, 11], absent senders zeroed
+    kinds = onehot[:, :, None, :] * present[..., None]  # [M, K1, T, K]
+    feats = torch.cat([chans[..., :10], kinds, chans[..., 10:]], -1)
     # distance between receiver and sender at the same history step
     recv = raw[:, None, :, :]
     dist = torch.hypot(sender[..., R_X] - recv[..., R_X], sender[..., R_Y] - recv[..., R_Y])
