@@ -78,23 +78,25 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     present), weight ``[M, K1, T]`` (distance edge weight; 1 on the self edge).
     """
     m, k1 = nb.shape
+    t = raw.shape[1]
     valid = nb >= 0
     j = nb.clamp(min=0)
-    sender = _gather(raw, j)  # [M, K1, T, C]
+    # channels first, so that every [M, K1, T] channel below is contiguous, and the
+    # features written channel by channel and moved last once: several times faster
+    # than stacking along the last axis
+    sender = _gather(raw.permute(0, 2, 1).contiguous(), j).permute(2, 0, 1, 3)  # [C, M, K1, T]
     last = raw[:, -1]  # receiver's state at t
     c = torch.cos(last[:, R_HEAD])[:, None, None]
     s = torch.sin(last[:, R_HEAD])[:, None, None]
-    dx = sender[..., R_X] - last[:, None, None, R_X]
-    dy = sender[..., R_Y] - last[:, None, None, R_Y]
+    dx = sender[R_X] - last[:, None, None, R_X]
+    dy = sender[R_Y] - last[:, None, None, R_Y]
     px, py = _rotate(dx, dy, c, s)
-    vx, vy = _rotate(sender[..., R_VX], sender[..., R_VY], c, s)
-    ax, ay = _rotate(sender[..., R_AX], sender[..., R_AY], c, s)
-    dpsi = sender[..., R_HEAD] - last[:, None, None, R_HEAD]
-    present = sender[..., R_PRESENT] * valid[..., None]
-    onehot = nn.functional.one_hot(_gather(kind, j), N_KINDS).to(raw.dtype)  # [M, K1, K]
-    # channels stacked first and masked there (contiguous), then moved last: several
-    # times faster than stacking along the last axis
-    chans = torch.stack(
+    vx, vy = _rotate(sender[R_VX], sender[R_VY], c, s)
+    ax, ay = _rotate(sender[R_AX], sender[R_AY], c, s)
+    dpsi = sender[R_HEAD] - last[:, None, None, R_HEAD]
+    present = sender[R_PRESENT] * valid[..., None]
+    out = torch.empty(N_EDGE_FEATURES, m, k1, t, dtype=raw.dtype)
+    torch.stack(
         [
             px / POS_SCALE,
             py / POS_SCALE,
@@ -104,18 +106,19 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
             ay / ACC_SCALE,
             torch.cos(dpsi),
             torch.sin(dpsi),
-            sender[..., R_LOFF] / LANE_SCALE,
-            sender[..., R_LKNOWN],
-            present,
+            sender[R_LOFF] / LANE_SCALE,
+            sender[R_LKNOWN],
         ],
         0,
+        out=out[:10],
     )
-    chans = (chans * present).permute(1, 2, 3, 0)  # [M, K1, T, 11], absent senders zeroed
-    kinds = onehot[:, :, None, :] * present[..., None]  # [M, K1, T, K]
-    feats = torch.cat([chans[..., :10], kinds, chans[..., 10:]], -1)
+    onehot = nn.functional.one_hot(_gather(kind, j), N_KINDS).to(raw.dtype)  # [M, K1, K]
+    out[10 : 10 + N_KINDS] = onehot.permute(2, 0, 1)[..., None]
+    out[10 + N_KINDS] = present
+    out *= present  # absent senders zeroed
+    feats = out.permute(1, 2, 3, 0).contiguous()  # [M, K1, T, F]
     # distance between receiver and sender at the same history step
-    recv = raw[:, None, :, :]
-    dist = torch.hypot(sender[..., R_X] - recv[..., R_X], sender[..., R_Y] - recv[..., R_Y])
+    dist = torch.hypot(sender[R_X] - raw[:, None, :, R_X], sender[R_Y] - raw[:, None, :, R_Y])
     weight = torch.exp(-((dist / bandwidth[:, None, None]) ** 2))
     weight[:, 0] = 1.0
     return feats, present > 0.5, weight * present
@@ -170,15 +173,21 @@ class GraphGRUEncoder(nn.Module):
             kappa = self.gnn_f(
                 feats[:, :, step], feats[:, 0, step], weight[:, :, step], mask[:, :, step]
             )
+            kr, kz, kh = kappa.chunk(3, -1)
+            br, bz, bh = self.bias.chunk(3)
+            if step == 0:  # h = 0 and GNN_h's messages have no bias: they are zero
+                z = torch.sigmoid(kz + bz)
+                h = torch.where(present_self[:, None], (1 - z) * torch.tanh(kh + bh), h)
+                seen = present_self
+                states.append(h)
+                continue
             # hidden messages: from neighbours seen before this step (and the node itself)
             hmask = _gather(seen, j) & (nb >= 0)
             hmask[:, 0] = True
             xi = self.gnn_h(
                 _gather(h, j), h, weight[:, :, step], hmask, _gather(self.gnn_h.src(h), j)
             )
-            kr, kz, kh = kappa.chunk(3, -1)
             xr, xz, xh = xi.chunk(3, -1)
-            br, bz, bh = self.bias.chunk(3)
             r = torch.sigmoid(kr + xr + br)  # (16)
             z = torch.sigmoid(kz + xz + bz)  # (17)
             cand = torch.tanh(kh + r * xh + bh)  # (18)
