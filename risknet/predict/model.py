@@ -74,8 +74,9 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     """Features of every edge (receiver i, slot k) at every history step.
 
     raw ``[M, T, C]`` (world frame), kind ``[M]``, nb ``[M, K1]`` (-1 = none).
-    Returns feats ``[M, K1, T, F]``, mask ``[M, K1, T]`` (edge valid and sender
-    present), weight ``[M, K1, T]`` (distance edge weight; 1 on the self edge).
+    Returns feats ``[T, M, K1, F]``, mask ``[T, M, K1]`` (edge valid and sender
+    present), weight ``[T, M, K1]`` (distance edge weight; 1 on the self edge):
+    time first, so that the encoder's step ``feats[s]`` is one contiguous block.
     """
     m, k1 = nb.shape
     t = raw.shape[1]
@@ -116,12 +117,13 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     out[10 : 10 + N_KINDS] = onehot.permute(2, 0, 1)[..., None]
     out[10 + N_KINDS] = present
     out *= present  # absent senders zeroed
-    feats = out.permute(1, 2, 3, 0).contiguous()  # [M, K1, T, F]
+    feats = out.permute(3, 1, 2, 0).contiguous()  # [T, M, K1, F]
     # distance between receiver and sender at the same history step
     dist = torch.hypot(sender[R_X] - raw[:, None, :, R_X], sender[R_Y] - raw[:, None, :, R_Y])
     weight = torch.exp(-((dist / bandwidth[:, None, None]) ** 2))
     weight[:, 0] = 1.0
-    return feats, present > 0.5, weight * present
+    weight = (weight * present).permute(2, 0, 1).contiguous()
+    return feats, (present > 0.5).permute(2, 0, 1).contiguous(), weight
 
 
 class GraphAttention(nn.Module):
@@ -163,16 +165,14 @@ class GraphGRUEncoder(nn.Module):
         self.bias = nn.Parameter(torch.zeros(3 * h))
 
     def forward(self, feats, mask, weight, nb):
-        m, k1, t, _ = feats.shape
+        t, m, k1, _ = feats.shape
         j = nb.clamp(min=0)
         h = feats.new_zeros(m, self.hidden)
         seen = torch.zeros(m, dtype=torch.bool, device=feats.device)
         states = []
         for step in range(t):
-            present_self = mask[:, 0, step]
-            kappa = self.gnn_f(
-                feats[:, :, step], feats[:, 0, step], weight[:, :, step], mask[:, :, step]
-            )
+            present_self = mask[step, :, 0]
+            kappa = self.gnn_f(feats[step], feats[step, :, 0], weight[step], mask[step])
             kr, kz, kh = kappa.chunk(3, -1)
             br, bz, bh = self.bias.chunk(3)
             if step == 0:  # h = 0 and GNN_h's messages have no bias: they are zero
@@ -184,9 +184,7 @@ class GraphGRUEncoder(nn.Module):
             # hidden messages: from neighbours seen before this step (and the node itself)
             hmask = _gather(seen, j) & (nb >= 0)
             hmask[:, 0] = True
-            xi = self.gnn_h(
-                _gather(h, j), h, weight[:, :, step], hmask, _gather(self.gnn_h.src(h), j)
-            )
+            xi = self.gnn_h(_gather(h, j), h, weight[step], hmask, _gather(self.gnn_h.src(h), j))
             xr, xz, xh = xi.chunk(3, -1)
             r = torch.sigmoid(kr + xr + br)  # (16)
             z = torch.sigmoid(kz + xz + bz)  # (17)
@@ -249,16 +247,16 @@ class Predictor(nn.Module):
         last = states[:, -1]
         j = nb.clamp(min=0)
         # context from the neighbours' final states, graph of time t
-        ctx_mask = mask[:, :, -1].clone()
+        ctx_mask = mask[-1].clone()
         ctx = self.context(
-            _gather(last, _gather(j, target)), _gather(last, target), weight[target, :, -1],
+            _gather(last, _gather(j, target)), _gather(last, target), weight[-1, target],
             ctx_mask[target],
         )  # fmt: skip
         enc = torch.cat([last[target], ctx], -1)  # [B, 2H]
         logits = self.mode_head(enc)
         b, lm = target.shape[0], c.modes
         hist = states[target]  # [B, T, H]
-        hist_mask = mask[target, 0, :]  # [B, T]
+        hist_mask = mask[:, target, 0].t()  # [B, T]
         keys_t = self.key(hist).transpose(1, 2)  # [B, A, T]
         hist_in = self.dec_hist(hist)  # [B, T, 3Hd]
         d = torch.tanh(self.init_decoder(enc)[:, None] + self.mode_embedding[None])  # [B, L, Hd]
