@@ -150,6 +150,8 @@ class GraphAttention(nn.Module):
         e = self.score(nn.functional.leaky_relu(self.dst(x_self)[:, None] + src, 0.2))
         e = e.squeeze(-1).masked_fill(~mask, -1e9)
         alpha = _softmax(e) * mask * weight
+        if x_nb.shape[-1] < 32:  # bmm is slow at narrow odd widths (the 17 input features)
+            return self.message((alpha[..., None] * x_nb).sum(1))
         return self.message(torch.bmm(alpha[:, None, :], x_nb).squeeze(1))
 
 
@@ -276,8 +278,8 @@ class Predictor(nn.Module):
             att = _softmax(score)  # (20)
             # (21): the attention-weighted encoder state, through the cell's input map
             gi = torch.bmm(att, hist_in).reshape(b * lm, -1)
-            # + dec_state(pos, vel), accumulated into gi by the matmul itself
-            gi = torch.addmm(gi, torch.cat([pos / POS_SCALE, vel / VEL_SCALE], -1), state_t)
+            # + dec_state(pos, vel), accumulated into gi (a fresh tensor) in place
+            gi.addmm_(torch.cat([pos / POS_SCALE, vel / VEL_SCALE], -1), state_t)
             gh = self.dec_hidden(d)
             hd = d.shape[-1]
             rz = torch.sigmoid(gi[:, : 2 * hd] + gh[:, : 2 * hd])
