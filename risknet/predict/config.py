@@ -18,8 +18,8 @@ class ModelConfig:
     # agent every 0.2 s, and the forward pass is bound by element-wise work on
     # [agents x neighbours x attention] and [agents x modes x decoder] tensors, not by
     # the GRU widths. Three modes, a 16-wide attention and a control held for 1 s
-    # (5 decoder steps instead of 13) cost half of six modes, 32 and 0.4 s, with the
-    # held-out accuracy in docs/predictor.md.
+    # (5 decoder steps instead of 13) cost about 0.6 of six modes, 32 and 0.4 s with
+    # the forecast risk included, at the held-out accuracy in docs/predictor.md.
     hidden: int = 64  # encoder GRU state
     decoder_hidden: int = 32
     attention: int = 16  # attention key size (graph and temporal)

@@ -83,8 +83,8 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     valid = nb >= 0
     j = nb.clamp(min=0)
     # channels first, so that every [M, K1, T] channel below is contiguous, and the
-    # features written channel by channel and moved last once: several times faster
-    # than stacking along the last axis
+    # features written channel by channel, then moved to [T, M, K1, F] in one copy:
+    # several times faster than stacking along the last axis
     sender = _gather(raw.permute(0, 2, 1).contiguous(), j).permute(2, 0, 1, 3)  # [C, M, K1, T]
     last = raw[:, -1]  # receiver's state at t
     c = torch.cos(last[:, R_HEAD])[:, None, None]
