@@ -82,21 +82,23 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
     t = raw.shape[1]
     valid = nb >= 0
     j = nb.clamp(min=0)
-    # channels first, so that every [M, K1, T] channel below is contiguous, and the
-    # features written channel by channel, then moved to [T, M, K1, F] in one copy:
-    # several times faster than stacking along the last axis
-    sender = _gather(raw.permute(0, 2, 1).contiguous(), j).permute(2, 0, 1, 3)  # [C, M, K1, T]
-    last = raw[:, -1]  # receiver's state at t
-    c = torch.cos(last[:, R_HEAD])[:, None, None]
-    s = torch.sin(last[:, R_HEAD])[:, None, None]
-    dx = sender[R_X] - last[:, None, None, R_X]
-    dy = sender[R_Y] - last[:, None, None, R_Y]
+    # Channel-major [C, T, M, K1] throughout: every channel below is one contiguous
+    # block, the mask and weight come out time-major as they are, and the features
+    # are written channel by channel and turned into [T, M, K1, F] by one 2-D
+    # transpose (several times faster than stacking along the last axis).
+    by_channel = raw.permute(2, 1, 0).contiguous()  # [C, T, M]
+    sender = by_channel.index_select(2, j.reshape(-1)).view(-1, t, m, k1)  # [C, T, M, K1]
+    last = raw[None, :, -1, None]  # [1, M, 1, C]: each receiver's state at t
+    c = torch.cos(last[..., R_HEAD])
+    s = torch.sin(last[..., R_HEAD])
+    dx = sender[R_X] - last[..., R_X]
+    dy = sender[R_Y] - last[..., R_Y]
     px, py = _rotate(dx, dy, c, s)
     vx, vy = _rotate(sender[R_VX], sender[R_VY], c, s)
     ax, ay = _rotate(sender[R_AX], sender[R_AY], c, s)
-    dpsi = sender[R_HEAD] - last[:, None, None, R_HEAD]
-    present = sender[R_PRESENT] * valid[..., None]
-    out = torch.empty(N_EDGE_FEATURES, m, k1, t, dtype=raw.dtype)
+    dpsi = sender[R_HEAD] - last[..., R_HEAD]
+    present = sender[R_PRESENT] * valid  # [T, M, K1]
+    out = torch.empty(N_EDGE_FEATURES, t, m, k1, dtype=raw.dtype)
     torch.stack(
         [
             px / POS_SCALE,
@@ -114,16 +116,16 @@ def edge_features(raw: torch.Tensor, kind: torch.Tensor, nb: torch.Tensor, bandw
         out=out[:10],
     )
     onehot = nn.functional.one_hot(_gather(kind, j), N_KINDS).to(raw.dtype)  # [M, K1, K]
-    out[10 : 10 + N_KINDS] = onehot.permute(2, 0, 1)[..., None]
+    out[10 : 10 + N_KINDS] = onehot.permute(2, 0, 1)[:, None]
     out[10 + N_KINDS] = present
     out *= present  # absent senders zeroed
-    feats = out.permute(3, 1, 2, 0).contiguous()  # [T, M, K1, F]
+    feats = out.view(N_EDGE_FEATURES, -1).t().contiguous().view(t, m, k1, N_EDGE_FEATURES)
     # distance between receiver and sender at the same history step
-    dist = torch.hypot(sender[R_X] - raw[:, None, :, R_X], sender[R_Y] - raw[:, None, :, R_Y])
-    weight = torch.exp(-((dist / bandwidth[:, None, None]) ** 2))
-    weight[:, 0] = 1.0
-    weight = (weight * present).permute(2, 0, 1).contiguous()
-    return feats, (present > 0.5).permute(2, 0, 1).contiguous(), weight
+    recv = by_channel[:, :, :, None]  # [C, T, M, 1]
+    dist = torch.hypot(sender[R_X] - recv[R_X], sender[R_Y] - recv[R_Y])
+    weight = torch.exp(-((dist / bandwidth[None, :, None]) ** 2))
+    weight[:, :, 0] = 1.0
+    return feats, present > 0.5, weight * present
 
 
 class GraphAttention(nn.Module):
