@@ -491,6 +491,19 @@ def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
 # -- neighbours: a uniform grid, pairs emitted already sorted --------------------
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cell_span(sorted_keys, ny, gx, gy):
+    """The positions in the agents sorted by cell (``_cells``) of cell (gx, gy); empty
+    outside the grid."""
+    if gy < 0 or gy >= ny or gx < 0:
+        return 0, 0
+    key = gx * ny + gy
+    return (
+        np.searchsorted(sorted_keys, key, side="left"),
+        np.searchsorted(sorted_keys, key, side="right"),
+    )
+
+
 @njit(cache=True, nogil=True)
 def _grid_pairs(
     x, y, cos_h, sin_h, is_road, order, cell_of_sorted, cell_x, cell_y, ny, radius, use_cut,
@@ -510,11 +523,7 @@ def _grid_pairs(
         m = 0
         for gx in range(cell_x[a] - 1, cell_x[a] + 2):
             for gy in range(cell_y[a] - 1, cell_y[a] + 2):
-                if gy < 0 or gy >= ny or gx < 0:
-                    continue
-                key = gx * ny + gy
-                lo = np.searchsorted(cell_of_sorted, key, side="left")
-                hi = np.searchsorted(cell_of_sorted, key, side="right")
+                lo, hi = _cell_span(cell_of_sorted, ny, gx, gy)
                 for k in range(lo, hi):
                     b = order[k]
                     if b == a:
@@ -627,11 +636,7 @@ def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
         m = 0
         for gx in range(cell_x[a] - 1, cell_x[a] + 2):
             for gy in range(cell_y[a] - 1, cell_y[a] + 2):
-                if gy < 0 or gy >= ny or gx < 0:
-                    continue
-                key = gx * ny + gy
-                lo = np.searchsorted(sorted_keys, key, side="left")
-                hi = np.searchsorted(sorted_keys, key, side="right")
+                lo, hi = _cell_span(sorted_keys, ny, gx, gy)
                 for s in range(lo, hi):
                     b = order[s]
                     if b == a:
