@@ -70,10 +70,10 @@ def scene_from_frames(frames: Sequence[Frame], family: str | None = None, lane_o
     hist = _history_frames(frames)
     # every history frame's row in the last frame (-1: gone since), from one
     # factorisation of all their ids together (as Python strings: a Frame's ids are
-    # str, in an object or a unicode array)
+    # str, in an object or a unicode array); the last frame is the history's last
     used = [f for f in hist if f is not None]
     codes, uniques = pd.factorize(
-        np.concatenate([np.asarray(f.agent_id, dtype=object) for f in used + [last]])
+        np.concatenate([np.asarray(f.agent_id, dtype=object) for f in used])
     )
     row_of_code = np.full(len(uniques), -1, dtype=np.int64)
     row_of_code[codes[len(codes) - n :]] = np.arange(n)
