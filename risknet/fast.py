@@ -318,9 +318,10 @@ def forecast_kernel(
                     dx = x[b, m, h] - ego_x[a, k, h]
                     dy = y[b, m, h] - ego_y[a, k, h]
                     r = math.sqrt(dx * dx + dy * dy)
-                    inv_r = 1.0 / r if r > 0.0 else 0.0
-                    rx = dx * inv_r if r > 0.0 else 1.0  # atan2(0, 0) = 0 where they coincide
-                    ry = dy * inv_r
+                    rx, ry = 1.0, 0.0  # atan2(0, 0) = 0 where they coincide
+                    if r > 0.0:
+                        inv_r = 1.0 / r
+                        rx, ry = dx * inv_r, dy * inv_r
                     dvx = ego_vx[a, k, h] - vx[b, m, h]
                     dvy = ego_vy[a, k, h] - vy[b, m, h]
                     relative = dvx * dvx + dvy * dvy
