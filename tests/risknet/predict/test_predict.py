@@ -154,16 +154,18 @@ def test_neighbour_kernel_matches_the_dense_definition(family):
     for n, extent in ((1, 10.0), (2, 10.0), (40, 2000.0), (300, 400.0), (600, 150.0)):
         xy = rng.uniform(-extent, extent, (n, 2))
         heading = rng.uniform(-math.pi, math.pi, n)
-        if n == 40:  # sparse: one exactly at the radius of agent 0 (kept), one just beyond
+        if n == 40:  # sparse: one exactly at the radius of agent 0 (kept), one just
+            # beyond, one on the same spot (distance 0, nearest)
             xy[0] = 0.0
             xy[1] = [cfg.radius_m, 0.0]
             xy[2] = [0.0, -np.nextafter(cfg.radius_m, np.inf)]
-            heading[1:3] = heading[0]
+            xy[3] = 0.0
+            heading[1:4] = heading[0]
         fast = select_neighbours(xy, heading, cfg)
         ref = select_neighbours_reference(xy, heading, cfg)
         np.testing.assert_array_equal(fast, ref)
         if n == 40:
-            assert 1 in fast[0] and 2 not in fast[0]
+            assert fast[0, 1] == 3 and 1 in fast[0] and 2 not in fast[0]
         have = fast[:, 1:] >= 0
         assert (have[:, :-1] >= have[:, 1:]).all()  # the -1 padding comes last
     assert select_neighbours(np.zeros((0, 2)), np.zeros(0), cfg).shape == (0, 1 + MAX_NEIGHBOURS)
