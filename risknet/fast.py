@@ -11,8 +11,10 @@ float32 tolerance on random frames, and ``risknet bench`` measures the gain.
 Why numba: plain numpy is bound by its array temporaries and gathers and falls
 well short of the engine's pairs-per-second targets; the fused kernels meet
 them (see docs/performance.md) with one small, widely packaged dependency and
-no C toolchain at install time. Kernels are compiled on first use and
-cached on disk (``cache=True``).
+no C toolchain at install time. The exported kernels (those with a signature)
+are compiled ahead of time into a cached extension module on first use, so a
+run loads neither numba nor LLVM; the others, and every kernel where that
+module cannot be built, by numba's JIT (``risknet.compiled``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from risknet.compiled import KernelSet
+
+KERNELS = KernelSet(__name__)
+# The exported kernels' argument types (numba's notation, arrays of any layout): pair
+# indices, per-agent float64 inputs, int64 arrays, float32 outputs, scalars.
+_P, _A, _L, _O, _F = "int32[:]", "float64[:]", "int64[:]", "float32[:]", "float64"
+
+
+def _sig(*args: str, returns: str = "void") -> str:
+    return f"{returns}({', '.join(args)})"
+
 
 _NAN = math.nan
 _INF = math.inf
@@ -29,7 +42,9 @@ _INF = math.inf
 _FASTMATH = {"contract", "reassoc", "arcp", "afn"}
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(
+    _sig(_P, _P, *[_A] * 9, _L, _F, _F, "boolean", _F, _F, *[_O] * 5), fastmath=_FASTMATH
+)
 def field_kernel(
     i, j, x, y, vx, vy, cos_h, sin_h, speed, mass, other_gain, lane_code,
     wave_speed, beta, bearing, lane_factor, min_distance,
@@ -78,7 +93,7 @@ def field_kernel(
         out_distance[p] = r
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(_sig(_P, _P, _L, _A, _A, *[_O] * 3), fastmath=_FASTMATH)
 def lane_kernel(i, j, leader, gap, speed, out_ttc, out_thw, out_drac):
     for p in range(i.shape[0]):
         a = i[p]
@@ -104,7 +119,7 @@ def lane_kernel(i, j, leader, gap, speed, out_ttc, out_thw, out_drac):
         out_thw[p] = g / v_f if v_f > 0.0 else _INF
 
 
-@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+@KERNELS.kernel(inline="always", fastmath=_FASTMATH)
 def _corners(cx, cy, c, s, length, width, out):
     hl = 0.5 * length
     hw = 0.5 * width
@@ -118,7 +133,7 @@ def _corners(cx, cy, c, s, length, width, out):
         out[k, 1] = cy + s * u + c * v
 
 
-@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+@KERNELS.kernel(inline="always", fastmath=_FASTMATH)
 def _first_hit(corners, wx, wy, box):
     best = _INF
     for k in range(4):
@@ -139,7 +154,7 @@ def _first_hit(corners, wx, wy, box):
     return best
 
 
-@njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+@KERNELS.kernel(inline="always", fastmath=_FASTMATH)
 def _overlap(a, b):
     for box_index in range(2):
         box = a if box_index == 0 else b
@@ -162,7 +177,7 @@ def _overlap(a, b):
     return True
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(_sig(_P, _P, *[_A] * 9, _O), fastmath=_FASTMATH)
 def ttc2d_kernel(i, j, x, y, vx, vy, cos_h, sin_h, length, width, half_diag, out):
     box_a = np.empty((4, 2))
     box_b = np.empty((4, 2))
@@ -189,7 +204,7 @@ def ttc2d_kernel(i, j, x, y, vx, vy, cos_h, sin_h, length, width, half_diag, out
         out[p] = min(_first_hit(box_a, wx, wy, box_b), _first_hit(box_b, -wx, -wy, box_a))
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(_sig(_P, _P, *[_A] * 18, _F, *[_O] * 4), fastmath=_FASTMATH)
 def rss_kernel(
     i, j, x, y, vx, vy, cos_h, sin_h, speed, length, width,
     rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b,
@@ -245,7 +260,7 @@ def rss_kernel(
         out_lat_margin[p] = abs(lat) - 0.5 * width[a] - half_lat_j - rss_lat
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(_sig(_P, _P, *[_A] * 8, _L, _A, *[_F] * 5, _O), fastmath=_FASTMATH)
 def drf_kernel(
     i, j, x, y, cos_h, sin_h, speed, length, width, half_diag, kind, cost_table, p_par, t_la,
     c_m, m_slope, min_la, out,
@@ -291,7 +306,7 @@ def drf_kernel(
         out[p] = cost_table[kind[b]] * length[b] * width[b] * total / 9.0
 
 
-@njit(cache=True, nogil=True, fastmath=_FASTMATH)
+@KERNELS.kernel(fastmath=_FASTMATH)
 def forecast_kernel(
     i, j, coef, ego_x, ego_y, ego_vx, ego_vy, ego_speed, ego_hx, ego_hy, ego_prob,
     x, y, vx, vy, speed, hx, hy, prob, wave_speed, beta, bearing, min_distance,
@@ -492,7 +507,7 @@ def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
 # -- neighbours: a uniform grid, pairs emitted already sorted --------------------
 
 
-@njit(cache=True, nogil=True, inline="always")
+@KERNELS.kernel(inline="always")
 def _cell_span(sorted_keys, ny, gx, gy):
     """The positions in the agents sorted by cell (``_cells``) of cell (gx, gy); empty
     outside the grid."""
@@ -505,7 +520,7 @@ def _cell_span(sorted_keys, ny, gx, gy):
     )
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def _grid_pairs(
     x, y, cos_h, sin_h, is_road, order, cell_of_sorted, cell_x, cell_y, ny, radius, use_cut,
     cos_opposing, cutoff, count_only, starts, out_j,
@@ -566,7 +581,7 @@ def _grid_pairs(
     return total
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def _cells(x, y, size):
     """Square cells of ``size``: each agent's cell (x, y), the agents sorted by cell,
     their sorted cell keys (x * ny + y) and ny; an agent's neighbours within ``size``
@@ -585,7 +600,9 @@ def _cells(x, y, size):
     return cell_x, cell_y, order, keys[order], ny
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel(
+    _sig(*[_A] * 4, "boolean[:]", _F, "boolean", _F, _F, returns=f"Tuple(({_P}, {_P}))")
+)
 def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff):
     """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32."""
     n = x.shape[0]
@@ -611,13 +628,13 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     return out_i, out_j
 
 
-@njit(cache=True, nogil=True, inline="always")
+@KERNELS.kernel(inline="always")
 def _nearer(d, b, d_other, b_other):
     """Whether (distance d, index b) comes before (d_other, b_other): nearer, then lower index."""
     return d < d_other or (d == d_other and b < b_other)
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
     """The predictor's graph (``risknet.predict.dataset.select_neighbours``): writes
     ``out [N, 1 + k]``, each agent itself, then the k nearest others within ``radius``
@@ -682,3 +699,6 @@ def grid_pairs(frame, params):
         float(params.opposing_lateral_cutoff_m) if use_cut else 0.0,
     )  # fmt: skip
     return PairIndex(out_i, out_j)
+
+
+KERNELS.bind(globals())

@@ -84,10 +84,11 @@ class BuiltScenario:
 
 
 def default_cache_dir() -> Path:
-    env = os.environ.get("RISKNET_CACHE")
-    if env:
-        return Path(env).expanduser()
-    return Path.home() / ".cache" / "risknet"
+    """Where built networks are cached: the project's cache (``RISKNET_CACHE``, else
+    ``~/.cache/risknet``), shared with the compiled kernels."""
+    from risknet.compiled import cache_root
+
+    return cache_root()
 
 
 def build(

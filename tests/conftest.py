@@ -33,10 +33,20 @@ def frame_factory():
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_net_cache(tmp_path_factory):
-    """One network cache for the whole test session, apart from the user's."""
+    """One network cache for the whole test session, apart from the user's. The
+    compiled kernels are the user's: they are keyed by their source, so sharing them
+    is safe, and a session does not compile them again."""
     import os
 
+    from risknet.compiled import cache_root
+
     cache = tmp_path_factory.mktemp("net-cache")
+    kernels = cache_root() / "kernels"
+    try:
+        kernels.mkdir(parents=True, exist_ok=True)
+        (cache / "kernels").symlink_to(kernels, target_is_directory=True)
+    except OSError:  # an unwritable home: the session compiles its own
+        pass
     old = os.environ.get("RISKNET_CACHE")
     os.environ["RISKNET_CACHE"] = str(cache)
     yield cache

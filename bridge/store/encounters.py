@@ -51,10 +51,12 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-from numba import njit
 
 from bridge.store.layout import partition_dir, write_parquet_atomic
+from risknet.compiled import KernelSet
 from risknet.frame import KIND_LABELS
+
+KERNELS = KernelSet(__name__)
 
 ENCOUNTERS_SCHEMA = pa.schema(
     [
@@ -289,7 +291,10 @@ def post_encroachment_times_reference(
 # -- PET, compiled -----------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel(
+    "void(int64[:], int64[:], int64[:], float64[:], float64[:], float64[:], float64[:], "
+    "int64[:], int64, int64[:], float64[:], float64[:], float64, float64[:])"
+)
 def _pet_kernel(
     cell_keys, cell_start, neighbour_offsets, t, x, y, w, agent, n_agents,
     enc_keys, enc_start, enc_end, pet_max, pet,
@@ -374,7 +379,7 @@ def post_encroachment_times(
 # -- grouping while the run steps ---------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
     """Fold the step's rows of one key (from ``js`` on) into one encounter's ``agg``
     (minima of the first ``n_min`` columns, maxima of the rest) and ``arg`` (when each
@@ -398,7 +403,7 @@ def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
     return js
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def _copy_encounter(to, k, source, i):
     """Row ``i`` of the encounter arrays ``source`` into row ``k`` of ``to`` (each a
     tuple: keys, times, steps, kinds, agg, arg)."""
@@ -410,7 +415,7 @@ def _copy_encounter(to, k, source, i):
     to[5][k] = source[5][i]
 
 
-@njit(cache=True, nogil=True)
+@KERNELS.kernel()
 def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
                 s_vals, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
@@ -479,7 +484,14 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
 
-@njit(cache=True, nogil=True)
+# the encounter arrays: keys, times [n, 2], steps, kinds [n, 2], aggregates, arg-times
+_ENCOUNTER_ARRAYS = "int64[:], float64[:, :], int64[:], int64[:, :], float64[:, :], float64[:, :]"
+
+
+@KERNELS.kernel(
+    f"Tuple(({_ENCOUNTER_ARRAYS}, {_ENCOUNTER_ARRAYS}))({_ENCOUNTER_ARRAYS}, int64[:], "
+    "int64[:], int64[:, :], float32[:, :], int64[:], float64[:], int64, int64[:], float64)"
+)
 def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
                  s_vals, bounds, times, n_min, arg_cols, gap):  # fmt: skip
     """:func:`_track_step` for several steps in a row: step k's rows are
@@ -664,3 +676,6 @@ def write_encounters(
     encounters["pet"] = post_encroachment_times_reference(agents, vocabulary, encounters, p)
     encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
     return _write_table(root, scenario, run_id, encounters)
+
+
+KERNELS.bind(globals())

@@ -95,12 +95,12 @@ def test_lxd_io_reads_the_exports(sumo_run, fmt):
         assert track.get_meta_data("class") in ("Car", "Truck")
 
 
-def test_our_trj_agrees_with_sumos_trace_exporter(sumo_run):
+def test_our_trj_agrees_with_sumos_trace_exporter(sumo_run, isolated_net_cache):
     import sumo
 
     root, run_id, fcd = sumo_run
     ours = read_trj(_export(root, run_id, "ssam") / f"{run_id}.trj")
-    net = next((Path.home() / ".cache" / "risknet" / "nets").glob("highway-*/net.net.xml"))
+    net = next((isolated_net_cache / "nets").glob("highway-*/net.net.xml"))
     theirs_path = root / "sumo.trj"
     exporter = Path(sumo.SUMO_HOME) / "tools" / "traceExporter.py"
     subprocess.run([sys.executable, str(exporter), "-i", str(fcd), "-n", str(net),

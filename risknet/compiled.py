@@ -1,0 +1,277 @@
+"""The compiled kernels: built ahead of time into a cached extension module, or by numba
+just in time.
+
+A module of kernels declares them with a :class:`KernelSet`::
+
+    KERNELS = KernelSet(__name__)
+
+    @KERNELS.kernel("void(float64[:], float32[:])", fastmath=...)
+    def scale_kernel(x, out): ...
+
+    KERNELS.bind(globals())
+
+Every kernel is written once, as numba-compatible Python. A kernel with a signature
+is *exported*: on first use the set is compiled ahead of time with ``numba.pycc``
+into one extension module in the cache directory (in a child process, once per
+source version and platform; later processes only import it). Kernels without a
+signature (helpers inlined into others, and the few whose arguments vary too much
+to declare) are compiled by ``numba.njit`` on first use, as before.
+
+Why: a run that loads numba's JIT pays for it in start-up and memory, and neither
+is small next to SUMO (measured in docs/performance.md, "Kernels compiled ahead of
+time"): ``import numba`` about 0.2 s and 53 MiB, and the first call of the cached
+kernels another 0.3 s and 60 MiB (LLVM, and scipy's BLAS that numba loads). The
+compiled module imports in milliseconds and needs neither numba nor LLVM; the
+kernels' code and their speed are the same (``tests/risknet/test_compiled.py``
+checks both paths against each other).
+
+``RISKNET_KERNELS=jit`` selects numba's JIT for every kernel (what happens anyway
+where the module cannot be built, e.g. without a C compiler: one line on stderr
+says why, once per source version). The modules live in ``kernels/`` of the
+project's cache (:func:`cache_root`: ``RISKNET_CACHE``, else ``~/.cache/risknet``,
+where the scenario networks are cached too).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+MODE_ENV = "RISKNET_KERNELS"
+CACHE_ENV = "RISKNET_CACHE"
+# numba.njit's options for every kernel unless it says otherwise: cached on disk,
+# and the GIL released while it runs (SUMO steps on the other thread meanwhile)
+DEFAULT_OPTIONS = {"cache": True, "nogil": True}
+BUILD_TIMEOUT_S = 900.0  # a slow machine compiles a set in about a minute
+
+
+@dataclass
+class _Kernel:
+    name: str
+    func: types.FunctionType
+    signature: str | None
+    options: dict = field(default_factory=dict)
+
+
+def cache_root() -> Path:
+    """The project's cache folder: compiled kernels here, scenario networks in
+    ``sumo_scenarios`` (``RISKNET_CACHE``, else ``~/.cache/risknet``)."""
+    given = os.environ.get(CACHE_ENV)
+    if given:
+        return Path(given).expanduser()
+    return Path.home() / ".cache" / "risknet"
+
+
+class _Stub:
+    """What a module's kernel name holds until first called: resolves the set, then
+    forwards. Callers that looked the name up before (``from m import kernel``) keep
+    the stub, which forwards without resolving again."""
+
+    def __init__(self, kernels: KernelSet, name: str) -> None:
+        self._kernels, self._name = kernels, name
+        self._target = None
+        self.__name__ = name
+        self.__doc__ = kernels.kernels[name].func.__doc__
+
+    def __call__(self, *args):
+        target = self._target
+        if target is None:
+            target = self._target = self._kernels.resolve(self._name)
+        return target(*args)
+
+    def __repr__(self) -> str:
+        return f"<kernel {self._kernels.module}.{self._name}>"
+
+
+class KernelSet:
+    """The kernels of one module: declared with :meth:`kernel`, made callable by
+    :meth:`bind` at the end of the module, compiled on first call."""
+
+    def __init__(self, module: str) -> None:
+        self.module = module
+        self.kernels: dict[str, _Kernel] = {}
+        self._namespace: dict | None = None
+        self._lock = threading.Lock()
+        self._compiled = None  # the ahead-of-time module, once loaded
+        self._tried = False
+        self._jit: dict | None = None
+        self.mode: str | None = None  # "aot" or "jit", once resolved
+
+    def kernel(self, signature: str | None = None, **options):
+        """Declare a kernel (numba.njit ``options`` on top of :data:`DEFAULT_OPTIONS`);
+        ``signature`` (numba's notation, arrays of any layout) exports it ahead of
+        time."""
+
+        def declare(func):
+            opts = {**DEFAULT_OPTIONS, **options}
+            self.kernels[func.__name__] = _Kernel(func.__name__, func, signature, opts)
+            return func
+
+        return declare
+
+    def bind(self, namespace: dict) -> None:
+        """Replace each kernel in the module's ``namespace`` by a stub that compiles on
+        first call (nothing is compiled or imported at module import)."""
+        self._namespace = namespace
+        for name in self.kernels:
+            namespace[name] = _Stub(self, name)
+
+    # -- resolution ------------------------------------------------------------------
+
+    def resolve(self, name: str):
+        """The compiled ``name``: ahead of time where the set has been built (built now
+        if not yet), numba's JIT otherwise; the module's name is rebound to it."""
+        with self._lock:
+            if not self._tried:
+                self._tried = True
+                if os.environ.get(MODE_ENV, "aot").lower() != "jit":
+                    self._compiled = self._load_or_build()
+                self.mode = "aot" if self._compiled is not None else "jit"
+            kernel = self.kernels[name]
+            if self._compiled is not None and kernel.signature is not None:
+                target = getattr(self._compiled, name)
+            else:
+                target = self.jit_world()[name]
+            self._namespace[name] = target
+            return target
+
+    def jit_world(self) -> dict:
+        """Every kernel compiled by ``numba.njit``, calling each other: a copy of the
+        module's globals in which each kernel name is its numba dispatcher (the
+        module's own names may hold stubs or ahead-of-time functions meanwhile)."""
+        if self._jit is None:
+            from numba import njit
+
+            world = dict(self._namespace)
+            for kernel in self.kernels.values():
+                f = kernel.func
+                clone = types.FunctionType(f.__code__, world, f.__name__, f.__defaults__,
+                                           f.__closure__)  # fmt: skip
+                clone.__qualname__, clone.__module__ = f.__qualname__, f.__module__
+                clone.__doc__ = f.__doc__
+                world[kernel.name] = njit(**kernel.options)(clone)
+            self._jit = world
+        return self._jit
+
+    # -- the ahead-of-time module -------------------------------------------------------
+
+    def source_key(self) -> str:
+        """What the compiled module depends on: the kernels' source file, this file (the
+        build recipe), Python, numpy's version and the platform."""
+        digest = hashlib.sha256()
+        for path in (sys.modules[self.module].__file__, __file__):
+            digest.update(Path(path).read_bytes())
+        import numpy
+
+        for part in (sys.version, numpy.__version__, platform.machine(), platform.system()):
+            digest.update(part.encode())
+        return digest.hexdigest()[:16]
+
+    def module_name(self) -> str:
+        return f"rk_{self.module.replace('.', '_')}_{self.source_key()}"
+
+    def _paths(self) -> tuple[Path, Path, Path]:
+        name = self.module_name()
+        folder = cache_root() / "kernels"
+        suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+        return folder / f"{name}{suffix}", folder / f"{name}.failed", folder / f"{name}.lock"
+
+    def _import(self, path: Path):
+        spec = importlib.util.spec_from_file_location(path.name.split(".")[0], path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    def _load_or_build(self):
+        try:
+            so, failed, lock = self._paths()
+            if so.exists():
+                return self._import(so)
+            if failed.exists():  # this version could not be built here: JIT, quietly
+                return None
+            so.parent.mkdir(parents=True, exist_ok=True)
+            import fcntl
+
+            with open(lock, "w") as held:
+                fcntl.flock(held, fcntl.LOCK_EX)  # another process may be building it
+                if not so.exists() and not failed.exists():
+                    self._build(so, failed)
+            return self._import(so) if so.exists() else None
+        except Exception as exc:  # an unwritable cache, a broken module: numba's JIT
+            print(f"risknet: kernels of {self.module} compiled just in time ({exc})",
+                  file=sys.stderr)  # fmt: skip
+            return None
+
+    def _build(self, so: Path, failed: Path) -> None:
+        print(f"risknet: compiling the kernels of {self.module} ahead of time, once "
+              "(about a minute)", file=sys.stderr, flush=True)  # fmt: skip
+        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
+            command = [sys.executable, "-m", "risknet.compiled", self.module, self.module_name(),
+                       tmp]  # fmt: skip
+            env = {**os.environ, MODE_ENV: "jit"}
+            try:
+                done = subprocess.run(command, capture_output=True, text=True, env=env,
+                                      timeout=BUILD_TIMEOUT_S)  # fmt: skip
+                reason = (done.stderr.strip().splitlines() or [f"exit {done.returncode}"])[-1]
+            except subprocess.TimeoutExpired:
+                done, reason = None, f"no module after {BUILD_TIMEOUT_S:.0f} s"
+            built = Path(tmp) / so.name
+            if done is not None and done.returncode == 0 and built.exists():
+                os.replace(built, so)
+                for old in so.parent.glob(f"rk_{self.module.replace('.', '_')}_*"):
+                    if old.name.split(".")[0] != so.name.split(".")[0]:
+                        old.unlink(missing_ok=True)  # earlier versions of this source
+                return
+        failed.write_text(reason + "\n", encoding="utf-8")
+        print(f"risknet: the kernels of {self.module} could not be compiled ahead of time "
+              f"({reason}); numba compiles them just in time instead", file=sys.stderr)  # fmt: skip
+
+
+def _compile_ahead(module: str, name: str, out_dir: str) -> None:
+    """The child process of a build: every exported kernel of ``module``'s set into the
+    extension module ``name`` in ``out_dir``, each with its njit options (fastmath, the
+    GIL released) and its helpers compiled in."""
+    import importlib
+
+    from numba.core.cpu_options import FastMathOptions
+    from numba.pycc import CC
+    from numba.pycc import compiler as pycc_compiler
+
+    kernels: KernelSet = importlib.import_module(module).KERNELS
+    world = kernels.jit_world()
+    by_func = {}
+    cc = CC(name)
+    cc.output_dir = out_dir
+    for kernel in kernels.kernels.values():
+        if kernel.signature is not None:
+            func = world[kernel.name].py_func
+            by_func[func] = kernel.options
+            cc.export(kernel.name, kernel.signature)(func)
+    # numba.pycc compiles every export with one set of default flags; apply each
+    # kernel's own (fastmath, nogil) as its njit would
+    compile_extra = pycc_compiler.compile_extra
+
+    def with_options(typingctx, targetctx, func, args, return_type, flags, locals, **kw):
+        options = by_func.get(func, {})
+        flags = flags.copy()
+        flags.release_gil = bool(options.get("nogil", False))
+        if options.get("fastmath"):
+            flags.fastmath = FastMathOptions(options["fastmath"])
+        return compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, **kw)
+
+    pycc_compiler.compile_extra = with_options
+    cc.compile()
+
+
+if __name__ == "__main__":
+    _compile_ahead(*sys.argv[1:4])
