@@ -44,17 +44,21 @@ run-time path's cost on a 380-vehicle highway run (docs/performance.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bridge.store.layout import partition_dir, write_parquet_atomic
 from risknet.compiled import KernelSet
 from risknet.frame import KIND_LABELS
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 KERNELS = KernelSet(__name__)
 
@@ -119,7 +123,12 @@ def _codes(column: pa.ChunkedArray, vocabulary: np.ndarray) -> np.ndarray:
     if not pa.types.is_dictionary(column.type):
         column = column.dictionary_encode()
     words = column.dictionary.to_numpy(zero_copy_only=False).astype(str)
-    mapping = pd.Index(vocabulary).get_indexer(words)
+    known = np.asarray(vocabulary).astype(str)
+    mapping = np.full(words.size, -1, dtype=np.int64)
+    if known.size:
+        order = np.argsort(known, kind="stable")
+        at = order[np.minimum(np.searchsorted(known, words, sorter=order), known.size - 1)]
+        mapping = np.where(known[at] == words, at, -1)
     if (mapping < 0).any():
         raise ValueError(f"ids missing from the vocabulary: {words[mapping < 0][:3].tolist()}")
     return mapping[column.indices.to_numpy(zero_copy_only=False)].astype(np.int64)
@@ -136,10 +145,25 @@ def _floats(table: pa.Table, name: str) -> np.ndarray:
     return table.column(name).to_numpy().astype(np.float64)
 
 
+# Encounters travel between the steps below as columns: a dict of numpy arrays on the
+# run's path (which loads no pandas), a DataFrame on the reference path.
+Columns = Mapping[str, np.ndarray]
+
+
+def _rows(encounters: Columns | pd.DataFrame) -> int:
+    return len(encounters["start_time"])
+
+
+def _array(encounters: Columns | pd.DataFrame, name: str, dtype) -> np.ndarray:
+    return np.asarray(encounters[name], dtype=dtype)
+
+
 def find_encounters(
     pairs: pa.Table, vocabulary: np.ndarray, step_length: float, p: EncounterParams
 ) -> pd.DataFrame:
     """Group scored pairs (both orders) into encounters of unordered agent pairs."""
+    import pandas as pd
+
     if pairs.num_rows == 0:
         names = [n for n in ENCOUNTERS_SCHEMA.names if n not in ("pet", "conflict_type")]
         return pd.DataFrame({name: [] for name in [*names, "_a", "_b", "_critical_time"]})
@@ -209,7 +233,7 @@ def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
 
 
 def conflict_types(
-    agents: pa.Table, vocabulary: np.ndarray, encounters: pd.DataFrame
+    agents: pa.Table, vocabulary: np.ndarray, encounters: Columns | pd.DataFrame
 ) -> np.ndarray:
     """Per encounter row, its SSAM conflict type from the two agents' headings in
     ``agents`` at ``_critical_time`` (None where either agent has no row then).
@@ -217,7 +241,7 @@ def conflict_types(
     ``encounters`` needs ``_a``, ``_b`` (codes into ``vocabulary``) and
     ``_critical_time``; the times are those of the pairs rows, written from the
     same frame as the agents rows, so they match exactly."""
-    n = len(encounters)
+    n = _rows(encounters)
     if n == 0 or agents.num_rows == 0:
         return np.full(n, None, dtype=object)
     ids = _codes(agents.column("agent_id"), vocabulary)
@@ -227,7 +251,7 @@ def conflict_types(
     keys = ids * grid.size + np.searchsorted(grid, times)
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
-    critical = encounters["_critical_time"].to_numpy(np.float64)
+    critical = _array(encounters, "_critical_time", np.float64)
     slot = np.minimum(np.searchsorted(grid, critical), grid.size - 1)
     on_grid = grid[slot] == critical
 
@@ -237,8 +261,8 @@ def conflict_types(
         found = on_grid & (keys[pos] == key)
         return np.where(found, heading[order][pos], np.nan)
 
-    ha = heading_of(encounters["_a"].to_numpy(np.int64))
-    hb = heading_of(encounters["_b"].to_numpy(np.int64))
+    ha = heading_of(_array(encounters, "_a", np.int64))
+    hb = heading_of(_array(encounters, "_b", np.int64))
     return classify_conflict_angles(conflict_angles_deg(ha, hb))
 
 
@@ -249,6 +273,7 @@ def post_encroachment_times_reference(
 
     The reference: a KD-tree over (x, y, scaled time) and a pandas join; the
     compiled ``post_encroachment_times`` must give the same values."""
+    import pandas as pd
     from scipy.spatial import cKDTree
 
     pet = np.full(len(encounters), np.nan)
@@ -338,16 +363,20 @@ def _pet_kernel(
 
 
 def post_encroachment_times(
-    agents: pa.Table, vocabulary: np.ndarray, encounters: pd.DataFrame, p: EncounterParams
+    agents: pa.Table,
+    vocabulary: np.ndarray,
+    encounters: Columns | pd.DataFrame,
+    p: EncounterParams,
 ) -> np.ndarray:
     """PET [s] per encounter row (NaN where the paths never touch within pet_max_s).
 
     ``encounters`` needs the columns ``_a``, ``_b`` (codes into ``vocabulary``),
     ``start_time`` and ``end_time``. Points go into square cells as wide as the
     widest agent, so touching footprints are always in neighbouring cells."""
-    pet = np.full(len(encounters), np.inf)
-    if agents.num_rows == 0 or encounters.empty:
-        return np.full(len(encounters), np.nan)
+    n = _rows(encounters)
+    pet = np.full(n, np.inf)
+    if agents.num_rows == 0 or n == 0:
+        return np.full(n, np.nan)
     x, y = _floats(agents, "x"), _floats(agents, "y")
     t, width = _floats(agents, "time"), _floats(agents, "width")
     ids = _codes(agents.column("agent_id"), vocabulary)
@@ -362,14 +391,14 @@ def post_encroachment_times(
     cell_start = np.append(cell_first, keys.size).astype(np.int64)
     offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
     n_agents = np.int64(max(len(vocabulary), 1))
-    ea, eb = encounters["_a"].to_numpy(np.int64), encounters["_b"].to_numpy(np.int64)
+    ea, eb = _array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)
     enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
     enc_order = np.argsort(enc_keys, kind="stable")
     pet_sorted = pet[enc_order]
     _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
                 ids[order], n_agents, enc_keys[enc_order],
-                encounters["start_time"].to_numpy(np.float64)[enc_order],
-                encounters["end_time"].to_numpy(np.float64)[enc_order],
+                _array(encounters, "start_time", np.float64)[enc_order],
+                _array(encounters, "end_time", np.float64)[enc_order],
                 float(p.pet_max_s), pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
@@ -598,10 +627,11 @@ class EncounterTracker:
     def _state(self):
         return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg
 
-    def result(self, vocabulary: np.ndarray) -> pd.DataFrame:
-        """All encounters as ``find_encounters`` returns them, ``vocabulary`` holding the
-        id of every code: ``agent_a`` < ``agent_b`` as strings, encounter ids in the
-        order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the codes."""
+    def result(self, vocabulary: np.ndarray) -> dict[str, np.ndarray]:
+        """All encounters, the columns ``find_encounters`` returns, ``vocabulary``
+        holding the id of every code: ``agent_a`` < ``agent_b`` as strings, encounter
+        ids in the order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the
+        codes."""
         parts = [*self._closed, self._state()]
         keys, times, steps, kinds, agg, arg = (np.concatenate(v) for v in zip(*parts, strict=True))
         lo, hi = keys >> 32, keys & 0xFFFFFFFF
@@ -614,7 +644,7 @@ class EncounterTracker:
         labels = np.array(KIND_LABELS)
         min_ttc_2d = agg[:, _MIN_COLUMNS.index("ttc_2d")]
         critical = np.where(np.isfinite(min_ttc_2d), arg[:, 0], arg[:, 1])
-        df = pd.DataFrame({
+        columns = {
             "agent_a": vocabulary[a].astype(str),
             "agent_b": vocabulary[b].astype(str),
             "kind_a": labels[kind_a],
@@ -626,16 +656,21 @@ class EncounterTracker:
             "_a": a,
             "_b": b,
             "_critical_time": critical,
-        })  # fmt: skip
-        df = df.sort_values(["agent_a", "agent_b", "start_time"], kind="stable")
-        df.insert(0, "encounter_id", np.arange(len(df), dtype=np.int32))
-        return df.reset_index(drop=True)
+        }
+        order = np.lexsort((columns["start_time"], columns["agent_b"], columns["agent_a"]))
+        return {
+            "encounter_id": np.arange(order.size, dtype=np.int32),
+            **{name: values[order] for name, values in columns.items()},
+        }
 
 
-def _write_table(root: Path, scenario: str, run_id: str, encounters: pd.DataFrame) -> int:
-    table = pa.Table.from_pandas(
-        encounters[ENCOUNTERS_SCHEMA.names], schema=ENCOUNTERS_SCHEMA, preserve_index=False
-    )
+def _write_table(root: Path, scenario: str, run_id: str, encounters: Columns | pd.DataFrame) -> int:
+    # NaN is stored as null, as pandas' conversion does (from_pandas)
+    table = pa.Table.from_arrays(
+        [pa.array(np.asarray(encounters[f.name]), type=f.type, from_pandas=True)
+         for f in ENCOUNTERS_SCHEMA],
+        schema=ENCOUNTERS_SCHEMA,
+    )  # fmt: skip
     folder = partition_dir(root, "encounters", scenario, run_id)
     folder.mkdir(parents=True, exist_ok=True)
     write_parquet_atomic(table, folder / "part-00000.parquet")

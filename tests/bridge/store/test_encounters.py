@@ -1,6 +1,7 @@
 """Encounters and post-encroachment time on hand-made trajectories."""
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pytest
 
@@ -38,7 +39,7 @@ def tracked_encounters(pairs, vocabulary, step_length, params):
             step.other_kind.map(kinds).to_numpy(),
             {c: step[c].to_numpy(np.float32) for c in MEASURES},
         )
-    return tracker.result(np.array(["B", "A"], dtype=object))
+    return pd.DataFrame(tracker.result(np.array(["B", "A"], dtype=object)))
 
 
 def tracked_in_groups(pairs, vocabulary, step_length, params):
@@ -61,7 +62,7 @@ def tracked_in_groups(pairs, vocabulary, step_length, params):
         chunks.insert(1, {k: v[:0] for k, v in chunks[0].items()})
     for k in range(0, len(chunks), 3):
         tracker.update_steps(chunks[k : k + 3])
-    return tracker.result(np.array(["B", "A"], dtype=object))
+    return pd.DataFrame(tracker.result(np.array(["B", "A"], dtype=object)))
 
 
 MEASURES = ("distance", "ttc", "ttc_2d", "field", "drac", "rss_lon_margin", "rss_lat_margin")
