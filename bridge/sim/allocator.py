@@ -17,6 +17,13 @@ The service's entry points (the ``risknet`` command, campaign workers) call
 :func:`retain_freed_heap` once; the library itself never does (importing
 risknet leaves the allocator as the application set it). A MALLOC_TRIM_THRESHOLD_
 in the environment wins, and on other C libraries this does nothing.
+
+Kept freed memory fragments, though: the Parquet row groups' buffers (MBs,
+allocated and freed every few dozen steps among long-lived small objects) left
+holes that glibc cannot trim from the top, and a run's peak grew by 15-35 MiB
+(docs/performance.md, "A run's memory"). So a run gives the free pages back once
+per row group (:func:`give_back_freed_heap`, glibc's ``malloc_trim``): rarely
+enough that the steps in between keep their pages.
 """
 
 from __future__ import annotations
@@ -37,11 +44,12 @@ MMAP_THRESHOLD = 32 << 20  # [bytes]
 DEFAULT_LIMIT = 1 << 30  # [bytes]
 
 _applied: int | None = None
+_trim = None  # glibc's malloc_trim, once retain_freed_heap took effect
 
 
 def retain_freed_heap(limit: int = DEFAULT_LIMIT) -> bool:
     """Keep up to ``limit`` freed bytes in the heap; True when it took effect."""
-    global _applied
+    global _applied, _trim
     if _applied is not None:
         return _applied == limit
     if not sys.platform.startswith("linux") or "MALLOC_TRIM_THRESHOLD_" in os.environ:
@@ -55,7 +63,20 @@ def retain_freed_heap(limit: int = DEFAULT_LIMIT) -> bool:
     if mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD) != 1 or mallopt(M_TRIM_THRESHOLD, limit) != 1:
         return False
     _applied = int(limit)
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is not None:
+        trim.argtypes = (ctypes.c_size_t,)
+        trim.restype = ctypes.c_int
+        _trim = trim
     return True
 
 
-__all__ = ["DEFAULT_LIMIT", "retain_freed_heap"]
+def give_back_freed_heap() -> None:
+    """Return the heap's free pages to the OS, where :func:`retain_freed_heap` keeps
+    them (glibc's ``malloc_trim(0)``, which also releases whole free pages inside
+    the heap); nothing otherwise."""
+    if _trim is not None:
+        _trim(0)
+
+
+__all__ = ["DEFAULT_LIMIT", "give_back_freed_heap", "retain_freed_heap"]

@@ -23,6 +23,7 @@ import numpy as np
 
 import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
+from bridge.sim.allocator import give_back_freed_heap
 from bridge.sim.finisher import StepFinisher
 from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
@@ -331,7 +332,12 @@ class _Run:
         self.hooks: list[StepHook] = []
         try:
             self.parquet = ParquetSink(
-                self.root, spec.scenario, self.run_id, spec.step_length, spec.flush_steps
+                self.root,
+                spec.scenario,
+                self.run_id,
+                spec.step_length,
+                spec.flush_steps,
+                after_group=give_back_freed_heap,
             )
             self.sinks.append(self.parquet)
             self.sinks.extend(factory(context) for factory in sink_factories)

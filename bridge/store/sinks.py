@@ -117,7 +117,13 @@ class PartWriter:
     ``flush_rows`` rows) the buffer becomes one row group, converted and
     written by ``executor`` (a :class:`BackgroundWriter`, or inline).
     ``on_group(chunks)``, if given, sees each group's per-step chunks first, on
-    the same thread (in step order).
+    the same thread (in step order); ``after_group()`` runs once the group is
+    written (the run gives freed memory back there).
+
+    Row groups hold at most ``flush_rows`` rows: 100,000 (DuckDB's own groups are
+    122,880) keeps the buffers of a group, its Arrow copy and the groups waiting
+    for the writer to tens of MB; with 250,000 a 380-vehicle highway run peaked
+    about 25 MiB higher (docs/performance.md, "A run's memory").
     """
 
     def __init__(
@@ -125,15 +131,17 @@ class PartWriter:
         folder: Path,
         schema: pa.Schema,
         *,
-        flush_rows: int = 250_000,
+        flush_rows: int = 100_000,
         flush_steps: int = DEFAULT_FLUSH_STEPS,
         row_groups_per_part: int = 4,
         dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
         executor: BackgroundWriter | _Inline | None = None,
         on_group: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
+        after_group: Callable[[], None] | None = None,
     ) -> None:
         self.folder = folder
         self.on_group = on_group
+        self.after_group = after_group
         self.schema = schema
         self.dictionaries = dictionaries or dict
         self.executor = executor or _Inline()
@@ -188,6 +196,9 @@ class PartWriter:
         self._groups_in_part += 1
         if self._groups_in_part >= self.row_groups_per_part:
             self._finish_part()
+        del table  # its buffers (some are numpy's, zero-copy) are free to give back now
+        if self.after_group is not None:
+            self.after_group()
 
     def _finish_part(self) -> None:
         if self._writer is None:
@@ -225,7 +236,9 @@ class ParquetSink:
         run_id: str,
         step_length: float,
         flush_steps: int = DEFAULT_FLUSH_STEPS,
+        after_group: Callable[[], None] | None = None,
     ) -> None:
+        """``after_group``: called on the writer's thread after each row group."""
         self.root = Path(root)
         self.scenario, self.run_id = scenario, run_id
         # The encounters are grouped as the pairs go by (no read-back of pairs/), on
@@ -264,6 +277,7 @@ class ParquetSink:
                 dictionaries=coded[table],
                 executor=self._executor,
                 on_group=self._track if table == "pairs" else None,
+                after_group=after_group,
                 flush_steps=flush_steps,
             )
             for table, schema in schemas.items()

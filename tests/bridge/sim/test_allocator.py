@@ -52,3 +52,34 @@ def test_the_environment_wins():
         env={"MALLOC_TRIM_THRESHOLD_": "131072", "PATH": ""},
     ).stdout.strip()
     assert out == "False"
+
+
+GIVE_BACK = """
+import numpy as np
+from bridge.sim.allocator import give_back_freed_heap, retain_freed_heap
+
+def anon_mib():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("RssAnon:")) / 1024
+
+assert retain_freed_heap()
+# like a run's row groups: MB-sized buffers among small objects that stay alive
+keep, blocks = [], []
+for _ in range(200):
+    blocks.append(np.ones(1 << 17))  # 1 MiB
+    keep.append(np.ones(16))
+del blocks
+kept = anon_mib()
+give_back_freed_heap()
+print(kept, anon_mib())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_freed_heap_kept_between_steps_is_given_back_per_row_group():
+    out = subprocess.run(
+        [sys.executable, "-c", GIVE_BACK], capture_output=True, text=True, check=True
+    ).stdout.split()
+    kept, after = float(out[0]), float(out[1])
+    # the 200 MiB freed stay resident while retained, and go back on request
+    assert kept - after > 150, (kept, after)
