@@ -15,8 +15,10 @@ a hook tells pyarrow so (its own check, re-run), and everything pandas-aware
 in pyarrow (``pa.array`` of a Series, ``to_pandas``) works as usual.
 
 ``bridge.store`` calls it on import, before any of its modules converts
-anything. Where pandas is loaded already, or pyarrow lacks the internals used
-here, it does nothing: pyarrow then loads pandas as it always did.
+anything; where pyarrow is not loaded yet, the work waits for its import (so a
+process that never uses pyarrow, e.g. bare SUMO stepping, does not load it).
+Where pandas is loaded already, or pyarrow lacks the internals used here, it
+does nothing: pyarrow then loads pandas as it always did.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from __future__ import annotations
 import importlib.abc
 import importlib.machinery
 import sys
+from collections.abc import Callable
 
-_hook: _ResyncOnImport | None = None
+_waiting: list[_AfterImport] = []  # the hooks not yet used
 
 
 class _RefuseImport(importlib.abc.MetaPathFinder):
@@ -37,13 +40,13 @@ class _RefuseImport(importlib.abc.MetaPathFinder):
         return None
 
 
-class _ResyncingLoader(importlib.abc.Loader):
-    """pandas' own loader; once the module has run, pyarrow checks for pandas again."""
+class _ThenLoader(importlib.abc.Loader):
+    """A package's own loader; once its module has run, ``then()``."""
 
-    def __init__(self, loader) -> None:
-        self._loader = loader
+    def __init__(self, loader, then: Callable[[], None]) -> None:
+        self._loader, self._then = loader, then
 
-    def __getattr__(self, name):  # resources, code and the rest: pandas' loader's
+    def __getattr__(self, name):  # resources, code and the rest: the package loader's
         return getattr(self._loader, name)
 
     def create_module(self, spec):
@@ -52,22 +55,39 @@ class _ResyncingLoader(importlib.abc.Loader):
     def exec_module(self, module) -> None:
         self._loader.exec_module(module)
         try:
-            _tell_pyarrow()
-        except Exception:  # pyarrow then finds pandas at its next own check, as before
+            self._then()
+        except Exception:  # never fail the import itself: pyarrow then works as it would
             pass
 
 
-class _ResyncOnImport(importlib.abc.MetaPathFinder):
-    """Finds pandas the usual way and wraps its loader; removes itself after one use."""
+class _AfterImport(importlib.abc.MetaPathFinder):
+    """Finds the top-level package ``name`` the usual way, wraps its loader so that
+    ``then()`` runs once it is imported, and removes itself (one use)."""
+
+    def __init__(self, name: str, then: Callable[[], None]) -> None:
+        self.name, self.then = name, then
 
     def find_spec(self, name, path=None, target=None):
-        if name != "pandas":
+        if name != self.name:
             return None
-        _remove_hook()
+        _unhook(self)
         spec = importlib.machinery.PathFinder.find_spec(name, path)
         if spec is not None and spec.loader is not None:
-            spec.loader = _ResyncingLoader(spec.loader)
+            spec.loader = _ThenLoader(spec.loader, self.then)
         return spec
+
+
+def _hook(name: str, then: Callable[[], None]) -> None:
+    hook = _AfterImport(name, then)
+    _waiting.append(hook)
+    sys.meta_path.insert(0, hook)
+
+
+def _unhook(hook: _AfterImport) -> None:
+    if hook in sys.meta_path:
+        sys.meta_path.remove(hook)
+    if hook in _waiting:
+        _waiting.remove(hook)
 
 
 def _tell_pyarrow() -> None:
@@ -76,23 +96,15 @@ def _tell_pyarrow() -> None:
     pyarrow.lib._pandas_api.pd  # noqa: B018  (pyarrow's check: imports its pandas shim now)
 
 
-def _remove_hook() -> None:
-    global _hook
-    if _hook is not None and _hook in sys.meta_path:
-        sys.meta_path.remove(_hook)
-    _hook = None
-
-
-def defer_pandas() -> bool:
-    """Initialise pyarrow without pandas (see the module docstring); True when it did."""
-    global _hook
-    if "pandas" in sys.modules or _hook is not None:
-        return False
+def _initialise_pyarrow() -> None:
+    """pyarrow's first pandas check and ``pyarrow.dataset``, with pandas refused."""
+    if "pandas" in sys.modules:
+        return
     import pyarrow.lib
 
     shim = getattr(pyarrow.lib, "_pandas_api", None)
     if shim is None or not hasattr(type(shim), "have_pandas"):  # the class: no check yet
-        return False
+        return
     refuse = _RefuseImport()
     sys.meta_path.insert(0, refuse)
     try:
@@ -100,11 +112,24 @@ def defer_pandas() -> bool:
         import pyarrow.dataset  # noqa: F401  (its first import asks for pandas too)
     finally:
         sys.meta_path.remove(refuse)
-    if seen:  # pandas got in before us after all
+    if not seen:
+        _hook("pandas", _tell_pyarrow)
+
+
+def defer_pandas() -> bool:
+    """Initialise pyarrow without pandas now, or once pyarrow is imported (see the
+    module docstring); False where pandas is loaded already or it was done before."""
+    if "pandas" in sys.modules or _done:
         return False
-    _hook = _ResyncOnImport()
-    sys.meta_path.insert(0, _hook)
+    _done.append(True)
+    if "pyarrow" in sys.modules:
+        _initialise_pyarrow()
+    else:
+        _hook("pyarrow", _initialise_pyarrow)
     return True
+
+
+_done: list[bool] = []
 
 
 __all__ = ["defer_pandas"]

@@ -32,6 +32,18 @@ print(s.status, s.steps, "pandas" in sys.modules)
     assert pairs.num_rows > 0 and encounters.num_rows > 0
 
 
+def test_importing_bridge_store_loads_no_pyarrow_until_it_is_used():
+    out = _python("""
+import sys
+import bridge.cli, bridge.store.layout, bridge.sim.session
+print("pyarrow" in sys.modules)
+import pyarrow as pa, numpy as np
+pa.array(np.array(["a"], dtype=object))  # a conversion that would load pandas
+print("pandas" in sys.modules)
+""")
+    assert out.split() == ["False", "False"]
+
+
 def test_pyarrow_sees_pandas_imported_afterwards():
     out = _python("""
 import sys
@@ -54,6 +66,6 @@ def test_nothing_changes_where_pandas_came_first():
 import pandas as pd, numpy as np
 import bridge.store, pyarrow as pa
 from bridge.store import pyarrow_setup
-print(pyarrow_setup._hook is None, pa.array(pd.Series([np.nan])).null_count)
+print(pyarrow_setup._waiting, pa.array(pd.Series([np.nan])).null_count)
 """)
-    assert out == "True 1"
+    assert out == "[] 1"
