@@ -131,7 +131,7 @@ def _codes(column: pa.ChunkedArray, vocabulary: np.ndarray) -> np.ndarray:
         mapping = np.where(known[at] == words, at, -1)
     if (mapping < 0).any():
         raise ValueError(f"ids missing from the vocabulary: {words[mapping < 0][:3].tolist()}")
-    return mapping[column.indices.to_numpy(zero_copy_only=False)].astype(np.int64)
+    return mapping[column.indices.to_numpy(zero_copy_only=False)]
 
 
 def _words(column: pa.ChunkedArray) -> np.ndarray:
@@ -244,6 +244,12 @@ def conflict_types(
     n = _rows(encounters)
     if n == 0 or agents.num_rows == 0:
         return np.full(n, None, dtype=object)
+    critical = _array(encounters, "_critical_time", np.float64)
+    # only the rows at some critical time: a small part of a long run's agents
+    at_critical = np.isin(_floats(agents, "time"), np.unique(critical[np.isfinite(critical)]))
+    agents = agents.take(pa.array(np.flatnonzero(at_critical)))
+    if agents.num_rows == 0:
+        return np.full(n, None, dtype=object)
     ids = _codes(agents.column("agent_id"), vocabulary)
     times = _floats(agents, "time")
     heading = _floats(agents, "heading")
@@ -251,7 +257,6 @@ def conflict_types(
     keys = ids * grid.size + np.searchsorted(grid, times)
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
-    critical = _array(encounters, "_critical_time", np.float64)
     slot = np.minimum(np.searchsorted(grid, critical), grid.size - 1)
     on_grid = grid[slot] == critical
 
@@ -318,16 +323,16 @@ def post_encroachment_times_reference(
 
 @KERNELS.kernel(
     "void(int64[:], int64[:], int64[:], float64[:], float64[:], float64[:], float64[:], "
-    "int64[:], int64, int64[:], float64[:], float64[:], float64, float64[:])"
+    "int64[:], int64, int64[:], float64[:], float64[:], float64, float64, float64[:])"
 )
 def _pet_kernel(
     cell_keys, cell_start, neighbour_offsets, t, x, y, w, agent, n_agents,
-    enc_keys, enc_start, enc_end, pet_max, pet,
+    enc_keys, enc_start, enc_end, pet_max, t_from, pet,
 ):  # fmt: skip
-    """For every point p and every earlier-or-simultaneous point q of another agent in
-    the 3 x 3 cells around p's cell (points sorted by cell, then time) with
-    |t_p - t_q| <= pet_max whose footprints touch, lower ``pet`` of the encounters of
-    that pair whose window (widened by pet_max) holds the two times."""
+    """For every point p from ``t_from`` on and every earlier-or-simultaneous point q of
+    another agent in the 3 x 3 cells around p's cell (points sorted by cell, then
+    time) with |t_p - t_q| <= pet_max whose footprints touch, lower ``pet`` of the
+    encounters of that pair whose window (widened by pet_max) holds the two times."""
     n_cells = cell_keys.shape[0]
     for c in range(n_cells):
         for off in neighbour_offsets:
@@ -338,6 +343,8 @@ def _pet_kernel(
             q_lo, q_hi = cell_start[k], cell_start[k + 1]
             for ip in range(cell_start[c], cell_start[c + 1]):
                 tp = t[ip]
+                if tp < t_from:  # a partner only: its own turn was the slab before
+                    continue
                 # the neighbour cell's points are in time order: start at tp - pet_max
                 q0 = q_lo + np.searchsorted(t[q_lo:q_hi], tp - pet_max - 1e-9)
                 for iq in range(q0, q_hi):
@@ -362,6 +369,11 @@ def _pet_kernel(
                         e += 1
 
 
+#: [s] PET runs over the trajectories in slabs of this many seconds (each with the
+#: pet_max_s before it as partners), so that its arrays hold a slab, not the whole run
+PET_SLAB_S = 20.0
+
+
 def post_encroachment_times(
     agents: pa.Table,
     vocabulary: np.ndarray,
@@ -371,35 +383,47 @@ def post_encroachment_times(
     """PET [s] per encounter row (NaN where the paths never touch within pet_max_s).
 
     ``encounters`` needs the columns ``_a``, ``_b`` (codes into ``vocabulary``),
-    ``start_time`` and ``end_time``. Points go into square cells as wide as the
-    widest agent, so touching footprints are always in neighbouring cells."""
+    ``start_time`` and ``end_time``. The points are taken in time slabs of
+    :data:`PET_SLAB_S`; within one, they go into square cells as wide as the widest
+    agent, so touching footprints are always in neighbouring cells."""
     n = _rows(encounters)
     pet = np.full(n, np.inf)
     if agents.num_rows == 0 or n == 0:
         return np.full(n, np.nan)
-    x, y = _floats(agents, "x"), _floats(agents, "y")
-    t, width = _floats(agents, "time"), _floats(agents, "width")
-    ids = _codes(agents.column("agent_id"), vocabulary)
-    cell = max(float(width.max()), 1e-3)
-    cx = np.floor((x - x.min()) / cell).astype(np.int64) + 1
-    cy = np.floor((y - y.min()) / cell).astype(np.int64) + 1
-    ny = int(cy.max()) + 2  # a free row on both sides: neighbour keys never wrap
-    keys = cx * ny + cy
-    order = np.lexsort((t, keys))
-    keys = keys[order]
-    cell_keys, cell_first = np.unique(keys, return_index=True)
-    cell_start = np.append(cell_first, keys.size).astype(np.int64)
-    offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+    time = _floats(agents, "time")
+    if (np.diff(time) < 0).any():  # a run writes its rows in step order; others may not
+        agents = agents.take(pa.array(np.argsort(time, kind="stable")))
+        time = _floats(agents, "time")
     n_agents = np.int64(max(len(vocabulary), 1))
     ea, eb = _array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)
     enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
     enc_order = np.argsort(enc_keys, kind="stable")
+    enc_start = _array(encounters, "start_time", np.float64)[enc_order]
+    enc_end = _array(encounters, "end_time", np.float64)[enc_order]
     pet_sorted = pet[enc_order]
-    _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
-                ids[order], n_agents, enc_keys[enc_order],
-                _array(encounters, "start_time", np.float64)[enc_order],
-                _array(encounters, "end_time", np.float64)[enc_order],
-                float(p.pet_max_s), pet_sorted)  # fmt: skip
+    pet_max = float(p.pet_max_s)
+    slabs = int((time[-1] - time[0]) // PET_SLAB_S) + 1
+    bounds = np.append(time[0] + PET_SLAB_S * np.arange(slabs), np.inf)
+    for t_from, t_to in zip(bounds[:-1], bounds[1:], strict=True):
+        lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
+        hi = np.searchsorted(time, t_to, side="left")
+        slab = agents.slice(lo, hi - lo)
+        x, y = _floats(slab, "x"), _floats(slab, "y")
+        t, width = time[lo:hi], _floats(slab, "width")
+        cell = max(float(width.max()), 1e-3)
+        ny = int(np.floor((y.max() - y.min()) / cell)) + 3  # a free row on both sides
+        keys = (np.floor((x - x.min()) / cell).astype(np.int64) + 1) * ny
+        keys += np.floor((y - y.min()) / cell).astype(np.int64) + 1
+        order = np.lexsort((t, keys))
+        keys = keys[order]
+        cell_keys, cell_first = np.unique(keys, return_index=True)
+        cell_start = np.append(cell_first, keys.size).astype(np.int64)
+        del keys, cell_first
+        offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+        ids = _codes(slab.column("agent_id"), vocabulary)
+        _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
+                    ids[order], n_agents, enc_keys[enc_order], enc_start, enc_end, pet_max,
+                    float(t_from), pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
     return pet

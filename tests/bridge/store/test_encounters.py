@@ -5,6 +5,7 @@ import pandas as pd
 import pyarrow as pa
 import pytest
 
+import bridge.store.encounters as encounters_module
 from bridge.store.encounters import (
     EncounterParams,
     EncounterTracker,
@@ -17,9 +18,21 @@ from bridge.store.encounters import (
 )
 from risknet.frame import KIND_LABELS
 
+
 # the compiled PET used by runs, and the KD-tree definition it must equal
+def pet_in_short_slabs(agents, vocabulary, encounters, params):
+    """The compiled PET with time slabs far shorter than the trajectories and than
+    pet_max (a run's are 20 s): each point must still meet every earlier partner."""
+    saved = encounters_module.PET_SLAB_S
+    encounters_module.PET_SLAB_S = 0.35
+    try:
+        return post_encroachment_times(agents, vocabulary, encounters, params)
+    finally:
+        encounters_module.PET_SLAB_S = saved
+
+
 PETS = pytest.mark.parametrize(
-    "pet_of", [post_encroachment_times, post_encroachment_times_reference]
+    "pet_of", [post_encroachment_times, pet_in_short_slabs, post_encroachment_times_reference]
 )
 
 
