@@ -1,4 +1,5 @@
-"""A run's process never loads pandas, and pyarrow still sees pandas once someone loads it."""
+"""A run's process never loads pandas (nor numba: its kernels are compiled ahead of
+time), and pyarrow still sees pandas once someone loads it."""
 
 import subprocess
 import sys
@@ -14,16 +15,16 @@ def _python(code: str) -> str:
 
 
 @pytest.mark.sumo
-def test_a_whole_run_loads_no_pandas(tmp_path):
+def test_a_whole_run_loads_neither_pandas_nor_numba(tmp_path):
     out = _python(f"""
 import sys
 from bridge.sim.run import execute_run
 from bridge.sim.spec import RunSpec
 s = execute_run(RunSpec("intersection", duration=3.0, out={str(tmp_path / "d")!r},
                         events=("failed_yield",)))
-print(s.status, s.steps, "pandas" in sys.modules)
+print(s.status, s.steps, "pandas" in sys.modules, "numba" in sys.modules)
 """)
-    assert out == "completed 30 False"
+    assert out.splitlines()[-1] == "completed 30 False False"
     # and the data reads back (here, in a process that has pandas)
     import pyarrow.dataset as ds
 
