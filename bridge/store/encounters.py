@@ -142,7 +142,73 @@ def _words(column: pa.ChunkedArray) -> np.ndarray:
 
 
 def _floats(table: pa.Table, name: str) -> np.ndarray:
-    return table.column(name).to_numpy().astype(np.float64)
+    return table.column(name).to_numpy().astype(np.float64, copy=False)
+
+
+@dataclass(frozen=True)
+class AgentPoints:
+    """The agents rows that PET and the conflict types read, as numpy columns:
+    ``code`` indexes the run's vocabulary of agent ids."""
+
+    time: np.ndarray | None
+    code: np.ndarray | None
+    x: np.ndarray | None
+    y: np.ndarray | None
+    width: np.ndarray | None
+    heading: np.ndarray | None
+
+    @classmethod
+    def of_table(
+        cls, agents: pa.Table, vocabulary: np.ndarray, fields: tuple[str, ...]
+    ) -> AgentPoints:
+        """The ``fields`` of an agents table (the others None)."""
+
+        def column(field: str) -> np.ndarray | None:
+            if field not in fields:
+                return None
+            if field == "code":
+                return _codes(agents.column("agent_id"), vocabulary)
+            return _floats(agents, field)
+
+        return cls(*(column(field) for field in _POINT_FIELDS))
+
+    @classmethod
+    def read(cls, root: Path, scenario: str, run_id: str, vocabulary: np.ndarray) -> AgentPoints:
+        """A stored run's points, read one column at a time: Arrow holds one column of
+        the run's agents at once, never the whole table (the end of a long run is its
+        memory peak otherwise)."""
+
+        def column(field: str) -> np.ndarray:
+            name = "agent_id" if field == "code" else field
+            values = _read(root, "agents", scenario, run_id, [name])
+            if values.num_rows == 0:
+                return np.empty(0, np.int64 if field == "code" else np.float64)
+            if field == "code":
+                codes = _codes(values.column(name), vocabulary)
+            else:
+                codes = _floats(values, name).copy()  # not a view of Arrow's buffers
+            del values
+            pa.default_memory_pool().release_unused()  # the column's read buffers
+            return codes
+
+        return cls(*(column(field) for field in _POINT_FIELDS))
+
+    def __len__(self) -> int:
+        return self.time.size
+
+    def take(self, index: np.ndarray | slice) -> AgentPoints:
+        return AgentPoints(
+            *(None if (c := getattr(self, f)) is None else c[index] for f in _POINT_FIELDS)
+        )
+
+
+_POINT_FIELDS = ("time", "code", "x", "y", "width", "heading")
+
+
+def _points(agents: pa.Table | AgentPoints, vocabulary: np.ndarray, *fields: str) -> AgentPoints:
+    if isinstance(agents, AgentPoints):
+        return agents
+    return AgentPoints.of_table(agents, vocabulary, fields)
 
 
 # Encounters travel between the steps below as columns: a dict of numpy arrays on the
@@ -233,7 +299,7 @@ def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
 
 
 def conflict_types(
-    agents: pa.Table, vocabulary: np.ndarray, encounters: Columns | pd.DataFrame
+    agents: pa.Table | AgentPoints, vocabulary: np.ndarray, encounters: Columns | pd.DataFrame
 ) -> np.ndarray:
     """Per encounter row, its SSAM conflict type from the two agents' headings in
     ``agents`` at ``_critical_time`` (None where either agent has no row then).
@@ -242,33 +308,34 @@ def conflict_types(
     ``_critical_time``; the times are those of the pairs rows, written from the
     same frame as the agents rows, so they match exactly."""
     n = _rows(encounters)
-    if n == 0 or agents.num_rows == 0:
+    if n == 0 or len(agents) == 0:
         return np.full(n, None, dtype=object)
+    points = _points(agents, vocabulary, "time", "code", "heading")
     critical = _array(encounters, "_critical_time", np.float64)
-    # only the rows at some critical time: a small part of a long run's agents
-    at_critical = np.isin(_floats(agents, "time"), np.unique(critical[np.isfinite(critical)]))
-    agents = agents.take(pa.array(np.flatnonzero(at_critical)))
-    if agents.num_rows == 0:
+    grid = np.unique(critical[np.isfinite(critical)])
+    if grid.size == 0:
         return np.full(n, None, dtype=object)
-    ids = _codes(agents.column("agent_id"), vocabulary)
-    times = _floats(agents, "time")
-    heading = _floats(agents, "heading")
-    grid = np.unique(times)
-    keys = ids * grid.size + np.searchsorted(grid, times)
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
-    slot = np.minimum(np.searchsorted(grid, critical), grid.size - 1)
-    on_grid = grid[slot] == critical
+    # one key per (agent, critical time) asked for; a NaN time sorts past the grid
+    # (slot grid.size), which no agents row has
+    asked = np.concatenate([_array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)])
+    slots = grid.size + 1
+    asked = asked * slots + np.searchsorted(grid, np.concatenate([critical, critical]))
+    wanted, inverse = np.unique(asked, return_inverse=True)
+    heading = np.full(wanted.size, np.nan)
+    # the rows in chunks: a long run's agents are the end of its memory peak otherwise
+    for lo in range(0, len(points.time), _CHUNK_ROWS):
+        rows = slice(lo, lo + _CHUNK_ROWS)
+        t = points.time[rows]
+        slot = np.minimum(np.searchsorted(grid, t), grid.size - 1)
+        key = points.code[rows] * slots + slot
+        pos = np.minimum(np.searchsorted(wanted, key), wanted.size - 1)
+        hit = (grid[slot] == t) & (wanted[pos] == key)
+        heading[pos[hit]] = points.heading[rows][hit]
+    heading = heading[inverse]
+    return classify_conflict_angles(conflict_angles_deg(heading[:n], heading[n:]))
 
-    def heading_of(codes: np.ndarray) -> np.ndarray:
-        key = codes.astype(np.int64) * grid.size + slot
-        pos = np.minimum(np.searchsorted(keys, key), keys.size - 1)
-        found = on_grid & (keys[pos] == key)
-        return np.where(found, heading[order][pos], np.nan)
 
-    ha = heading_of(_array(encounters, "_a", np.int64))
-    hb = heading_of(_array(encounters, "_b", np.int64))
-    return classify_conflict_angles(conflict_angles_deg(ha, hb))
+_CHUNK_ROWS = 1 << 16
 
 
 def post_encroachment_times_reference(
@@ -375,7 +442,7 @@ PET_SLAB_S = 20.0
 
 
 def post_encroachment_times(
-    agents: pa.Table,
+    agents: pa.Table | AgentPoints,
     vocabulary: np.ndarray,
     encounters: Columns | pd.DataFrame,
     p: EncounterParams,
@@ -388,12 +455,12 @@ def post_encroachment_times(
     agent, so touching footprints are always in neighbouring cells."""
     n = _rows(encounters)
     pet = np.full(n, np.inf)
-    if agents.num_rows == 0 or n == 0:
+    if len(agents) == 0 or n == 0:
         return np.full(n, np.nan)
-    time = _floats(agents, "time")
-    if (np.diff(time) < 0).any():  # a run writes its rows in step order; others may not
-        agents = agents.take(pa.array(np.argsort(time, kind="stable")))
-        time = _floats(agents, "time")
+    points = _points(agents, vocabulary, "time", "code", "x", "y", "width")
+    if (np.diff(points.time) < 0).any():  # a run writes its rows in step order; others may not
+        points = points.take(np.argsort(points.time, kind="stable"))
+    time = points.time
     n_agents = np.int64(max(len(vocabulary), 1))
     ea, eb = _array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)
     enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
@@ -407,9 +474,8 @@ def post_encroachment_times(
     for t_from, t_to in zip(bounds[:-1], bounds[1:], strict=True):
         lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
         hi = np.searchsorted(time, t_to, side="left")
-        slab = agents.slice(lo, hi - lo)
-        x, y = _floats(slab, "x"), _floats(slab, "y")
-        t, width = time[lo:hi], _floats(slab, "width")
+        x, y = points.x[lo:hi], points.y[lo:hi]
+        t, width = time[lo:hi], points.width[lo:hi]
         cell = max(float(width.max()), 1e-3)
         ny = int(np.floor((y.max() - y.min()) / cell)) + 3  # a free row on both sides
         keys = (np.floor((x - x.min()) / cell).astype(np.int64) + 1) * ny
@@ -420,7 +486,7 @@ def post_encroachment_times(
         cell_start = np.append(cell_first, keys.size).astype(np.int64)
         del keys, cell_first
         offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
-        ids = _codes(slab.column("agent_id"), vocabulary)
+        ids = points.code[lo:hi]
         _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
                     ids[order], n_agents, enc_keys[enc_order], enc_start, enc_end, pet_max,
                     float(t_from), pet_sorted)  # fmt: skip
@@ -709,9 +775,9 @@ def write_tracked_encounters(
 ) -> int:
     """The run-time path: the tracker's encounters, PET from the stored agents."""
     root = Path(root)
-    encounters = tracker.result(np.asarray(vocabulary, dtype=object))
-    agents = _read(root, "agents", scenario, run_id, _AGENT_COLUMNS)
     vocabulary = np.asarray(vocabulary, dtype=object)
+    encounters = tracker.result(vocabulary)
+    agents = AgentPoints.read(root, scenario, run_id, vocabulary)
     encounters["pet"] = post_encroachment_times(agents, vocabulary, encounters, tracker.params)
     encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
     return _write_table(root, scenario, run_id, encounters)
