@@ -1,7 +1,7 @@
 """Where the start of a run goes: imports, scenario build, SUMO start, first scored step.
 
 Prints seconds per stage in one fresh process (run it a few times: the first
-run after a change fills numba's cache). Usage:
+run after a change to a kernel file builds its compiled module, risknet/compiled.py). Usage:
 ``python tools/startup_parts.py [FAMILY]`` (default intersection).
 """
 
@@ -58,7 +58,7 @@ def main() -> None:
     from risknet.engine import score_frame
 
     score_frame(state.frame, EngineConfig())
-    lap("first score (numba kernels loaded from cache)")
+    lap("first score (compiled kernels imported)")
     score_frame(state.frame, EngineConfig())
     lap("second score")
     session.close()
