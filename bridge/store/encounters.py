@@ -44,6 +44,7 @@ run-time path's cost on a 380-vehicle highway run (docs/performance.md).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +54,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bridge.store.layout import partition_dir, write_parquet_atomic
+from bridge.store.layout import partition_dir, temporary_path
 from risknet.compiled import KernelSet
 from risknet.frame import KIND_LABELS
 
@@ -148,7 +149,7 @@ def _floats(table: pa.Table, name: str) -> np.ndarray:
 @dataclass(frozen=True)
 class AgentPoints:
     """The agents rows that PET and the conflict types read, as numpy columns:
-    ``code`` indexes the run's vocabulary of agent ids."""
+    ``code`` (int32) indexes the run's vocabulary of agent ids."""
 
     time: np.ndarray | None
     code: np.ndarray | None
@@ -167,7 +168,7 @@ class AgentPoints:
             if field not in fields:
                 return None
             if field == "code":
-                return _codes(agents.column("agent_id"), vocabulary)
+                return _codes(agents.column("agent_id"), vocabulary).astype(np.int32)
             return _floats(agents, field)
 
         return cls(*(column(field) for field in _POINT_FIELDS))
@@ -184,7 +185,7 @@ class AgentPoints:
             if values.num_rows == 0:
                 return np.empty(0, np.int64 if field == "code" else np.float64)
             if field == "code":
-                codes = _codes(values.column(name), vocabulary)
+                codes = _codes(values.column(name), vocabulary).astype(np.int32)
             else:
                 codes = _floats(values, name).copy()  # not a view of Arrow's buffers
             del values
@@ -327,7 +328,7 @@ def conflict_types(
         rows = slice(lo, lo + _CHUNK_ROWS)
         t = points.time[rows]
         slot = np.minimum(np.searchsorted(grid, t), grid.size - 1)
-        key = points.code[rows] * slots + slot
+        key = points.code[rows].astype(np.int64) * slots + slot
         pos = np.minimum(np.searchsorted(wanted, key), wanted.size - 1)
         hit = (grid[slot] == t) & (wanted[pos] == key)
         heading[pos[hit]] = points.heading[rows][hit]
@@ -437,8 +438,10 @@ def _pet_kernel(
 
 
 #: [s] PET runs over the trajectories in slabs of this many seconds (each with the
-#: pet_max_s before it as partners), so that its arrays hold a slab, not the whole run
-PET_SLAB_S = 20.0
+#: pet_max_s before it as partners), so that its arrays hold a slab, not the whole run.
+#: Shorter slabs repeat those partners more often than they save: on a 5,000-vehicle
+#: city 10 s holds 28 % less than 20 s for 6-12 % more time, 5 s 41 % less for 25 % more.
+PET_SLAB_S = 10.0
 
 
 def post_encroachment_times(
@@ -486,9 +489,9 @@ def post_encroachment_times(
         cell_start = np.append(cell_first, keys.size).astype(np.int64)
         del keys, cell_first
         offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
-        ids = points.code[lo:hi]
+        ids = points.code[lo:hi][order].astype(np.int64)
         _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
-                    ids[order], n_agents, enc_keys[enc_order], enc_start, enc_end, pet_max,
+                    ids, n_agents, enc_keys[enc_order], enc_start, enc_end, pet_max,
                     float(t_from), pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
@@ -660,6 +663,9 @@ class EncounterTracker:
     def __init__(self, step_length: float, params: EncounterParams | None = None) -> None:
         self.params = params or EncounterParams()
         self._gap = self.params.gap_s + 0.5 * step_length
+        self._clear()
+
+    def _clear(self) -> None:
         self._keys = np.empty(0, np.int64)  # open encounters, sorted by key
         self._times = np.empty((0, 2))  # start, last time seen
         self._steps = np.empty(0, np.int64)
@@ -717,54 +723,78 @@ class EncounterTracker:
     def _state(self):
         return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg
 
-    def result(self, vocabulary: np.ndarray) -> dict[str, np.ndarray]:
+    def result(self, vocabulary: np.ndarray, *, release: bool = False) -> dict[str, np.ndarray]:
         """All encounters, the columns ``find_encounters`` returns, ``vocabulary``
         holding the id of every code: ``agent_a`` < ``agent_b`` as strings, encounter
         ids in the order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the
-        codes."""
+        codes. The ids and kinds are object arrays of the vocabulary's strings (not
+        copies of them), the measures float32 as stored. With ``release`` the tracker
+        gives up its encounters as it builds the result (the run's path, once at its
+        end: a dense city holds hundreds of thousands)."""
         parts = [*self._closed, self._state()]
+        if release:
+            self._clear()
         keys, times, steps, kinds, agg, arg = (np.concatenate(v) for v in zip(*parts, strict=True))
+        del parts
         lo, hi = keys >> 32, keys & 0xFFFFFFFF
+        del keys
         vocabulary = np.asarray(vocabulary, dtype=object)
-        swap = vocabulary[lo] > vocabulary[hi] if keys.size else np.zeros(0, bool)
+        # each id's place in string order: compared and sorted as integers
+        rank = np.empty(len(vocabulary), np.int64)
+        rank[np.argsort(vocabulary.astype(str), kind="stable")] = np.arange(len(vocabulary))
+        swap = rank[lo] > rank[hi]
         a, b = np.where(swap, hi, lo), np.where(swap, lo, hi)
         kind_a = np.where(swap, kinds[:, 1], kinds[:, 0])
         kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
-        names = [_AGG_NAMES[c] for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)]
-        labels = np.array(KIND_LABELS)
+        del lo, hi, swap, kinds
         min_ttc_2d = agg[:, _MIN_COLUMNS.index("ttc_2d")]
         critical = np.where(np.isfinite(min_ttc_2d), arg[:, 0], arg[:, 1])
-        columns = {
-            "agent_a": vocabulary[a].astype(str),
-            "agent_b": vocabulary[b].astype(str),
-            "kind_a": labels[kind_a],
-            "kind_b": labels[kind_b],
-            "start_time": times[:, 0],
-            "end_time": times[:, 1],
-            "steps": steps.astype(np.int32),
-            **{name: agg[:, k] for k, name in enumerate(names)},
-            "_a": a,
-            "_b": b,
-            "_critical_time": critical,
-        }
-        order = np.lexsort((columns["start_time"], columns["agent_b"], columns["agent_a"]))
+        del arg
+        order = np.lexsort((times[:, 0], rank[b], rank[a]))
+        a, b = a[order], b[order]
+        labels = np.array(KIND_LABELS, dtype=object)
+        extremes = (*_MIN_COLUMNS, *_MAX_COLUMNS)
         return {
             "encounter_id": np.arange(order.size, dtype=np.int32),
-            **{name: values[order] for name, values in columns.items()},
+            "agent_a": vocabulary[a],
+            "agent_b": vocabulary[b],
+            "kind_a": labels[kind_a[order]],
+            "kind_b": labels[kind_b[order]],
+            "start_time": times[order, 0],
+            "end_time": times[order, 1],
+            "steps": steps[order].astype(np.int32),
+            # float64 extremes of float32 measures: exact in float32, as stored
+            **{_AGG_NAMES[c]: agg[order, k].astype(np.float32) for k, c in enumerate(extremes)},
+            "_a": a,
+            "_b": b,
+            "_critical_time": critical[order],
         }
+
+
+_ENCOUNTER_GROUP_ROWS = 1 << 17  # rows converted to Arrow at a time when writing
 
 
 def _write_table(root: Path, scenario: str, run_id: str, encounters: Columns | pd.DataFrame) -> int:
-    # NaN is stored as null, as pandas' conversion does (from_pandas)
-    table = pa.Table.from_arrays(
-        [pa.array(np.asarray(encounters[f.name]), type=f.type, from_pandas=True)
-         for f in ENCOUNTERS_SCHEMA],
-        schema=ENCOUNTERS_SCHEMA,
-    )  # fmt: skip
+    """Write the encounters as one part file, converting a slice of rows at a time (a
+    dense run's table would otherwise be held twice, as numpy and as Arrow)."""
+    columns = {f.name: np.asarray(encounters[f.name]) for f in ENCOUNTERS_SCHEMA}
+    rows = _rows(encounters)
     folder = partition_dir(root, "encounters", scenario, run_id)
     folder.mkdir(parents=True, exist_ok=True)
-    write_parquet_atomic(table, folder / "part-00000.parquet")
-    return table.num_rows
+    final = folder / "part-00000.parquet"
+    tmp = temporary_path(final)
+    with pq.ParquetWriter(tmp, ENCOUNTERS_SCHEMA, compression="zstd") as writer:
+        for lo in range(0, rows, _ENCOUNTER_GROUP_ROWS):
+            part = slice(lo, lo + _ENCOUNTER_GROUP_ROWS)
+            # NaN is stored as null, as pandas' conversion does (from_pandas)
+            writer.write_table(pa.Table.from_arrays(
+                [pa.array(columns[f.name][part], type=f.type, from_pandas=True)
+                 for f in ENCOUNTERS_SCHEMA],
+                schema=ENCOUNTERS_SCHEMA,
+            ))  # fmt: skip
+            pa.default_memory_pool().release_unused()
+    os.replace(tmp, final)
+    return rows
 
 
 _AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width", "heading"]
@@ -776,7 +806,7 @@ def write_tracked_encounters(
     """The run-time path: the tracker's encounters, PET from the stored agents."""
     root = Path(root)
     vocabulary = np.asarray(vocabulary, dtype=object)
-    encounters = tracker.result(vocabulary)
+    encounters = tracker.result(vocabulary, release=True)
     agents = AgentPoints.read(root, scenario, run_id, vocabulary)
     encounters["pet"] = post_encroachment_times(agents, vocabulary, encounters, tracker.params)
     encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
