@@ -54,6 +54,12 @@ def ratio_by_family(duration: float, repeats: int, families=FAMILIES) -> dict:
         "e2e_by_family_agents_per_step": vehicles,
         "e2e_by_family_peak_rss_mb": memory,
         **{f"e2e_ratio_{family}": value for family, value in ratios.items()},
+        # the peak of a full run over bare stepping, as full_over_bare_memory does for
+        # the ~380-vehicle highway: the largest of a family's runs for each
+        **{
+            f"full_over_bare_memory_{family}": round(m["full"] / m["bare"], 2)
+            for family, m in memory.items()
+        },
     }
 
 

@@ -273,6 +273,11 @@ TARGETS = (
     ("full_over_ssm_added", "<=", 1 / 3),
     ("city_full_over_ssm_added", "<=", 1 / 3),
     ("full_over_bare_memory", "<=", 2.0),
+    ("full_over_bare_memory_highway", "<=", 2.0),
+    ("full_over_bare_memory_intersection", "<=", 2.0),
+    ("full_over_bare_memory_roundabout", "<=", 2.0),
+    ("full_over_bare_memory_city", "<=", 2.0),
+    ("city_full_over_bare_memory", "<=", 2.0),
     ("first_step_s", "<=", 1.0),
 )
 
