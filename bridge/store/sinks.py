@@ -182,7 +182,8 @@ class PartWriter:
     def _write_group(self, chunks, dictionaries) -> None:
         if self.on_group is not None:
             self.on_group(chunks)
-        table = build_table(chunks, self.schema, dictionaries)
+        table = build_table(chunks, self.schema, dictionaries, consume=True)
+        del chunks
         if table.num_rows == 0:
             return
         if self._writer is None:

@@ -163,6 +163,8 @@ def build_table(
     chunks: list[dict[str, np.ndarray]],
     schema: pa.Schema,
     dictionaries: dict[str, pa.Array] | None = None,
+    *,
+    consume: bool = False,
 ) -> pa.Table:
     """Concatenate per-step column chunks (numpy) into one Arrow table of ``schema``.
 
@@ -171,6 +173,9 @@ def build_table(
     for hundreds of steps is what keeps the sink cheap next to SUMO. A
     dictionary column named in ``dictionaries`` holds int32 codes into that
     dictionary; any other dictionary column holds strings and is encoded here.
+    With ``consume``, each column is taken out of the chunks once it is
+    concatenated, so a row group's buffers and its Arrow copy are not all held
+    at once (the chunks are the caller's to give up).
     """
     dictionaries = dictionaries or {}
     columns = []
@@ -178,7 +183,8 @@ def build_table(
         if len(chunks) == 1:  # a live step: no copy
             values = chunks[0][field.name]
         else:
-            values = np.concatenate([chunk[field.name] for chunk in chunks]) if chunks else []
+            take = dict.pop if consume else dict.__getitem__
+            values = np.concatenate([take(chunk, field.name) for chunk in chunks]) if chunks else []
         if field.name in dictionaries:
             codes = pa.array(np.asarray(values, dtype=np.int32), type=pa.int32())
             array = pa.DictionaryArray.from_arrays(codes, dictionaries[field.name])
