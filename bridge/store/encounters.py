@@ -183,14 +183,14 @@ class AgentPoints:
             name = "agent_id" if field == "code" else field
             values = _read(root, "agents", scenario, run_id, [name])
             if values.num_rows == 0:
-                return np.empty(0, np.int64 if field == "code" else np.float64)
+                return np.empty(0, np.int32 if field == "code" else np.float64)
             if field == "code":
-                codes = _codes(values.column(name), vocabulary).astype(np.int32)
+                out = _codes(values.column(name), vocabulary).astype(np.int32)
             else:
-                codes = _floats(values, name).copy()  # not a view of Arrow's buffers
+                out = _floats(values, name).copy()  # not a view of Arrow's buffers
             del values
             pa.default_memory_pool().release_unused()  # the column's read buffers
-            return codes
+            return out
 
         return cls(*(column(field) for field in _POINT_FIELDS))
 
