@@ -468,6 +468,7 @@ def post_encroachment_times(
     ea, eb = _array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)
     enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
     enc_order = np.argsort(enc_keys, kind="stable")
+    enc_keys = enc_keys[enc_order]
     enc_start = _array(encounters, "start_time", np.float64)[enc_order]
     enc_end = _array(encounters, "end_time", np.float64)[enc_order]
     pet_sorted = pet[enc_order]
@@ -475,8 +476,11 @@ def post_encroachment_times(
     slabs = int((time[-1] - time[0]) // PET_SLAB_S) + 1
     bounds = np.append(time[0] + PET_SLAB_S * np.arange(slabs), np.inf)
     for t_from, t_to in zip(bounds[:-1], bounds[1:], strict=True):
-        lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
+        first = np.searchsorted(time, t_from, side="left")
         hi = np.searchsorted(time, t_to, side="left")
+        if first == hi:  # no point of its own (nobody there for a while): nothing to do
+            continue
+        lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
         x, y = points.x[lo:hi], points.y[lo:hi]
         t, width = time[lo:hi], points.width[lo:hi]
         cell = max(float(width.max()), 1e-3)
@@ -491,7 +495,7 @@ def post_encroachment_times(
         offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
         ids = points.code[lo:hi][order].astype(np.int64)
         _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
-                    ids, n_agents, enc_keys[enc_order], enc_start, enc_end, pet_max,
+                    ids, n_agents, enc_keys, enc_start, enc_end, pet_max,
                     float(t_from), pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan

@@ -140,6 +140,25 @@ def test_pet_of_a_crossing(pet_of):
 
 
 @PETS
+def test_pet_after_a_stretch_without_agents(pet_of):
+    # C alone at t = 0, then nobody for a minute (slabs with no points at all), then
+    # the crossing of test_pet_of_a_crossing, 60 s later
+    crossing = crossing_agents().to_pydict()
+    agents = pa.table({
+        "time": [0.0] + [t + 60.0 for t in crossing["time"]],
+        "agent_id": ["C"] + crossing["agent_id"],
+        "x": [500.0] + crossing["x"],
+        "y": [500.0] + crossing["y"],
+        "width": [1.8] + crossing["width"],
+    })  # fmt: skip
+    vocab = np.array(["A", "B", "C"])
+    pairs = pairs_for([(60.0, 66.0)])
+    enc = find_encounters(pairs, vocab, 0.1, EncounterParams())
+    assert len(enc) == 1
+    assert pet_of(agents, vocab, enc, EncounterParams()) == pytest.approx([1.3])
+
+
+@PETS
 def test_pet_is_nan_when_paths_never_touch_and_zero_for_a_collision(pet_of):
     agents = crossing_agents()
     table = agents.to_pydict()
