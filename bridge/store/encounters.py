@@ -163,15 +163,10 @@ class AgentPoints:
         cls, agents: pa.Table, vocabulary: np.ndarray, fields: tuple[str, ...]
     ) -> AgentPoints:
         """The ``fields`` of an agents table (the others None)."""
-
-        def column(field: str) -> np.ndarray | None:
-            if field not in fields:
-                return None
-            if field == "code":
-                return _codes(agents.column("agent_id"), vocabulary).astype(np.int32)
-            return _floats(agents, field)
-
-        return cls(*(column(field) for field in _POINT_FIELDS))
+        return cls(*(
+            _point_column(agents, field, vocabulary) if field in fields else None
+            for field in _POINT_FIELDS
+        ))  # fmt: skip
 
     @classmethod
     def read(cls, root: Path, scenario: str, run_id: str, vocabulary: np.ndarray) -> AgentPoints:
@@ -180,16 +175,14 @@ class AgentPoints:
         memory peak otherwise)."""
 
         def column(field: str) -> np.ndarray:
-            name = "agent_id" if field == "code" else field
-            values = _read(root, "agents", scenario, run_id, [name])
+            values = _read(root, "agents", scenario, run_id, [_STORED[field]])
             if values.num_rows == 0:
                 return np.empty(0, np.int32 if field == "code" else np.float64)
-            if field == "code":
-                out = _codes(values.column(name), vocabulary).astype(np.int32)
-            else:
-                out = _floats(values, name).copy()  # not a view of Arrow's buffers
+            out = _point_column(values, field, vocabulary)
+            if out.base is not None:  # a view of Arrow's buffers, which are given back now
+                out = out.copy()
             del values
-            pa.default_memory_pool().release_unused()  # the column's read buffers
+            pa.default_memory_pool().release_unused()
             return out
 
         return cls(*(column(field) for field in _POINT_FIELDS))
@@ -204,6 +197,13 @@ class AgentPoints:
 
 
 _POINT_FIELDS = ("time", "code", "x", "y", "width", "heading")
+_STORED = {field: "agent_id" if field == "code" else field for field in _POINT_FIELDS}
+
+
+def _point_column(agents: pa.Table, field: str, vocabulary: np.ndarray) -> np.ndarray:
+    if field == "code":
+        return _codes(agents.column("agent_id"), vocabulary).astype(np.int32)
+    return _floats(agents, field)
 
 
 def _points(agents: pa.Table | AgentPoints, vocabulary: np.ndarray, *fields: str) -> AgentPoints:

@@ -29,6 +29,7 @@ import sys
 from collections.abc import Callable
 
 _waiting: list[_AfterImport] = []  # the hooks not yet used
+_deferred = False  # defer_pandas has done its work (or set it waiting)
 
 
 class _RefuseImport(importlib.abc.MetaPathFinder):
@@ -119,17 +120,15 @@ def _initialise_pyarrow() -> None:
 def defer_pandas() -> bool:
     """Initialise pyarrow without pandas now, or once pyarrow is imported (see the
     module docstring); False where pandas is loaded already or it was done before."""
-    if "pandas" in sys.modules or _done:
+    global _deferred
+    if "pandas" in sys.modules or _deferred:
         return False
-    _done.append(True)
+    _deferred = True
     if "pyarrow" in sys.modules:
         _initialise_pyarrow()
     else:
         _hook("pyarrow", _initialise_pyarrow)
     return True
-
-
-_done: list[bool] = []
 
 
 __all__ = ["defer_pandas"]

@@ -183,7 +183,6 @@ class PartWriter:
         if self.on_group is not None:
             self.on_group(chunks)
         table = build_table(chunks, self.schema, dictionaries, consume=True)
-        del chunks
         if table.num_rows == 0:
             return
         if self._writer is None:
