@@ -1,11 +1,13 @@
 """Encounters: per pair of agents, the stretch of time they interact, with PET.
 
 Encounters are grouped while the run steps (``EncounterTracker``, fed by the
-Parquet sink with the step's coded pairs: a few sorted-array operations per
-step, no read-back of the pairs table). Post-encroachment time is a property
-of an encounter, not of a step, so it is computed once the run's agents are
-on disk (``post_encroachment_times``, one compiled pass over a grid of the
-trajectories). Both go into their own table::
+Parquet sink with each row group's coded pairs: one sort and one compiled merge
+per group, no read-back of the pairs table). Post-encroachment time is a
+property of an encounter, not of a step, but it only depends on positions a
+bounded time apart, so the tracker computes it as the run goes too, in time
+slabs of the agents' positions once they can no longer change (one compiled
+pass over a grid of the points, ``post_encroachment_times`` on a stored
+table). The end of a run writes both into their own table::
 
     ROOT/encounters/scenario=S/run=R/part-00000.parquet
 
@@ -19,10 +21,10 @@ and RSS margins, maximum field and DRAC), and ``conflict_type``.
 angle between the two agents' headings at the encounter's most critical step
 (the first step of its minimum 2-D TTC; where that is never finite, of its
 minimum distance) classifies it as ``rear-end`` (below 30 deg), ``crossing``
-(above 85 deg) or ``lane-change`` (in between). Both groupers only find the
-critical time; the headings come from the stored agents table
-(``conflict_types``), which PET reads anyway, so the pairs table and its
-per-step chunks carry no headings.
+(above 85 deg) or ``lane-change`` (in between). On the run's path the tracker
+keeps the angle of the pair's rows at that step (the sink hands it the step's
+headings); on a stored table ``conflict_types`` reads the headings of the agents
+table at the critical time.
 
 ``pet`` [s] is measured on the sampled trajectories: the smallest time
 difference |t_a - t_b| between a position of agent a and a position of agent
@@ -168,25 +170,6 @@ class AgentPoints:
             for field in _POINT_FIELDS
         ))  # fmt: skip
 
-    @classmethod
-    def read(cls, root: Path, scenario: str, run_id: str, vocabulary: np.ndarray) -> AgentPoints:
-        """A stored run's points, read one column at a time: Arrow holds one column of
-        the run's agents at once, never the whole table (the end of a long run is its
-        memory peak otherwise)."""
-
-        def column(field: str) -> np.ndarray:
-            values = _read(root, "agents", scenario, run_id, [_STORED[field]])
-            if values.num_rows == 0:
-                return np.empty(0, np.int32 if field == "code" else np.float64)
-            out = _point_column(values, field, vocabulary)
-            if out.base is not None:  # a view of Arrow's buffers, which are given back now
-                out = out.copy()
-            del values
-            pa.default_memory_pool().release_unused()
-            return out
-
-        return cls(*(column(field) for field in _POINT_FIELDS))
-
     def __len__(self) -> int:
         return self.time.size
 
@@ -197,7 +180,6 @@ class AgentPoints:
 
 
 _POINT_FIELDS = ("time", "code", "x", "y", "width", "heading")
-_STORED = {field: "agent_id" if field == "code" else field for field in _POINT_FIELDS}
 
 
 def _point_column(agents: pa.Table, field: str, vocabulary: np.ndarray) -> np.ndarray:
@@ -284,9 +266,10 @@ def find_encounters(
 
 
 def conflict_angles_deg(heading_a: np.ndarray, heading_b: np.ndarray) -> np.ndarray:
-    """The angle [deg, 0..180] between two headings [rad]."""
-    diff = np.mod(np.asarray(heading_a) - np.asarray(heading_b) + np.pi, 2 * np.pi) - np.pi
-    return np.degrees(np.abs(diff))
+    """The angle [deg, 0..180] between two headings [rad]; the same bits in either order
+    (the run finds it from a pair's rows in whichever order they come)."""
+    turn = np.mod(np.abs(np.asarray(heading_a) - np.asarray(heading_b)), 2 * np.pi)
+    return np.degrees(np.minimum(turn, 2 * np.pi - turn))
 
 
 def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
@@ -481,35 +464,45 @@ def post_encroachment_times(
         if first == hi:  # no point of its own (nobody there for a while): nothing to do
             continue
         lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
-        x, y = points.x[lo:hi], points.y[lo:hi]
-        t, width = time[lo:hi], points.width[lo:hi]
-        cell = max(float(width.max()), 1e-3)
-        ny = int(np.floor((y.max() - y.min()) / cell)) + 3  # a free row on both sides
-        keys = (np.floor((x - x.min()) / cell).astype(np.int64) + 1) * ny
-        keys += np.floor((y - y.min()) / cell).astype(np.int64) + 1
-        order = np.lexsort((t, keys))
-        keys = keys[order]
-        cell_keys, cell_first = np.unique(keys, return_index=True)
-        cell_start = np.append(cell_first, keys.size).astype(np.int64)
-        del keys, cell_first
-        offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
-        ids = points.code[lo:hi][order].astype(np.int64)
-        _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
-                    ids, n_agents, enc_keys, enc_start, enc_end, pet_max,
-                    float(t_from), pet_sorted)  # fmt: skip
+        _pet_slab(time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
+                  points.width[lo:hi], float(t_from), n_agents, enc_keys, enc_start, enc_end,
+                  pet_max, pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
     return pet
+
+
+def _pet_slab(t, code, x, y, width, t_from, n_agents, enc_keys, enc_start, enc_end, pet_max,
+              pet) -> None:  # fmt: skip
+    """Lower ``pet`` (per encounter, sorted by ``enc_keys`` = a * n_agents + b) with the
+    touches whose later point lies at or after ``t_from``: the points given are those
+    from ``t_from - pet_max`` on (time-sorted), put in square cells as wide as the
+    widest agent, so touching footprints are always in neighbouring cells."""
+    cell = max(float(width.max()), 1e-3)
+    ny = int(np.floor((y.max() - y.min()) / cell)) + 3  # a free row on both sides
+    keys = (np.floor((x - x.min()) / cell).astype(np.int64) + 1) * ny
+    keys += np.floor((y - y.min()) / cell).astype(np.int64) + 1
+    order = np.lexsort((t, keys))
+    keys = keys[order]
+    cell_keys, cell_first = np.unique(keys, return_index=True)
+    cell_start = np.append(cell_first, keys.size).astype(np.int64)
+    del keys, cell_first
+    offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+    _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
+                code[order].astype(np.int64), np.int64(n_agents), enc_keys, enc_start, enc_end,
+                pet_max, t_from, pet)  # fmt: skip
 
 
 # -- grouping while the run steps ---------------------------------------------------
 
 
 @KERNELS.kernel()
-def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
+def _fold_rows(agg, arg, s_keys, order, s_vals, s_angle, js, n_min, arg_cols, time):
     """Fold the step's rows of one key (from ``js`` on) into one encounter's ``agg``
-    (minima of the first ``n_min`` columns, maxima of the rest) and ``arg`` (when each
-    tracked minimum was first seen); returns the index of the next key's first row."""
+    (minima of the first ``n_min`` columns, maxima of the rest; a column past those of
+    ``s_vals`` is left alone) and ``arg`` (when each tracked minimum was first seen,
+    then the conflict angle ``s_angle`` of the row that set it); returns the index of
+    the next key's first row."""
     key, m = s_keys[js], s_keys.shape[0]
     while js < m and s_keys[js] == key:
         row = order[js]
@@ -523,6 +516,7 @@ def _fold_rows(agg, arg, s_keys, order, s_vals, js, n_min, arg_cols, time):
                         for k in range(arg_cols.shape[0]):
                             if arg_cols[k] == c:
                                 arg[k] = time
+                                arg[arg_cols.shape[0] + k] = s_angle[row]
             elif math.isnan(cur) or v > cur:
                 agg[c] = v
         js += 1
@@ -543,17 +537,19 @@ def _copy_encounter(to, k, source, i):
 
 @KERNELS.kernel()
 def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
-                s_vals, n_min, arg_cols, time, gap):  # fmt: skip
+                s_vals, s_angle, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
     ``order[k]`` of ``s_kinds [2, m]`` and ``s_vals [columns, m]`` holding key k;
     several rows per key: both orders of a pair) into the open encounters (sorted).
-    ``o_arg[:, k]`` is the first time the minimum of column ``arg_cols[k]`` was seen.
+    ``o_arg[:, k]`` is the first time the minimum of column ``arg_cols[k]`` was seen,
+    ``o_arg[:, len(arg_cols) + k]`` the conflict angle then; ``o_agg``'s columns past
+    those of ``s_vals`` (PET) are carried, NaN for a new encounter.
 
     Returns the new open encounters (sorted) and the mask of the old ones that
     closed (not seen now and not for more than ``gap``)."""
     n, m = o_keys.shape[0], s_keys.shape[0]
-    n_cols = s_vals.shape[0]
-    n_arg = arg_cols.shape[0]
+    n_cols = o_agg.shape[1]
+    n_arg = o_arg.shape[1]
     cap = n + m
     keys = np.empty(cap, np.int64)
     times = np.empty((cap, 2))
@@ -605,7 +601,8 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
             for k in range(n_arg):
                 arg[out, k] = np.nan
         times[out, 1] = time
-        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, js, n_min, arg_cols, time)
+        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, s_angle, js, n_min, arg_cols,
+                        time)  # fmt: skip
         out += 1
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
@@ -616,10 +613,11 @@ _ENCOUNTER_ARRAYS = "int64[:], float64[:, :], int64[:], int64[:, :], float64[:, 
 
 @KERNELS.kernel(
     f"Tuple(({_ENCOUNTER_ARRAYS}, {_ENCOUNTER_ARRAYS}))({_ENCOUNTER_ARRAYS}, int64[:], "
-    "int64[:], int64[:, :], float32[:, :], int64[:], float64[:], int64, int64[:], float64)"
+    "int64[:], int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, int64[:], "
+    "float64)"
 )
 def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
-                 s_vals, bounds, times, n_min, arg_cols, gap):  # fmt: skip
+                 s_vals, s_angle, bounds, times, n_min, arg_cols, gap):  # fmt: skip
     """:func:`_track_step` for several steps in a row: step k's rows are
     ``s_keys[bounds[k]:bounds[k + 1]]`` (sorted within the step), ``order`` holding
     their rows of ``s_kinds``/``s_vals``. Returns the open encounters after the last
@@ -636,7 +634,7 @@ def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order,
         a, b = bounds[k], bounds[k + 1]
         n_keys, n_times, n_steps, n_kinds, n_agg, n_arg, closed = _track_step(
             o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys[a:b], order[a:b],
-            s_kinds, s_vals, n_min, arg_cols, times[k], gap)  # fmt: skip
+            s_kinds, s_vals, s_angle, n_min, arg_cols, times[k], gap)  # fmt: skip
         for i in range(closed.shape[0]):
             if closed[i]:
                 _copy_encounter((c_keys, c_times, c_steps, c_kinds, c_agg, c_arg), n_closed,
@@ -659,10 +657,30 @@ class EncounterTracker:
     holds the open encounters and one row per closed one, not the pairs.
     :meth:`update_steps` does the same for many steps at once (the run's Parquet
     sink hands it each row group): one sort and one compiled call instead of a
-    few dozen numpy calls per step."""
+    few dozen numpy calls per step.
+
+    The run's sink also hands it the agents' positions (:meth:`add_points`) and,
+    with each step's pairs, the agents' headings. Then PET and the conflict angle
+    are found as the run goes, so the end of a run reads nothing back:
+
+    - the conflict angle at the critical step is kept with the time of the
+      minimum that sets it (the first step of the minimum 2-D TTC, else of the
+      minimum distance), as ``conflict_types`` reads it from stored agents;
+    - PET is computed in time slabs of :data:`PET_SLAB_S` (the compiled pass of
+      ``post_encroachment_times``), each once it can no longer change: all its
+      points and their partners of the ``pet_max_s`` before are in, and the pairs
+      have been grouped up to ``pet_max_s`` past the slab, so every encounter
+      whose window holds one of its touches has begun (an encounter still open
+      then has ended less than ``gap_s`` ago, and its window holds them already).
+      Points older than the next slab's partners are dropped, so memory holds
+      about ``PET_SLAB_S + 2 * pet_max_s`` of positions, not the run.
+    """
 
     _N_MIN = len(_MIN_COLUMNS)
     _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
+    _PET = len(_AGG_NAMES)  # the aggregate column that holds PET (NaN: no touch yet)
+    # the codes of a pair in one int64 key, lower code first (the PET kernel's a * n + b)
+    _KEY_BASE = np.int64(1 << 32)
 
     def __init__(self, step_length: float, params: EncounterParams | None = None) -> None:
         self.params = params or EncounterParams()
@@ -674,9 +692,19 @@ class EncounterTracker:
         self._times = np.empty((0, 2))  # start, last time seen
         self._steps = np.empty(0, np.int64)
         self._kinds = np.empty((0, 2), np.int64)  # kind of the lower / higher code
-        self._agg = np.empty((0, len(_AGG_NAMES)))  # the min columns, then the max ones
-        self._arg = np.empty((0, len(_ARG_COLUMNS)))  # first time of each _ARG_COLUMNS minimum
+        # the min columns, then the max ones, then PET
+        self._agg = np.empty((0, len(_AGG_NAMES) + 1))
+        # first time of each _ARG_COLUMNS minimum, then the conflict angle at that time
+        self._arg = np.empty((0, 2 * len(_ARG_COLUMNS)))
         self._closed: list[tuple] = []
+        self._closed_end: list[float] = []  # the latest end time in each closed part
+        # PET as the run goes: the points (time, code, x, y, width) of each agents group
+        # not yet behind every slab to come, and how far the inputs have come
+        self._points: list[tuple[np.ndarray, ...]] = []
+        self._points_until = -np.inf  # every point up to this time is in
+        self._pairs_until = -np.inf  # the pairs are grouped up to this time
+        self._pet_from: float | None = None  # start of the next slab (None: no points yet)
+        self._live_closed = 0  # closed parts before this one end too early for any slab
 
     def update(self, time: float, ego, other, ego_kind, other_kind, measures) -> None:
         """One step: id codes and kinds of the pairs (any order, both orders allowed)
@@ -691,9 +719,10 @@ class EncounterTracker:
     def update_steps(self, chunks) -> None:
         """Several steps in order, each a dict of ``time`` and the :meth:`update`
         arguments as columns (``ego_id``, ``other_id``, ``ego_kind``, ``other_kind``
-        and the measures). A step without rows is skipped: an encounter it would have
-        closed closes at the pair's next rows or stays in the result as it is, the same
-        encounter either way."""
+        and the measures); optionally ``_heading`` (the step's agents' headings) with
+        ``_i``/``_j`` (each pair's rows in it), for the conflict angles. A step without
+        rows is skipped: an encounter it would have closed closes at the pair's next
+        rows or stays in the result as it is, the same encounter either way."""
         chunks = [c for c in chunks if len(c["time"])]
         if not chunks:
             return
@@ -718,23 +747,126 @@ class EncounterTracker:
         ego_kind, other_kind = column("ego_kind", np.int64), column("other_kind", np.int64)
         kinds = np.stack([np.where(lower, ego_kind, other_kind),
                           np.where(lower, other_kind, ego_kind)])  # fmt: skip
-        out = _track_steps(*self._state(), key[order], order, kinds, vals, bounds, times,
+        if all("_heading" in c for c in chunks):
+            angle = conflict_angles_deg(
+                np.concatenate([c["_heading"][c["_i"]] for c in chunks]),
+                np.concatenate([c["_heading"][c["_j"]] for c in chunks]),
+            )
+        else:
+            angle = np.full(len(ego), np.nan)
+        out = _track_steps(*self._state(), key[order], order, kinds, vals, angle, bounds, times,
                            self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
         if out[6].shape[0]:
             self._closed.append(out[6:])
+            self._closed_end.append(float(out[7][:, 1].max()))
         self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = out[:6]
+        self._pairs_until = float(times[-1])
+        self._pet_ready_slabs()
 
     def _state(self):
         return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg
+
+    # -- PET as the run goes ----------------------------------------------------------
+
+    def add_points(self, chunks) -> None:
+        """Several steps of agents in order, each a dict of ``time``, ``agent_id``
+        (codes), ``x``, ``y`` and ``width`` columns (an agents row group's chunks)."""
+        chunks = [c for c in chunks if len(c["time"])]
+        if not chunks:
+            return
+
+        def column(name, dtype=np.float64):
+            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
+
+        block = (column("time"), column("agent_id", np.int32), column("x"), column("y"),
+                 column("width"))  # fmt: skip
+        self._points.append(block)
+        self._points_until = float(block[0][-1])
+        if self._pet_from is None:
+            self._pet_from = float(block[0][0])
+        self._pet_ready_slabs()
+
+    def _pet_ready_slabs(self) -> None:
+        pet_max = self.params.pet_max_s
+        while self._pet_from is not None:
+            t_to = self._pet_from + PET_SLAB_S
+            if self._points_until < t_to or self._pairs_until < t_to + pet_max:
+                return
+            self._pet_slab(self._pet_from, t_to)
+            self._pet_from = t_to
+
+    @property
+    def pet_until(self) -> float:
+        """PET is final for every touch before this time (-inf: none yet)."""
+        return -np.inf if self._pet_from is None else self._pet_from
+
+    def finish_pet(self) -> None:
+        """The slabs left once every step is in (the end of the run)."""
+        while self._pet_from is not None and self._pet_from <= self._points_until:
+            self._pet_slab(self._pet_from, self._pet_from + PET_SLAB_S)
+            self._pet_from += PET_SLAB_S
+        self._points = []
+
+    def _pet_slab(self, t_from: float, t_to: float) -> None:
+        """PET of the touches whose later point lies in [t_from, t_to), into the
+        encounters (open and closed) whose window can hold them."""
+        pet_max = self.params.pet_max_s
+        partners_from = t_from - pet_max - 1e-9
+        while self._points and self._points[0][0][-1] < partners_from:
+            self._points.pop(0)  # behind this slab's partners, so behind every later slab's
+        pieces = []
+        for block in self._points:
+            time = block[0]
+            lo, hi = np.searchsorted(time, partners_from), np.searchsorted(time, t_to)
+            if hi > lo:
+                pieces.append(tuple(c[lo:hi] for c in block))
+        if not pieces:
+            return
+        t, code, x, y, width = (np.concatenate(c) for c in zip(*pieces, strict=True))
+        del pieces
+        if t[-1] < t_from:  # no point of its own
+            return
+        # the encounters a touch of this slab can belong to: ended at most 2 pet_max
+        # before it (a touch's earlier point is at most pet_max before the slab)
+        ended_from = t_from - 2 * pet_max
+        while (self._live_closed < len(self._closed)
+               and self._closed_end[self._live_closed] < ended_from):  # fmt: skip
+            self._live_closed += 1
+        parts = [(part[0], part[1], part[4]) for part in self._closed[self._live_closed :]]
+        parts.append((self._keys, self._times, self._agg))
+        chosen = [np.flatnonzero(times[:, 1] >= ended_from) for _, times, _ in parts]
+        keys, starts, ends = (
+            np.concatenate([column[rows] for column, rows in zip(columns, chosen, strict=True)])
+            for columns in ([k for k, _, _ in parts], [tm[:, 0] for _, tm, _ in parts],
+                            [tm[:, 1] for _, tm, _ in parts])
+        )  # fmt: skip
+        if keys.size == 0:
+            return
+        order = np.argsort(keys, kind="stable")
+        pet = np.full(keys.size, np.inf)
+        _pet_slab(t, code, x, y, width, float(t_from), self._KEY_BASE, keys[order],
+                  starts[order], ends[order], float(pet_max), pet)  # fmt: skip
+        found = np.full(keys.size, np.inf)
+        found[order] = pet
+        offset = 0
+        for (_, _, agg), rows in zip(parts, chosen, strict=True):
+            mine = found[offset : offset + rows.size]
+            offset += rows.size
+            hit = np.isfinite(mine)
+            if hit.any():
+                at = rows[hit]
+                agg[at, self._PET] = np.fmin(agg[at, self._PET], mine[hit])
 
     def result(self, vocabulary: np.ndarray, *, release: bool = False) -> dict[str, np.ndarray]:
         """All encounters, the columns ``find_encounters`` returns, ``vocabulary``
         holding the id of every code: ``agent_a`` < ``agent_b`` as strings, encounter
         ids in the order of (agent_a, agent_b, start_time); ``_a``/``_b`` are the
         codes. The ids and kinds are object arrays of the vocabulary's strings (not
-        copies of them), the measures float32 as stored. With ``release`` the tracker
-        gives up its encounters as it builds the result (the run's path, once at its
-        end: a dense city holds hundreds of thousands)."""
+        copies of them), the measures float32 as stored. ``pet`` (NaN where none, or
+        where no points were given) and ``_critical_angle`` (NaN without headings)
+        are what was found as the run went (call :meth:`finish_pet` first). With
+        ``release`` the tracker gives up its encounters as it builds the result (the
+        run's path, once at its end: a dense city holds hundreds of thousands)."""
         parts = [*self._closed, self._state()]
         if release:
             self._clear()
@@ -752,7 +884,10 @@ class EncounterTracker:
         kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
         del lo, hi, swap, kinds
         min_ttc_2d = agg[:, _MIN_COLUMNS.index("ttc_2d")]
-        critical = np.where(np.isfinite(min_ttc_2d), arg[:, 0], arg[:, 1])
+        finite = np.isfinite(min_ttc_2d)
+        n_arg = len(_ARG_COLUMNS)
+        critical = np.where(finite, arg[:, 0], arg[:, 1])
+        angle = np.where(finite, arg[:, n_arg], arg[:, n_arg + 1])
         del arg
         order = np.lexsort((times[:, 0], rank[b], rank[a]))
         a, b = a[order], b[order]
@@ -769,9 +904,11 @@ class EncounterTracker:
             "steps": steps[order].astype(np.int32),
             # float64 extremes of float32 measures: exact in float32, as stored
             **{_AGG_NAMES[c]: agg[order, k].astype(np.float32) for k, c in enumerate(extremes)},
+            "pet": agg[order, self._PET],
             "_a": a,
             "_b": b,
             "_critical_time": critical[order],
+            "_critical_angle": angle[order],
         }
 
 
@@ -807,14 +944,12 @@ _AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width", "heading"]
 def write_tracked_encounters(
     root: str | Path, scenario: str, run_id: str, tracker: EncounterTracker, vocabulary
 ) -> int:
-    """The run-time path: the tracker's encounters, PET from the stored agents."""
-    root = Path(root)
-    vocabulary = np.asarray(vocabulary, dtype=object)
-    encounters = tracker.result(vocabulary, release=True)
-    agents = AgentPoints.read(root, scenario, run_id, vocabulary)
-    encounters["pet"] = post_encroachment_times(agents, vocabulary, encounters, tracker.params)
-    encounters["conflict_type"] = conflict_types(agents, vocabulary, encounters)
-    return _write_table(root, scenario, run_id, encounters)
+    """The run-time path: the tracker's encounters, with the PET and conflict angles it
+    found as the run went (nothing is read back)."""
+    tracker.finish_pet()
+    encounters = tracker.result(np.asarray(vocabulary, dtype=object), release=True)
+    encounters["conflict_type"] = classify_conflict_angles(encounters["_critical_angle"])
+    return _write_table(Path(root), scenario, run_id, encounters)
 
 
 def write_encounters(

@@ -241,8 +241,8 @@ class ParquetSink:
         """``after_group``: called on the writer's thread after each row group."""
         self.root = Path(root)
         self.scenario, self.run_id = scenario, run_id
-        # The encounters are grouped as the pairs go by (no read-back of pairs/), on
-        # the writer's thread, from the same per-step chunks the pairs table gets.
+        # The encounters are grouped, and their PET found, as the pairs and agents go by
+        # (no read-back), on the writer's thread, from the chunks the tables get.
         self.encounters = EncounterTracker(step_length)
         measure_columns = list(COLUMNS)
         schemas = {
@@ -276,7 +276,10 @@ class ParquetSink:
                 schema,
                 dictionaries=coded[table],
                 executor=self._executor,
-                on_group=self._track if table == "pairs" else None,
+                on_group={
+                    "pairs": self.encounters.update_steps,
+                    "agents": self.encounters.add_points,
+                }.get(table),
                 after_group=after_group,
                 flush_steps=flush_steps,
             )
@@ -287,15 +290,18 @@ class ParquetSink:
     def write(self, state: StepState, scores: PairScores) -> None:
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
         self.writers["agents"].append(agents)
-        self.writers["pairs"].append(coded_pairs_columns(scores, id_codes))
+        pairs = coded_pairs_columns(scores, id_codes)
+        # for the encounters' conflict angles (not columns of the table): the step's
+        # headings and each pair's rows in them, gathered on the writer's thread
+        pairs["_heading"] = scores.frame.heading
+        pairs["_i"], pairs["_j"] = scores.pairs.i, scores.pairs.j
+        self.writers["pairs"].append(pairs)
         if state.collisions:
             self.writers["collisions"].append(collisions_columns(state.collisions))
 
-    def _track(self, chunks: list[dict[str, np.ndarray]]) -> None:
-        self.encounters.update_steps(chunks)
-
     def write_encounters(self) -> int:
-        """After ``close``: the run's encounters table (PET from the agents on disk)."""
+        """After ``close``: the run's encounters table (PET and the conflict types found
+        as the run went)."""
         return write_tracked_encounters(
             self.root, self.scenario, self.run_id, self.encounters, self._ids.words()
         )

@@ -239,3 +239,110 @@ def test_ssam_conflict_angles():
     assert angles == pytest.approx([20.0, 180.0, 90.0, 0.0])
     types = classify_conflict_angles(np.array([29.9, 30.0, 85.0, 85.1, 180.0, np.nan])).tolist()
     assert types == ["rear-end", "lane-change", "lane-change", "crossing", "crossing", None]
+    # the same bits in either order: a run finds the angle from whichever row comes first
+    a, b = np.random.default_rng(5).uniform(-np.pi, np.pi, (2, 1000))
+    assert np.array_equal(conflict_angles_deg(a, b), conflict_angles_deg(b, a))
+
+
+def streamed_scene():
+    """Six road users every 0.1 s for 20 s: A east along y = 0; C following it 2 s
+    behind; B north across A's path 2.4 s after it; D west, 2 m beside them, from
+    t = 4 s; E a pedestrian crossing diagonally; F parked off the road until it
+    drives A's path 0.8 s behind A from t = 5.1 s. Pairs are scored (both orders)
+    within 25 m, but A and B only from 8 s to 9 s (after both crossed: the encounter
+    begins after the touch that gives its PET) and A and F only from 1 s to 1.5 s
+    (F's touches come more than pet_max after that encounter ended)."""
+    t = np.round(np.arange(0, 201) * 0.1, 10)
+    f_drives = t >= 5.1
+    paths = {  # x, y, heading, width, from
+        "A": (10 * t - 50, 0 * t, 0.0, 1.8, 0.0),
+        "C": (10 * t - 70, 0 * t + 0.4, 0.0, 2.0, 0.0),
+        "B": (0 * t, 8 * t - 60, np.pi / 2, 1.8, 0.0),
+        "D": (-9 * t + 80, 0 * t - 2.0, np.pi, 2.5, 4.0),
+        "E": (1.4 * t - 12, 1.4 * t - 12, np.pi / 4, 0.7, 0.0),
+        "F": (np.where(f_drives, 10 * (t - 0.8) - 50, 0.0), np.where(f_drives, 0.0, 100.0),
+              0.0, 1.8, 0.0),
+    }  # fmt: skip
+    only = {("A", "B"): (8.0, 9.0), ("A", "F"): (1.0, 1.5)}
+    agents = {"time": [], "agent_id": [], "x": [], "y": [], "width": [], "heading": []}
+    steps = []
+    for k, now in enumerate(t):
+        here = [(a, p[0][k], p[1][k], p[2], p[3]) for a, p in paths.items() if now >= p[4]]
+        for a, x, y, h, w in here:
+            for name, value in zip(agents, (now, a, x, y, w, h), strict=True):
+                agents[name].append(value)
+        steps.append((k, now, here))
+    pairs = []
+    for k, now, here in steps:
+        for ego, x1, y1, *_ in here:
+            for other, x2, y2, *_ in here:
+                d = float(np.hypot(x1 - x2, y1 - y2))
+                window = only.get((min(ego, other), max(ego, other)))
+                scored = d <= 25.0 and "F" not in (ego, other) if window is None else (
+                    window[0] - 1e-9 <= now <= window[1] + 1e-9)  # fmt: skip
+                if ego != other and scored:
+                    pairs.append(dict(
+                        step=k, time=now, ego_id=ego, other_id=other, ego_kind="car",
+                        other_kind="car", distance=d, ttc=np.nan,
+                        ttc_2d=d / 10 if abs(y1 - y2) < 3 else np.inf, field=100 / d,
+                        drac=np.nan, rss_lon_margin=d - 5, rss_lat_margin=abs(y1 - y2) - 1,
+                    ))  # fmt: skip
+    return pa.table(agents), pa.Table.from_pylist(pairs)
+
+
+def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch):
+    """The tracker fed as a run's sink feeds it (pairs with headings, agents' points, in
+    row groups of a few steps) finds the PET and conflict types that the reference
+    path computes from the stored tables afterwards, and most of it before the end."""
+    monkeypatch.setattr(encounters_module, "PET_SLAB_S", 0.5)
+    params = EncounterParams(gap_s=1.0, pet_max_s=3.0)
+    agents, pairs = streamed_scene()
+    vocab = np.array(["F", "E", "D", "C", "B", "A"], dtype=object)  # codes unlike string order
+    codes = {word: n for n, word in enumerate(vocab)}
+
+    words = np.sort(vocab)  # the reference's codes follow string order
+    expected = find_encounters(pairs, words, 0.1, params)
+    expected["pet"] = post_encroachment_times_reference(agents, words, expected, params)
+    expected["conflict_type"] = conflict_types(agents, words, expected)
+    assert expected["pet"].notna().sum() >= 4
+    pet_of = {(r.agent_a, r.agent_b): r.pet for r in expected.itertuples()}
+    assert pet_of["A", "B"] == pytest.approx(2.3) and pet_of["A", "F"] == pytest.approx(0.7)
+    assert set(expected["conflict_type"]) == set(encounters_module.CONFLICT_TYPES)
+
+    tracker = EncounterTracker(0.1, params)
+    a, p = agents.to_pandas(), pairs.to_pandas()
+    group_steps, final_before_end = 3, []
+    for lo in range(0, 201, group_steps):
+        agent_chunks, pair_chunks = [], []
+        for k in range(lo, min(lo + group_steps, 201)):
+            now = round(k * 0.1, 10)
+            here = a[a.time == now].reset_index(drop=True)
+            rows = p[p.step == k]
+            row_of = {agent: n for n, agent in enumerate(here.agent_id)}
+            agent_chunks.append({
+                "time": here.time.to_numpy(), "agent_id": here.agent_id.map(codes).to_numpy(),
+                "x": here.x.to_numpy(), "y": here.y.to_numpy(), "width": here.width.to_numpy(),
+            })  # fmt: skip
+            pair_chunks.append({
+                "time": rows.time.to_numpy(), "ego_id": rows.ego_id.map(codes).to_numpy(),
+                "other_id": rows.other_id.map(codes).to_numpy(),
+                "ego_kind": np.zeros(len(rows), np.int32),
+                "other_kind": np.zeros(len(rows), np.int32),
+                **{c: rows[c].to_numpy(np.float32) for c in MEASURES},
+                "_heading": here.heading.to_numpy(),
+                "_i": rows.ego_id.map(row_of).to_numpy(np.int32),
+                "_j": rows.other_id.map(row_of).to_numpy(np.int32),
+            })  # fmt: skip
+        tracker.add_points(agent_chunks)  # the sink writes a step's agents before its pairs
+        tracker.update_steps(pair_chunks)
+        final_before_end.append(tracker.pet_until)
+    assert final_before_end[-1] >= 15.0  # the slabs were computed as the run went
+    tracker.finish_pet()
+    got = pd.DataFrame(tracker.result(vocab, release=True))
+    got["conflict_type"] = encounters_module.classify_conflict_angles(got["_critical_angle"])
+    keys = ["agent_a", "agent_b", "start_time"]
+    got = got.sort_values(keys).reset_index(drop=True)
+    expected = expected.sort_values(keys).reset_index(drop=True)
+    assert got[keys].values.tolist() == expected[keys].values.tolist()
+    np.testing.assert_array_equal(got["pet"].to_numpy(), expected["pet"].to_numpy())
+    assert got["conflict_type"].tolist() == expected["conflict_type"].tolist()
