@@ -660,7 +660,7 @@ class EncounterTracker:
     few dozen numpy calls per step.
 
     The run's sink also hands it the agents' positions (:meth:`add_points`) and,
-    with each step's pairs, the agents' headings. Then PET and the conflict angle
+    with each step's pairs, their conflict angles. Then PET and the conflict angle
     are found as the run goes, so the end of a run reads nothing back:
 
     - the conflict angle at the critical step is kept with the time of the
@@ -719,8 +719,8 @@ class EncounterTracker:
     def update_steps(self, chunks) -> None:
         """Several steps in order, each a dict of ``time`` and the :meth:`update`
         arguments as columns (``ego_id``, ``other_id``, ``ego_kind``, ``other_kind``
-        and the measures); optionally ``_heading`` (the step's agents' headings) with
-        ``_i``/``_j`` (each pair's rows in it), for the conflict angles. A step without
+        and the measures); optionally ``_angle``, each row's conflict angle
+        (:func:`conflict_angles_deg` of its two headings). A step without
         rows is skipped: an encounter it would have closed closes at the pair's next
         rows or stays in the result as it is, the same encounter either way."""
         chunks = [c for c in chunks if len(c["time"])]
@@ -747,11 +747,8 @@ class EncounterTracker:
         ego_kind, other_kind = column("ego_kind", np.int64), column("other_kind", np.int64)
         kinds = np.stack([np.where(lower, ego_kind, other_kind),
                           np.where(lower, other_kind, ego_kind)])  # fmt: skip
-        if all("_heading" in c for c in chunks):
-            angle = conflict_angles_deg(
-                np.concatenate([c["_heading"][c["_i"]] for c in chunks]),
-                np.concatenate([c["_heading"][c["_j"]] for c in chunks]),
-            )
+        if all("_angle" in c for c in chunks):
+            angle = column("_angle", np.float64)
         else:
             angle = np.full(len(ego), np.nan)
         out = _track_steps(*self._state(), key[order], order, kinds, vals, angle, bounds, times,

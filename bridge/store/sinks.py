@@ -27,7 +27,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bridge.store.encounters import EncounterTracker, write_tracked_encounters
+from bridge.store.encounters import (
+    EncounterTracker,
+    conflict_angles_deg,
+    write_tracked_encounters,
+)
 from bridge.store.layout import (
     DEFAULT_FLUSH_STEPS,
     partition_dir,
@@ -291,10 +295,9 @@ class ParquetSink:
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
         self.writers["agents"].append(agents)
         pairs = coded_pairs_columns(scores, id_codes)
-        # for the encounters' conflict angles (not columns of the table): the step's
-        # headings and each pair's rows in them, gathered on the writer's thread
-        pairs["_heading"] = scores.frame.heading
-        pairs["_i"], pairs["_j"] = scores.pairs.i, scores.pairs.j
+        # for the encounters' conflict types (not a column of the table)
+        heading = scores.frame.heading
+        pairs["_angle"] = conflict_angles_deg(heading[scores.pairs.i], heading[scores.pairs.j])
         self.writers["pairs"].append(pairs)
         if state.collisions:
             self.writers["collisions"].append(collisions_columns(state.collisions))

@@ -291,9 +291,10 @@ def streamed_scene():
 
 
 def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch):
-    """The tracker fed as a run's sink feeds it (pairs with headings, agents' points, in
-    row groups of a few steps) finds the PET and conflict types that the reference
-    path computes from the stored tables afterwards, and most of it before the end."""
+    """The tracker fed as a run's sink feeds it (pairs with their conflict angles, the
+    agents' points, in row groups of a few steps) finds the PET and conflict types that
+    the reference path computes from the stored tables afterwards, and most of it
+    before the end."""
     monkeypatch.setattr(encounters_module, "PET_SLAB_S", 0.5)
     params = EncounterParams(gap_s=1.0, pet_max_s=3.0)
     agents, pairs = streamed_scene()
@@ -329,9 +330,10 @@ def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch):
                 "ego_kind": np.zeros(len(rows), np.int32),
                 "other_kind": np.zeros(len(rows), np.int32),
                 **{c: rows[c].to_numpy(np.float32) for c in MEASURES},
-                "_heading": here.heading.to_numpy(),
-                "_i": rows.ego_id.map(row_of).to_numpy(np.int32),
-                "_j": rows.other_id.map(row_of).to_numpy(np.int32),
+                "_angle": conflict_angles_deg(
+                    here.heading.to_numpy()[rows.ego_id.map(row_of).to_numpy()],
+                    here.heading.to_numpy()[rows.other_id.map(row_of).to_numpy()],
+                ),
             })  # fmt: skip
         tracker.add_points(agent_chunks)  # the sink writes a step's agents before its pairs
         tracker.update_steps(pair_chunks)
