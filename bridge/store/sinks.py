@@ -72,9 +72,15 @@ class BackgroundWriter:
     after which the stepping thread blocks (back-pressure: nothing is dropped).
     The first error is raised again in the stepping thread at the next submit
     or at ``drain``.
+
+    One task waiting is enough: the writer finishes a row group before the next one
+    fills (every 100-200 steps at the default scenes, every step of a 5,000-vehicle
+    city, whose SUMO step is far longer than the write), and each group waiting
+    holds its buffers: two of them raised the default city's peak by 8-12 MiB
+    (docs/performance.md, "Encounters found as the run goes").
     """
 
-    def __init__(self, max_pending: int = 2) -> None:
+    def __init__(self, max_pending: int = 1) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
