@@ -237,9 +237,9 @@ def _print_profile(console, summaries) -> None:
             label = f"{name} (2nd thread)" if name in s.background_phases else name
             table.add_row(label, f"{1000 * seconds / steps:.2f}", f"{share:.1%}")
         table.caption = (
-            f"after the last step (closing the files, encounters and PET): {finish:.2f} s; "
-            "engine includes loading the compiled kernels, once per process (~0.4 s)"
-            + f"; {s.background_steps} of {s.steps} steps finished on the 2nd thread"
+            f"after the last step (the last row groups, PET's last slabs, the encounters "
+            f"table): {finish:.2f} s\n"
+            + f"{s.background_steps} of {s.steps} steps finished on the 2nd thread"
             + (", overlapping SUMO's steps" if s.background_phases else "")
         )
         console.print(table)

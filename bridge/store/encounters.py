@@ -464,33 +464,40 @@ def post_encroachment_times(
         if first == hi:  # no point of its own (nobody there for a while): nothing to do
             continue
         lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
-        _pet_slab(time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
-                  points.width[lo:hi], float(t_from), n_agents, enc_keys, enc_start, enc_end,
-                  pet_max, pet_sorted)  # fmt: skip
+        slab = [time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
+                points.width[lo:hi]]  # fmt: skip
+        _pet_slab(slab, float(t_from), n_agents, enc_keys, enc_start, enc_end, pet_max,
+                  pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
     return pet
 
 
-def _pet_slab(t, code, x, y, width, t_from, n_agents, enc_keys, enc_start, enc_end, pet_max,
+def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, enc_end, pet_max,
               pet) -> None:  # fmt: skip
     """Lower ``pet`` (per encounter, sorted by ``enc_keys`` = a * n_agents + b) with the
-    touches whose later point lies at or after ``t_from``: the points given are those
-    from ``t_from - pet_max`` on (time-sorted), put in square cells as wide as the
+    touches whose later point lies at or after ``t_from``. ``points`` (time, code, x, y,
+    width; emptied here, so that each column's sorted copy replaces it) are those from
+    ``t_from - pet_max`` on, time-sorted; they go into square cells as wide as the
     widest agent, so touching footprints are always in neighbouring cells."""
+    t, code, x, y, width = points
+    points.clear()
     cell = max(float(width.max()), 1e-3)
     ny = int(np.floor((y.max() - y.min()) / cell)) + 3  # a free row on both sides
     keys = (np.floor((x - x.min()) / cell).astype(np.int64) + 1) * ny
     keys += np.floor((y - y.min()) / cell).astype(np.int64) + 1
     order = np.lexsort((t, keys))
     keys = keys[order]
-    cell_keys, cell_first = np.unique(keys, return_index=True)
+    cell_first = np.flatnonzero(np.diff(keys, prepend=keys[0] - 1))
+    cell_keys = keys[cell_first]
     cell_start = np.append(cell_first, keys.size).astype(np.int64)
     del keys, cell_first
+    t, x, y, width = t[order], x[order], y[order], width[order]
+    code = code[order].astype(np.int64)
+    del order
     offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
-    _pet_kernel(cell_keys, cell_start, offsets, t[order], x[order], y[order], width[order],
-                code[order].astype(np.int64), np.int64(n_agents), enc_keys, enc_start, enc_end,
-                pet_max, t_from, pet)  # fmt: skip
+    _pet_kernel(cell_keys, cell_start, offsets, t, x, y, width, code, np.int64(n_agents),
+                enc_keys, enc_start, enc_end, pet_max, t_from, pet)  # fmt: skip
 
 
 # -- grouping while the run steps ---------------------------------------------------
@@ -601,8 +608,8 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
             for k in range(n_arg):
                 arg[out, k] = np.nan
         times[out, 1] = time
-        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, s_angle, js, n_min, arg_cols,
-                        time)  # fmt: skip
+        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, s_angle, js, n_min,
+                        arg_cols, time)  # fmt: skip
         out += 1
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
 
@@ -613,8 +620,8 @@ _ENCOUNTER_ARRAYS = "int64[:], float64[:, :], int64[:], int64[:, :], float64[:, 
 
 @KERNELS.kernel(
     f"Tuple(({_ENCOUNTER_ARRAYS}, {_ENCOUNTER_ARRAYS}))({_ENCOUNTER_ARRAYS}, int64[:], "
-    "int64[:], int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, int64[:], "
-    "float64)"
+    "int64[:], int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, "
+    "int64[:], float64)"
 )
 def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
                  s_vals, s_angle, bounds, times, n_min, arg_cols, gap):  # fmt: skip
@@ -645,6 +652,46 @@ def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order,
     return (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, c_keys[:n_closed],
             c_times[:n_closed], c_steps[:n_closed], c_kinds[:n_closed], c_agg[:n_closed],
             c_arg[:n_closed])  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _PointBlock:
+    """An agents row group's points as PET reads them, compactly (a 5,000-vehicle city
+    holds ~30 s of them): the time once per step, each width as a code into the
+    group's few distinct widths; id codes and positions as they are."""
+
+    step_time: np.ndarray  # [steps]
+    step_end: np.ndarray  # [steps] the row after each step's last
+    code: np.ndarray  # int32 [rows]
+    x: np.ndarray
+    y: np.ndarray
+    width_code: np.ndarray  # [rows] into width_values
+    width_values: np.ndarray
+
+    @classmethod
+    def of_chunks(cls, chunks) -> _PointBlock:
+        def column(name, dtype=np.float64):
+            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
+
+        widths, width_code = np.unique(column("width"), return_inverse=True)
+        return cls(
+            step_time=np.array([float(c["time"][0]) for c in chunks]),
+            step_end=np.cumsum([len(c["time"]) for c in chunks]),
+            code=column("agent_id", np.int32),
+            x=column("x"),
+            y=column("y"),
+            width_code=width_code.astype(np.min_scalar_type(max(widths.size - 1, 0))),
+            width_values=widths,
+        )
+
+    def between(self, t_from: float, t_to: float) -> tuple[np.ndarray, ...]:
+        """time, code, x, y and width of the points with t_from <= time < t_to."""
+        first, last = np.searchsorted(self.step_time, (t_from, t_to))
+        lo = int(self.step_end[first - 1]) if first else 0
+        hi = int(self.step_end[last - 1]) if last else 0
+        counts = np.diff(self.step_end[first:last], prepend=lo)
+        return (np.repeat(self.step_time[first:last], counts), self.code[lo:hi], self.x[lo:hi],
+                self.y[lo:hi], self.width_values[self.width_code[lo:hi]])  # fmt: skip
 
 
 class EncounterTracker:
@@ -694,13 +741,13 @@ class EncounterTracker:
         self._kinds = np.empty((0, 2), np.int64)  # kind of the lower / higher code
         # the min columns, then the max ones, then PET
         self._agg = np.empty((0, len(_AGG_NAMES) + 1))
-        # first time of each _ARG_COLUMNS minimum, then the conflict angle at that time
+        # first time of each _ARG_COLUMNS minimum, then the conflict angle at each time
         self._arg = np.empty((0, 2 * len(_ARG_COLUMNS)))
         self._closed: list[tuple] = []
         self._closed_end: list[float] = []  # the latest end time in each closed part
-        # PET as the run goes: the points (time, code, x, y, width) of each agents group
-        # not yet behind every slab to come, and how far the inputs have come
-        self._points: list[tuple[np.ndarray, ...]] = []
+        # PET as the run goes: the points of each agents group not yet behind every slab
+        # to come (_PointBlock), and how far the inputs have come
+        self._points: list[_PointBlock] = []
         self._points_until = -np.inf  # every point up to this time is in
         self._pairs_until = -np.inf  # the pairs are grouped up to this time
         self._pet_from: float | None = None  # start of the next slab (None: no points yet)
@@ -751,8 +798,8 @@ class EncounterTracker:
             angle = column("_angle", np.float64)
         else:
             angle = np.full(len(ego), np.nan)
-        out = _track_steps(*self._state(), key[order], order, kinds, vals, angle, bounds, times,
-                           self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
+        out = _track_steps(*self._state(), key[order], order, kinds, vals, angle, bounds,
+                           times, self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
         if out[6].shape[0]:
             self._closed.append(out[6:])
             self._closed_end.append(float(out[7][:, 1].max()))
@@ -771,16 +818,11 @@ class EncounterTracker:
         chunks = [c for c in chunks if len(c["time"])]
         if not chunks:
             return
-
-        def column(name, dtype=np.float64):
-            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
-
-        block = (column("time"), column("agent_id", np.int32), column("x"), column("y"),
-                 column("width"))  # fmt: skip
+        block = _PointBlock.of_chunks(chunks)
         self._points.append(block)
-        self._points_until = float(block[0][-1])
+        self._points_until = float(block.step_time[-1])
         if self._pet_from is None:
-            self._pet_from = float(block[0][0])
+            self._pet_from = float(block.step_time[0])
         self._pet_ready_slabs()
 
     def _pet_ready_slabs(self) -> None:
@@ -809,20 +851,14 @@ class EncounterTracker:
         encounters (open and closed) whose window can hold them."""
         pet_max = self.params.pet_max_s
         partners_from = t_from - pet_max - 1e-9
-        while self._points and self._points[0][0][-1] < partners_from:
+        while self._points and self._points[0].step_time[-1] < partners_from:
             self._points.pop(0)  # behind this slab's partners, so behind every later slab's
-        pieces = []
-        for block in self._points:
-            time = block[0]
-            lo, hi = np.searchsorted(time, partners_from), np.searchsorted(time, t_to)
-            if hi > lo:
-                pieces.append(tuple(c[lo:hi] for c in block))
-        if not pieces:
+        pieces = [block.between(partners_from, t_to) for block in self._points]
+        pieces = [piece for piece in pieces if piece[0].size]
+        if not pieces or pieces[-1][0][-1] < t_from:  # no point of its own
             return
-        t, code, x, y, width = (np.concatenate(c) for c in zip(*pieces, strict=True))
+        slab = [np.concatenate(c) for c in zip(*pieces, strict=True)]
         del pieces
-        if t[-1] < t_from:  # no point of its own
-            return
         # the encounters a touch of this slab can belong to: ended at most 2 pet_max
         # before it (a touch's earlier point is at most pet_max before the slab)
         ended_from = t_from - 2 * pet_max
@@ -841,7 +877,7 @@ class EncounterTracker:
             return
         order = np.argsort(keys, kind="stable")
         pet = np.full(keys.size, np.inf)
-        _pet_slab(t, code, x, y, width, float(t_from), self._KEY_BASE, keys[order],
+        _pet_slab(slab, float(t_from), self._KEY_BASE, keys[order],
                   starts[order], ends[order], float(pet_max), pet)  # fmt: skip
         found = np.full(keys.size, np.inf)
         found[order] = pet

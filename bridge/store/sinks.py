@@ -301,7 +301,9 @@ class ParquetSink:
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
         self.writers["agents"].append(agents)
         pairs = coded_pairs_columns(scores, id_codes)
-        # for the encounters' conflict types (not a column of the table)
+        # for the encounters' conflict types (not a column of the table). One angle per
+        # row, computed here: carrying the step's headings to the writer's thread
+        # instead raised a default city's peak by 15-100 MiB (docs/performance.md)
         heading = scores.frame.heading
         pairs["_angle"] = conflict_angles_deg(heading[scores.pairs.i], heading[scores.pairs.j])
         self.writers["pairs"].append(pairs)
