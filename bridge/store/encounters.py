@@ -785,20 +785,27 @@ class EncounterTracker:
         lower = ego <= other
         key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
         # sorted by key within each step, ties in row order (as update's stable sort)
-        order = np.lexsort((key, np.repeat(np.arange(len(chunks)), sizes)))
+        if len(chunks) == 1:
+            order = np.argsort(key, kind="stable")
+        else:
+            order = np.lexsort((key, np.repeat(np.arange(len(chunks)), sizes)))
+        # Every row column is put in key order here, so that the merge reads them in
+        # sequence: read through ``order``, seven scattered measure columns made it
+        # several times slower at a 5,000-vehicle city's 139,000 pairs a step.
         nan = np.full(len(ego), np.nan, np.float32)
         vals = np.stack([
-            column(c, np.float32) if c in chunks[0] else nan
+            column(c, np.float32)[order] if c in chunks[0] else nan
             for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)
         ])  # fmt: skip
         ego_kind, other_kind = column("ego_kind", np.int64), column("other_kind", np.int64)
-        kinds = np.stack([np.where(lower, ego_kind, other_kind),
-                          np.where(lower, other_kind, ego_kind)])  # fmt: skip
+        kinds = np.stack([np.where(lower, ego_kind, other_kind)[order],
+                          np.where(lower, other_kind, ego_kind)[order]])  # fmt: skip
         if all("_angle" in c for c in chunks):
-            angle = column("_angle", np.float64)
+            angle = column("_angle", np.float64)[order]
         else:
             angle = np.full(len(ego), np.nan)
-        out = _track_steps(*self._state(), key[order], order, kinds, vals, angle, bounds,
+        in_order = np.arange(len(ego), dtype=np.int64)
+        out = _track_steps(*self._state(), key[order], in_order, kinds, vals, angle, bounds,
                            times, self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
         if out[6].shape[0]:
             self._closed.append(out[6:])
