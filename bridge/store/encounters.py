@@ -22,8 +22,8 @@ angle between the two agents' headings at the encounter's most critical step
 (the first step of its minimum 2-D TTC; where that is never finite, of its
 minimum distance) classifies it as ``rear-end`` (below 30 deg), ``crossing``
 (above 85 deg) or ``lane-change`` (in between). On the run's path the tracker
-keeps the angle of the pair's rows at that step (the sink hands it the step's
-headings); on a stored table ``conflict_types`` reads the headings of the agents
+keeps the angle of the pair's rows at that step (the sink hands it each row's
+angle); on a stored table ``conflict_types`` reads the headings of the agents
 table at the critical time.
 
 ``pet`` [s] is measured on the sampled trajectories: the smallest time
@@ -504,15 +504,16 @@ def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, e
 
 
 @KERNELS.kernel()
-def _fold_rows(agg, arg, s_keys, order, s_vals, s_angle, js, n_min, arg_cols, time):
-    """Fold the step's rows of one key (from ``js`` on) into one encounter's ``agg``
+def _fold_rows(agg, arg, s_keys, first, s_vals, s_angle, js, n_min, arg_cols, time):
+    """Fold the step's rows of one key (from ``js`` on; row ``first + js`` of ``s_vals``
+    and ``s_angle``) into one encounter's ``agg``
     (minima of the first ``n_min`` columns, maxima of the rest; a column past those of
     ``s_vals`` is left alone) and ``arg`` (when each tracked minimum was first seen,
     then the conflict angle ``s_angle`` of the row that set it); returns the index of
     the next key's first row."""
     key, m = s_keys[js], s_keys.shape[0]
     while js < m and s_keys[js] == key:
-        row = order[js]
+        row = first + js
         for c in range(s_vals.shape[0]):
             v = s_vals[c, row]
             cur = agg[c]
@@ -543,11 +544,12 @@ def _copy_encounter(to, k, source, i):
 
 
 @KERNELS.kernel()
-def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
+def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, first, s_kinds,
                 s_vals, s_angle, n_min, arg_cols, time, gap):  # fmt: skip
     """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
-    ``order[k]`` of ``s_kinds [2, m]`` and ``s_vals [columns, m]`` holding key k;
-    several rows per key: both orders of a pair) into the open encounters (sorted).
+    ``first + k`` of ``s_kinds [2, rows]``, ``s_vals [columns, rows]`` and ``s_angle``
+    holding key k; several rows per key: both orders of a pair) into the open
+    encounters (sorted).
     ``o_arg[:, k]`` is the first time the minimum of column ``arg_cols[k]`` was seen,
     ``o_arg[:, len(arg_cols) + k]`` the conflict angle then; ``o_agg``'s columns past
     those of ``s_vals`` (PET) are carried, NaN for a new encounter.
@@ -601,14 +603,14 @@ def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, 
             keys[out] = key
             times[out, 0] = time
             steps[out] = 1
-            kinds[out, 0] = s_kinds[0, order[js]]
-            kinds[out, 1] = s_kinds[1, order[js]]
+            kinds[out, 0] = s_kinds[0, first + js]
+            kinds[out, 1] = s_kinds[1, first + js]
             for c in range(n_cols):
                 agg[out, c] = np.nan
             for k in range(n_arg):
                 arg[out, k] = np.nan
         times[out, 1] = time
-        js = _fold_rows(agg[out], arg[out], s_keys, order, s_vals, s_angle, js, n_min,
+        js = _fold_rows(agg[out], arg[out], s_keys, first, s_vals, s_angle, js, n_min,
                         arg_cols, time)  # fmt: skip
         out += 1
     return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
@@ -620,15 +622,14 @@ _ENCOUNTER_ARRAYS = "int64[:], float64[:, :], int64[:], int64[:, :], float64[:, 
 
 @KERNELS.kernel(
     f"Tuple(({_ENCOUNTER_ARRAYS}, {_ENCOUNTER_ARRAYS}))({_ENCOUNTER_ARRAYS}, int64[:], "
-    "int64[:], int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, "
-    "int64[:], float64)"
+    "int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, int64[:], float64)"
 )
-def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order, s_kinds,
-                 s_vals, s_angle, bounds, times, n_min, arg_cols, gap):  # fmt: skip
+def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, s_kinds, s_vals,
+                 s_angle, bounds, times, n_min, arg_cols, gap):  # fmt: skip
     """:func:`_track_step` for several steps in a row: step k's rows are
-    ``s_keys[bounds[k]:bounds[k + 1]]`` (sorted within the step), ``order`` holding
-    their rows of ``s_kinds``/``s_vals``. Returns the open encounters after the last
-    step and the rows of those that closed on the way, in the order they closed."""
+    ``bounds[k]:bounds[k + 1]`` of every row array, sorted by ``s_keys`` within the
+    step. Returns the open encounters after the last step and the rows of those that
+    closed on the way, in the order they closed."""
     cap = o_keys.shape[0] + s_keys.shape[0]  # each closed row was open once
     c_keys = np.empty(cap, np.int64)
     c_times = np.empty((cap, 2))
@@ -640,7 +641,7 @@ def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order,
     for k in range(times.shape[0]):
         a, b = bounds[k], bounds[k + 1]
         n_keys, n_times, n_steps, n_kinds, n_agg, n_arg, closed = _track_step(
-            o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys[a:b], order[a:b],
+            o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys[a:b], a,
             s_kinds, s_vals, s_angle, n_min, arg_cols, times[k], gap)  # fmt: skip
         for i in range(closed.shape[0]):
             if closed[i]:
@@ -652,6 +653,11 @@ def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, order,
     return (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, c_keys[:n_closed],
             c_times[:n_closed], c_steps[:n_closed], c_kinds[:n_closed], c_agg[:n_closed],
             c_arg[:n_closed])  # fmt: skip
+
+
+def _concat(chunks, name: str, dtype=np.float64) -> np.ndarray:
+    """Column ``name`` of several steps' chunks, as one array of ``dtype``."""
+    return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
 
 
 @dataclass(frozen=True)
@@ -670,16 +676,13 @@ class _PointBlock:
 
     @classmethod
     def of_chunks(cls, chunks) -> _PointBlock:
-        def column(name, dtype=np.float64):
-            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
-
-        widths, width_code = np.unique(column("width"), return_inverse=True)
+        widths, width_code = np.unique(_concat(chunks, "width"), return_inverse=True)
         return cls(
             step_time=np.array([float(c["time"][0]) for c in chunks]),
             step_end=np.cumsum([len(c["time"]) for c in chunks]),
-            code=column("agent_id", np.int32),
-            x=column("x"),
-            y=column("y"),
+            code=_concat(chunks, "agent_id", np.int32),
+            x=_concat(chunks, "x"),
+            y=_concat(chunks, "y"),
             width_code=width_code.astype(np.min_scalar_type(max(widths.size - 1, 0))),
             width_values=widths,
         )
@@ -778,10 +781,7 @@ class EncounterTracker:
         np.cumsum(sizes, out=bounds[1:])
         times = np.array([float(c["time"][0]) for c in chunks])
 
-        def column(name, dtype):
-            return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
-
-        ego, other = column("ego_id", np.int64), column("other_id", np.int64)
+        ego, other = _concat(chunks, "ego_id", np.int64), _concat(chunks, "other_id", np.int64)
         lower = ego <= other
         key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
         # sorted by key within each step, ties in row order (as update's stable sort)
@@ -790,23 +790,23 @@ class EncounterTracker:
         else:
             order = np.lexsort((key, np.repeat(np.arange(len(chunks)), sizes)))
         # Every row column is put in key order here, so that the merge reads them in
-        # sequence: read through ``order``, seven scattered measure columns made it
-        # several times slower at a 5,000-vehicle city's 139,000 pairs a step.
+        # sequence: read through the sort order instead, the merge took 4.78 s rather
+        # than 3.90 s for 200 steps of a 5,000-vehicle city (docs/performance.md).
         nan = np.full(len(ego), np.nan, np.float32)
         vals = np.stack([
-            column(c, np.float32)[order] if c in chunks[0] else nan
+            _concat(chunks, c, np.float32)[order] if c in chunks[0] else nan
             for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)
         ])  # fmt: skip
-        ego_kind, other_kind = column("ego_kind", np.int64), column("other_kind", np.int64)
+        ego_kind = _concat(chunks, "ego_kind", np.int64)
+        other_kind = _concat(chunks, "other_kind", np.int64)
         kinds = np.stack([np.where(lower, ego_kind, other_kind)[order],
                           np.where(lower, other_kind, ego_kind)[order]])  # fmt: skip
         if all("_angle" in c for c in chunks):
-            angle = column("_angle", np.float64)[order]
+            angle = _concat(chunks, "_angle", np.float64)[order]
         else:
             angle = np.full(len(ego), np.nan)
-        in_order = np.arange(len(ego), dtype=np.int64)
-        out = _track_steps(*self._state(), key[order], in_order, kinds, vals, angle, bounds,
-                           times, self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
+        out = _track_steps(*self._state(), key[order], kinds, vals, angle, bounds, times,
+                           self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
         if out[6].shape[0]:
             self._closed.append(out[6:])
             self._closed_end.append(float(out[7][:, 1].max()))
@@ -838,7 +838,7 @@ class EncounterTracker:
             t_to = self._pet_from + PET_SLAB_S
             if self._points_until < t_to or self._pairs_until < t_to + pet_max:
                 return
-            self._pet_slab(self._pet_from, t_to)
+            self._pet_of_slab(self._pet_from, t_to)
             self._pet_from = t_to
 
     @property
@@ -849,11 +849,11 @@ class EncounterTracker:
     def finish_pet(self) -> None:
         """The slabs left once every step is in (the end of the run)."""
         while self._pet_from is not None and self._pet_from <= self._points_until:
-            self._pet_slab(self._pet_from, self._pet_from + PET_SLAB_S)
+            self._pet_of_slab(self._pet_from, self._pet_from + PET_SLAB_S)
             self._pet_from += PET_SLAB_S
         self._points = []
 
-    def _pet_slab(self, t_from: float, t_to: float) -> None:
+    def _pet_of_slab(self, t_from: float, t_to: float) -> None:
         """PET of the touches whose later point lies in [t_from, t_to), into the
         encounters (open and closed) whose window can hold them."""
         pet_max = self.params.pet_max_s
