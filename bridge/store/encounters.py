@@ -188,12 +188,6 @@ def _point_column(agents: pa.Table, field: str, vocabulary: np.ndarray) -> np.nd
     return _floats(agents, field)
 
 
-def _points(agents: pa.Table | AgentPoints, vocabulary: np.ndarray, *fields: str) -> AgentPoints:
-    if isinstance(agents, AgentPoints):
-        return agents
-    return AgentPoints.of_table(agents, vocabulary, fields)
-
-
 # Encounters travel between the steps below as columns: a dict of numpy arrays on the
 # run's path (which loads no pandas), a DataFrame on the reference path.
 Columns = Mapping[str, np.ndarray]
@@ -283,7 +277,7 @@ def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
 
 
 def conflict_types(
-    agents: pa.Table | AgentPoints, vocabulary: np.ndarray, encounters: Columns | pd.DataFrame
+    agents: pa.Table, vocabulary: np.ndarray, encounters: Columns | pd.DataFrame
 ) -> np.ndarray:
     """Per encounter row, its SSAM conflict type from the two agents' headings in
     ``agents`` at ``_critical_time`` (None where either agent has no row then).
@@ -294,7 +288,7 @@ def conflict_types(
     n = _rows(encounters)
     if n == 0 or len(agents) == 0:
         return np.full(n, None, dtype=object)
-    points = _points(agents, vocabulary, "time", "code", "heading")
+    points = AgentPoints.of_table(agents, vocabulary, ("time", "code", "heading"))
     critical = _array(encounters, "_critical_time", np.float64)
     grid = np.unique(critical[np.isfinite(critical)])
     if grid.size == 0:
@@ -428,7 +422,7 @@ PET_SLAB_S = 10.0
 
 
 def post_encroachment_times(
-    agents: pa.Table | AgentPoints,
+    agents: pa.Table,
     vocabulary: np.ndarray,
     encounters: Columns | pd.DataFrame,
     p: EncounterParams,
@@ -443,7 +437,7 @@ def post_encroachment_times(
     pet = np.full(n, np.inf)
     if len(agents) == 0 or n == 0:
         return np.full(n, np.nan)
-    points = _points(agents, vocabulary, "time", "code", "x", "y", "width")
+    points = AgentPoints.of_table(agents, vocabulary, ("time", "code", "x", "y", "width"))
     if (np.diff(points.time) < 0).any():  # a run writes its rows in step order; others may not
         points = points.take(np.argsort(points.time, kind="stable"))
     time = points.time
