@@ -1,8 +1,9 @@
 """Encounters: per pair of agents, the stretch of time they interact, with PET.
 
 Encounters are grouped while the run steps (``EncounterTracker``, fed by the
-Parquet sink with each row group's coded pairs: one sort and one compiled merge
-per group, no read-back of the pairs table). Post-encroachment time is a
+Parquet sink with each row group's coded pairs: one compiled pass per group
+that folds each row into its encounter in a hash table of the open ones, no
+read-back of the pairs table). Post-encroachment time is a
 property of an encounter, not of a step, but it only depends on positions a
 bounded time apart, so the tracker computes it as the run goes too, in time
 slabs of the agents' positions once they can no longer change (one compiled
@@ -495,158 +496,133 @@ def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, e
 
 
 # -- grouping while the run steps ---------------------------------------------------
+#
+# The open encounters live in a hash table keyed by the pair (open addressing, linear
+# probing): each row of a step finds its encounter and folds into it where it is, so
+# a step costs its rows, not the open encounters. A sorted array merged with each
+# step's sorted rows copied every open encounter at every step instead: 27-36 ms a
+# step against 13 ms on 200 steps of a 5,000-vehicle city (docs/performance.md).
+
+_EMPTY, _DEAD = -1, -2  # slot markers of the table's key array (keys are >= 0)
+# the columns of an encounter's row (float64; the steps and kinds exact as floats)
+_START, _LAST, _STEPS, _KIND_LO, _KIND_HI = 0, 1, 2, 3, 4
+_AGG = 5  # the extremes (_MIN_COLUMNS, then _MAX_COLUMNS), then PET
+_N_AGG = len(_AGG_NAMES) + 1
+_ARG = _AGG + _N_AGG  # first time of each _ARG_COLUMNS minimum, then the angle then
+_ROW_WIDTH = _ARG + 2 * len(_ARG_COLUMNS)
 
 
 @KERNELS.kernel()
-def _fold_rows(agg, arg, s_keys, first, s_vals, s_angle, js, n_min, arg_cols, time):
-    """Fold the step's rows of one key (from ``js`` on; row ``first + js`` of ``s_vals``
-    and ``s_angle``) into one encounter's ``agg``
-    (minima of the first ``n_min`` columns, maxima of the rest; a column past those of
-    ``s_vals`` is left alone) and ``arg`` (when each tracked minimum was first seen,
-    then the conflict angle ``s_angle`` of the row that set it); returns the index of
-    the next key's first row."""
-    key, m = s_keys[js], s_keys.shape[0]
-    while js < m and s_keys[js] == key:
-        row = first + js
-        for c in range(s_vals.shape[0]):
-            v = s_vals[c, row]
-            cur = agg[c]
-            if c < n_min:
-                if math.isnan(cur) or v < cur:
-                    agg[c] = v
-                    if not math.isnan(v):  # a new minimum: remember when
-                        for k in range(arg_cols.shape[0]):
-                            if arg_cols[k] == c:
-                                arg[k] = time
-                                arg[arg_cols.shape[0] + k] = s_angle[row]
-            elif math.isnan(cur) or v > cur:
-                agg[c] = v
-        js += 1
-    return js
+def _slot_of(slots, key):
+    """Where ``key`` sits in the table (True), else the slot it would take (False)."""
+    mask = slots.shape[0] - 1
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    h ^= h >> np.uint64(32)
+    s = np.int64(h & np.uint64(mask))
+    free = -1
+    while True:
+        k = slots[s]
+        if k == key:
+            return s, True
+        if k == _EMPTY:
+            return (s if free < 0 else free), False
+        if k == _DEAD and free < 0:
+            free = s
+        s = (s + 1) & mask
 
 
 @KERNELS.kernel()
-def _copy_encounter(to, k, source, i):
-    """Row ``i`` of the encounter arrays ``source`` into row ``k`` of ``to`` (each a
-    tuple: keys, times, steps, kinds, agg, arg)."""
-    to[0][k] = source[0][i]
-    to[1][k] = source[1][i]
-    to[2][k] = source[2][i]
-    to[3][k] = source[3][i]
-    to[4][k] = source[4][i]
-    to[5][k] = source[5][i]
-
-
-@KERNELS.kernel()
-def _track_step(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, first, s_kinds,
-                s_vals, s_angle, n_min, arg_cols, time, gap):  # fmt: skip
-    """One step of ``EncounterTracker``: merge the step's rows (``s_keys`` sorted, row
-    ``first + k`` of ``s_kinds [2, rows]``, ``s_vals [columns, rows]`` and ``s_angle``
-    holding key k; several rows per key: both orders of a pair) into the open
-    encounters (sorted).
-    ``o_arg[:, k]`` is the first time the minimum of column ``arg_cols[k]`` was seen,
-    ``o_arg[:, len(arg_cols) + k]`` the conflict angle then; ``o_agg``'s columns past
-    those of ``s_vals`` (PET) are carried, NaN for a new encounter.
-
-    Returns the new open encounters (sorted) and the mask of the old ones that
-    closed (not seen now and not for more than ``gap``)."""
-    n, m = o_keys.shape[0], s_keys.shape[0]
-    n_cols = o_agg.shape[1]
-    n_arg = o_arg.shape[1]
-    cap = n + m
-    keys = np.empty(cap, np.int64)
-    times = np.empty((cap, 2))
-    steps = np.empty(cap, np.int64)
-    kinds = np.empty((cap, 2), np.int64)
-    agg = np.empty((cap, n_cols))
-    arg = np.empty((cap, n_arg))
-    closed = np.zeros(n, np.bool_)
-    out = 0
-    io = 0
-    js = 0
-    while io < n or js < m:
-        if js < m and (io >= n or s_keys[js] < o_keys[io]):
-            take_step, take_open = True, False
-        elif io < n and (js >= m or o_keys[io] < s_keys[js]):
-            take_step, take_open = False, True
-        else:
-            take_step, take_open = True, True
-            if time - o_times[io, 1] > gap:  # seen again, but after a pause: a new one
-                closed[io] = True
-                io += 1
-                take_open = False
-        if take_open and not take_step:
-            if time - o_times[io, 1] > gap:
-                closed[io] = True
-            else:
-                _copy_encounter((keys, times, steps, kinds, agg, arg), out,
-                                (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg), io)  # fmt: skip
-                out += 1
-            io += 1
-            continue
-        key = s_keys[js]
-        if take_open:
-            keys[out] = key
-            times[out, 0] = o_times[io, 0]
-            steps[out] = o_steps[io] + 1
-            kinds[out] = o_kinds[io]
-            agg[out] = o_agg[io]
-            arg[out] = o_arg[io]
-            io += 1
-        else:
-            keys[out] = key
-            times[out, 0] = time
-            steps[out] = 1
-            kinds[out, 0] = s_kinds[0, first + js]
-            kinds[out, 1] = s_kinds[1, first + js]
-            for c in range(n_cols):
-                agg[out, c] = np.nan
-            for k in range(n_arg):
-                arg[out, k] = np.nan
-        times[out, 1] = time
-        js = _fold_rows(agg[out], arg[out], s_keys, first, s_vals, s_angle, js, n_min,
-                        arg_cols, time)  # fmt: skip
-        out += 1
-    return keys[:out], times[:out], steps[:out], kinds[:out], agg[:out], arg[:out], closed
-
-
-# the encounter arrays: keys, times [n, 2], steps, kinds [n, 2], aggregates, arg-times
-_ENCOUNTER_ARRAYS = "int64[:], float64[:, :], int64[:], int64[:, :], float64[:, :], float64[:, :]"
+def _rehash(slots, rows, capacity):
+    """The live encounters in a fresh table of ``capacity`` slots (a power of two)."""
+    new_slots = np.full(capacity, _EMPTY, np.int64)
+    new_rows = np.empty((capacity, rows.shape[1]))
+    for s in range(slots.shape[0]):
+        if slots[s] >= 0:
+            d, _ = _slot_of(new_slots, slots[s])
+            new_slots[d] = slots[s]
+            new_rows[d] = rows[s]
+    return new_slots, new_rows
 
 
 @KERNELS.kernel(
-    f"Tuple(({_ENCOUNTER_ARRAYS}, {_ENCOUNTER_ARRAYS}))({_ENCOUNTER_ARRAYS}, int64[:], "
-    "int64[:, :], float32[:, :], float64[:], int64[:], float64[:], int64, int64[:], float64)"
+    "Tuple((int64[:], float64[:, :], int64, int64, int64))(int64[:], float64[:, :], int64, "
+    "int64, int64[:], int64[:], int64[:], int64[:], float32[:, :], float64[:], int64[:], "
+    "float64[:], int64, int64[:], float64, int64[:], float64[:, :])"
 )
-def _track_steps(o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys, s_kinds, s_vals,
-                 s_angle, bounds, times, n_min, arg_cols, gap):  # fmt: skip
-    """:func:`_track_step` for several steps in a row: step k's rows are
-    ``bounds[k]:bounds[k + 1]`` of every row array, sorted by ``s_keys`` within the
-    step. Returns the open encounters after the last step and the rows of those that
-    closed on the way, in the order they closed."""
-    cap = o_keys.shape[0] + s_keys.shape[0]  # each closed row was open once
-    c_keys = np.empty(cap, np.int64)
-    c_times = np.empty((cap, 2))
-    c_steps = np.empty(cap, np.int64)
-    c_kinds = np.empty((cap, 2), np.int64)
-    c_agg = np.empty((cap, o_agg.shape[1]))
-    c_arg = np.empty((cap, o_arg.shape[1]))
+def _track_steps(slots, rows, live, dead, ego, other, ego_kind, other_kind, vals, angle,
+                 bounds, times, n_min, arg_cols, gap, closed_keys, closed_rows):  # fmt: skip
+    """Fold several steps of pair rows into the open encounters (``slots``: each
+    encounter's key or a marker; ``rows``: its columns, ``_START`` ...); step k's
+    rows are ``bounds[k]:bounds[k + 1]``, any order, both orders of a pair allowed.
+
+    ``vals [columns, rows]``: minima of the first ``n_min`` columns are kept, maxima
+    of the rest; the row's ``_ARG + k`` is the first time the minimum of column
+    ``arg_cols[k]`` was seen, ``_ARG + len(arg_cols) + k`` the ``angle`` of the row
+    that set it. An encounter seen again after more than ``gap`` closes and a new
+    one opens; after the last step those not seen for more than ``gap`` close.
+    The closed ones go to ``closed_keys``/``closed_rows`` (room for every open
+    encounter and every row). Returns the table (a new one once it had filled
+    half), its live and dead counts, and how many closed."""
     n_closed = 0
+    n_arg = arg_cols.shape[0]
     for k in range(times.shape[0]):
-        a, b = bounds[k], bounds[k + 1]
-        n_keys, n_times, n_steps, n_kinds, n_agg, n_arg, closed = _track_step(
-            o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, s_keys[a:b], a,
-            s_kinds, s_vals, s_angle, n_min, arg_cols, times[k], gap)  # fmt: skip
-        for i in range(closed.shape[0]):
-            if closed[i]:
-                _copy_encounter((c_keys, c_times, c_steps, c_kinds, c_agg, c_arg), n_closed,
-                                (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg), i)  # fmt: skip
-                n_closed += 1
-        o_keys, o_times, o_steps, o_kinds, o_agg, o_arg = (
-            n_keys, n_times, n_steps, n_kinds, n_agg, n_arg)  # fmt: skip
-    return (o_keys, o_times, o_steps, o_kinds, o_agg, o_arg, c_keys[:n_closed],
-            c_times[:n_closed], c_steps[:n_closed], c_kinds[:n_closed], c_agg[:n_closed],
-            c_arg[:n_closed])  # fmt: skip
+        t = times[k]
+        for r in range(bounds[k], bounds[k + 1]):
+            e, o = ego[r], other[r]
+            key = (e << 32) | o if e <= o else (o << 32) | e
+            s, found = _slot_of(slots, key)
+            row = rows[s]
+            if found and row[_LAST] != t:  # the pair's first row of this step
+                if t - row[_LAST] > gap:  # seen again, but after a pause: a new one
+                    closed_keys[n_closed] = key
+                    closed_rows[n_closed] = row
+                    n_closed += 1
+                    found = False
+                else:
+                    row[_STEPS] += 1
+                    row[_LAST] = t
+            if not found:
+                if slots[s] != key:  # a free slot (else: the same slot reopened)
+                    if slots[s] == _DEAD:
+                        dead -= 1
+                    live += 1
+                    slots[s] = key
+                row[_START] = row[_LAST] = t
+                row[_STEPS] = 1
+                row[_KIND_LO] = ego_kind[r] if e <= o else other_kind[r]
+                row[_KIND_HI] = other_kind[r] if e <= o else ego_kind[r]
+                for c in range(_AGG, rows.shape[1]):
+                    row[c] = np.nan
+            for c in range(vals.shape[0]):
+                v = vals[c, r]
+                cur = row[_AGG + c]
+                if c < n_min:
+                    if math.isnan(cur) or v < cur:
+                        row[_AGG + c] = v
+                        if not math.isnan(v):  # a new minimum: remember when, and the angle
+                            for a in range(n_arg):
+                                if arg_cols[a] == c:
+                                    row[_ARG + a] = t
+                                    row[_ARG + n_arg + a] = angle[r]
+                elif math.isnan(cur) or v > cur:
+                    row[_AGG + c] = v
+            if 2 * (live + dead) > slots.shape[0]:  # half full: grow, or only sweep the dead
+                grow = 2 if 4 * live > slots.shape[0] else 1
+                slots, rows = _rehash(slots, rows, grow * slots.shape[0])
+                dead = 0
+    t = times[times.shape[0] - 1]
+    for s in range(slots.shape[0]):
+        if slots[s] >= 0 and t - rows[s, _LAST] > gap:
+            closed_keys[n_closed] = slots[s]
+            closed_rows[n_closed] = rows[s]
+            n_closed += 1
+            slots[s] = _DEAD
+            live -= 1
+            dead += 1
+    if 2 * (live + dead) > slots.shape[0]:
+        slots, rows = _rehash(slots, rows, slots.shape[0])
+        dead = 0
+    return slots, rows, live, dead, n_closed
 
 
 def _concat(chunks, name: str, dtype=np.float64) -> np.ndarray:
@@ -695,13 +671,14 @@ class EncounterTracker:
     """Groups the scored pairs into encounters step by step (what ``find_encounters``
     does on a stored pairs table, with the same result; a test holds it to that).
 
-    Per step: the pairs' unordered keys are sorted, then one compiled merge pass
-    reduces them (both orders of a pair fold into one encounter), extends or
-    opens encounters, and closes those not seen for more than ``gap_s``. Memory
+    Per step, one compiled pass folds each pair row into its encounter (both orders
+    of a pair fold into one), found in a hash table of the open encounters, or opens
+    one; an encounter seen again after more than ``gap_s`` closes and a new one
+    opens, and after each call those not seen for more than ``gap_s`` close. Memory
     holds the open encounters and one row per closed one, not the pairs.
     :meth:`update_steps` does the same for many steps at once (the run's Parquet
-    sink hands it each row group): one sort and one compiled call instead of a
-    few dozen numpy calls per step.
+    sink hands it each row group): one compiled call instead of a few dozen numpy
+    calls per step.
 
     The run's sink also hands it the agents' positions (:meth:`add_points`) and,
     with each step's pairs, their conflict angles. Then PET and the conflict angle
@@ -722,8 +699,9 @@ class EncounterTracker:
 
     _N_MIN = len(_MIN_COLUMNS)
     _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
-    _PET = len(_AGG_NAMES)  # the aggregate column that holds PET (NaN: no touch yet)
-    # the codes of a pair in one int64 key, lower code first (the PET kernel's a * n + b)
+    _PET = _AGG + len(_AGG_NAMES)  # the row column that holds PET (NaN: no touch yet)
+    _FIRST_SLOTS = 1024  # the table doubles whenever it is half full
+    # a pair's key is lower code << 32 | higher code: the PET kernel's a * n_agents + b
     _KEY_BASE = np.int64(1 << 32)
 
     def __init__(self, step_length: float, params: EncounterParams | None = None) -> None:
@@ -732,15 +710,12 @@ class EncounterTracker:
         self._clear()
 
     def _clear(self) -> None:
-        self._keys = np.empty(0, np.int64)  # open encounters, sorted by key
-        self._times = np.empty((0, 2))  # start, last time seen
-        self._steps = np.empty(0, np.int64)
-        self._kinds = np.empty((0, 2), np.int64)  # kind of the lower / higher code
-        # the min columns, then the max ones, then PET
-        self._agg = np.empty((0, len(_AGG_NAMES) + 1))
-        # first time of each _ARG_COLUMNS minimum, then the conflict angle at each time
-        self._arg = np.empty((0, 2 * len(_ARG_COLUMNS)))
-        self._closed: list[tuple] = []
+        # the open encounters: a pair's key (lower code << 32 | higher code) or a
+        # marker per slot (_EMPTY, _DEAD), and the encounter's row (_START ...)
+        self._slots = np.full(self._FIRST_SLOTS, _EMPTY, np.int64)
+        self._rows = np.empty((self._FIRST_SLOTS, _ROW_WIDTH))
+        self._live = self._dead = 0
+        self._closed: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, rows) per call
         self._closed_end: list[float] = []  # the latest end time in each closed part
         # PET as the run goes: the points of each agents group not yet behind every slab
         # to come (_PointBlock), and how far the inputs have come
@@ -770,46 +745,40 @@ class EncounterTracker:
         chunks = [c for c in chunks if len(c["time"])]
         if not chunks:
             return
-        sizes = np.array([len(c["time"]) for c in chunks], np.int64)
         bounds = np.zeros(len(chunks) + 1, np.int64)
-        np.cumsum(sizes, out=bounds[1:])
+        np.cumsum([len(c["time"]) for c in chunks], out=bounds[1:])
         times = np.array([float(c["time"][0]) for c in chunks])
-
-        ego, other = _concat(chunks, "ego_id", np.int64), _concat(chunks, "other_id", np.int64)
-        lower = ego <= other
-        key = np.where(lower, (ego << 32) | other, (other << 32) | ego)
-        # sorted by key within each step, ties in row order (as update's stable sort)
-        if len(chunks) == 1:
-            order = np.argsort(key, kind="stable")
-        else:
-            order = np.lexsort((key, np.repeat(np.arange(len(chunks)), sizes)))
-        # Every row column is put in key order here, so that the merge reads them in
-        # sequence: read through the sort order instead, the merge took 4.78 s rather
-        # than 3.90 s for 200 steps of a 5,000-vehicle city (docs/performance.md).
-        nan = np.full(len(ego), np.nan, np.float32)
+        rows = int(bounds[-1])
+        nan = np.full(rows, np.nan, np.float32)
         vals = np.stack([
-            _concat(chunks, c, np.float32)[order] if c in chunks[0] else nan
+            _concat(chunks, c, np.float32) if c in chunks[0] else nan
             for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)
         ])  # fmt: skip
-        ego_kind = _concat(chunks, "ego_kind", np.int64)
-        other_kind = _concat(chunks, "other_kind", np.int64)
-        kinds = np.stack([np.where(lower, ego_kind, other_kind)[order],
-                          np.where(lower, other_kind, ego_kind)[order]])  # fmt: skip
         if all("_angle" in c for c in chunks):
-            angle = _concat(chunks, "_angle", np.float64)[order]
+            angle = _concat(chunks, "_angle")
         else:
-            angle = np.full(len(ego), np.nan)
-        out = _track_steps(*self._state(), key[order], kinds, vals, angle, bounds, times,
-                           self._N_MIN, self._ARG_COLS, self._gap)  # fmt: skip
-        if out[6].shape[0]:
-            self._closed.append(out[6:])
-            self._closed_end.append(float(out[7][:, 1].max()))
-        self._keys, self._times, self._steps, self._kinds, self._agg, self._arg = out[:6]
+            angle = np.full(rows, np.nan)
+        # room for every encounter that can close: each open one and one per row
+        closed_keys = np.empty(self._live + rows, np.int64)
+        closed_rows = np.empty((self._live + rows, _ROW_WIDTH))
+        self._slots, self._rows, self._live, self._dead, n_closed = _track_steps(
+            self._slots, self._rows, self._live, self._dead,
+            _concat(chunks, "ego_id", np.int64), _concat(chunks, "other_id", np.int64),
+            _concat(chunks, "ego_kind", np.int64), _concat(chunks, "other_kind", np.int64),
+            vals, angle, bounds, times, self._N_MIN, self._ARG_COLS, self._gap,
+            closed_keys, closed_rows)  # fmt: skip
+        if n_closed:
+            # copies of exactly those rows: the buffers have room for a whole group
+            part = (closed_keys[:n_closed].copy(), closed_rows[:n_closed].copy())
+            self._closed.append(part)
+            self._closed_end.append(float(part[1][:, _LAST].max()))
         self._pairs_until = float(times[-1])
         self._pet_ready_slabs()
 
-    def _state(self):
-        return self._keys, self._times, self._steps, self._kinds, self._agg, self._arg
+    def _open(self) -> tuple[np.ndarray, np.ndarray]:
+        """The open encounters' keys and rows (copies, in slot order)."""
+        live = self._slots >= 0
+        return self._slots[live], self._rows[live]
 
     # -- PET as the run goes ----------------------------------------------------------
 
@@ -866,16 +835,17 @@ class EncounterTracker:
         while (self._live_closed < len(self._closed)
                and self._closed_end[self._live_closed] < ended_from):  # fmt: skip
             self._live_closed += 1
-        parts = [(part[0], part[1], part[4]) for part in self._closed[self._live_closed :]]
-        parts.append((self._keys, self._times, self._agg))
-        chosen = [np.flatnonzero(times[:, 1] >= ended_from) for _, times, _ in parts]
-        keys, starts, ends = (
-            np.concatenate([column[rows] for column, rows in zip(columns, chosen, strict=True)])
-            for columns in ([k for k, _, _ in parts], [tm[:, 0] for _, tm, _ in parts],
-                            [tm[:, 1] for _, tm, _ in parts])
-        )  # fmt: skip
+        parts = [*self._closed[self._live_closed :], (self._slots, self._rows)]
+        # an empty or dead slot's row is not an encounter's (its time may be anything)
+        chosen = [np.flatnonzero((keys >= 0) & (rows[:, _LAST] >= ended_from))
+                  for keys, rows in parts]  # fmt: skip
+        keys = np.concatenate([k[at] for (k, _), at in zip(parts, chosen, strict=True)])
         if keys.size == 0:
             return
+        starts, ends = (
+            np.concatenate([r[at, col] for (_, r), at in zip(parts, chosen, strict=True)])
+            for col in (_START, _LAST)
+        )  # fmt: skip
         order = np.argsort(keys, kind="stable")
         pet = np.full(keys.size, np.inf)
         _pet_slab(slab, float(t_from), self._KEY_BASE, keys[order],
@@ -883,13 +853,12 @@ class EncounterTracker:
         found = np.full(keys.size, np.inf)
         found[order] = pet
         offset = 0
-        for (_, _, agg), rows in zip(parts, chosen, strict=True):
-            mine = found[offset : offset + rows.size]
-            offset += rows.size
+        for (_, rows), at in zip(parts, chosen, strict=True):
+            mine = found[offset : offset + at.size]
+            offset += at.size
             hit = np.isfinite(mine)
             if hit.any():
-                at = rows[hit]
-                agg[at, self._PET] = np.fmin(agg[at, self._PET], mine[hit])
+                rows[at[hit], self._PET] = np.fmin(rows[at[hit], self._PET], mine[hit])
 
     def result(self, vocabulary: np.ndarray, *, release: bool = False) -> dict[str, np.ndarray]:
         """All encounters, the columns ``find_encounters`` returns, ``vocabulary``
@@ -901,11 +870,17 @@ class EncounterTracker:
         are what was found as the run went (call :meth:`finish_pet` first). With
         ``release`` the tracker gives up its encounters as it builds the result (the
         run's path, once at its end: a dense city holds hundreds of thousands)."""
-        parts = [*self._closed, self._state()]
+        parts = [*self._closed, self._open()]
         if release:
             self._clear()
-        keys, times, steps, kinds, agg, arg = (np.concatenate(v) for v in zip(*parts, strict=True))
+        keys = np.concatenate([k for k, _ in parts])
+        table = np.concatenate([r for _, r in parts])
         del parts
+        times = table[:, _START : _LAST + 1]
+        steps = table[:, _STEPS]
+        kinds = table[:, _KIND_LO : _KIND_HI + 1].astype(np.int64)
+        agg = table[:, _AGG : _AGG + _N_AGG]
+        arg = table[:, _ARG:]
         lo, hi = keys >> 32, keys & 0xFFFFFFFF
         del keys
         vocabulary = np.asarray(vocabulary, dtype=object)
@@ -938,7 +913,7 @@ class EncounterTracker:
             "steps": steps[order].astype(np.int32),
             # float64 extremes of float32 measures: exact in float32, as stored
             **{_AGG_NAMES[c]: agg[order, k].astype(np.float32) for k, c in enumerate(extremes)},
-            "pet": agg[order, self._PET],
+            "pet": table[order, self._PET],
             "_a": a,
             "_b": b,
             "_critical_time": critical[order],

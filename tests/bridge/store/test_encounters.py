@@ -348,3 +348,55 @@ def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch):
     assert got[keys].values.tolist() == expected[keys].values.tolist()
     np.testing.assert_array_equal(got["pet"].to_numpy(), expected["pet"].to_numpy())
     assert got["conflict_type"].tolist() == expected["conflict_type"].tolist()
+
+
+def test_tracker_equals_find_encounters_while_its_table_grows_and_reuses_slots():
+    """Thousands of pairs, each scored in bursts with pauses (encounters that close
+    after each call, reopen within a call, and begin in one call and end in another),
+    fed in calls of 1 to 7 steps: the open encounters' table has to double several
+    times from its first 1,024 slots and to reuse the slots of closed ones, and the
+    encounters must still be ``find_encounters``' bit for bit."""
+    rng = np.random.default_rng(7)
+    n_agents, n_pairs, steps, step_length = 400, 6_000, 120, 0.1
+    params = EncounterParams(gap_s=0.5)
+    ego = rng.integers(0, n_agents, n_pairs)
+    other = (ego + rng.integers(1, n_agents, n_pairs)) % n_agents
+    # each pair is in one of three phases of a 2.4 s cycle, scored in 2 of them
+    phase = rng.integers(0, 3, n_pairs)
+    vocab = np.array([f"v{k:03d}" for k in rng.permutation(n_agents)], dtype=object)
+    chunks, table = [], []
+    for k in range(steps):
+        on = np.flatnonzero((k // 8 + phase) % 3 != 0)
+        on = on[rng.random(on.size) < 0.97]  # a missed step here and there, within the gap
+        flip = rng.random(on.size) < 0.5
+        e, o = np.where(flip, other[on], ego[on]), np.where(flip, ego[on], other[on])
+        e, o = np.concatenate([e, o[::2]]), np.concatenate([o, e[::2]])  # some both ways
+        values = {c: rng.choice([1.0, 2.0, 3.0, np.nan], e.size).astype(np.float32)
+                  for c in MEASURES}  # fmt: skip
+        time = round(k * step_length, 10)
+        chunks.append({"time": np.full(e.size, time), "ego_id": e, "other_id": o,
+                       "ego_kind": np.zeros(e.size, np.int8),
+                       "other_kind": np.ones(e.size, np.int8), **values})  # fmt: skip
+        table.append(pa.table({
+            "step": np.full(e.size, k), "time": np.full(e.size, time),
+            "ego_id": vocab[e], "other_id": vocab[o],
+            "ego_kind": np.full(e.size, KIND_LABELS[0]),
+            "other_kind": np.full(e.size, KIND_LABELS[1]), **values,
+        }))  # fmt: skip
+    tracker = EncounterTracker(step_length, params)
+    lo, sizes = 0, [1, 7, 3, 5, 2]
+    while lo < steps:
+        tracker.update_steps(chunks[lo : lo + sizes[lo % len(sizes)]])
+        lo += sizes[lo % len(sizes)]
+    assert tracker._slots.size >= 8 * 1024  # it grew
+    got = pd.DataFrame(tracker.result(vocab))
+    words = np.sort(vocab)
+    expected = find_encounters(pa.concat_tables(table), words, step_length, params)
+    assert len(expected) > 2 * n_pairs  # most pairs had several encounters
+    keys = ["agent_a", "agent_b", "start_time"]
+    got = got.sort_values(keys).reset_index(drop=True)
+    expected = expected.sort_values(keys).reset_index(drop=True)
+    columns = [*keys, "end_time", "steps", "kind_a", "kind_b", "min_distance", "min_ttc",
+               "min_ttc_2d", "max_field", "max_drac", "min_rss_lon_margin",
+               "min_rss_lat_margin", "_critical_time"]  # fmt: skip
+    pd.testing.assert_frame_equal(got[columns], expected[columns], check_dtype=False)
