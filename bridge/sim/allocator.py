@@ -21,9 +21,13 @@ in the environment wins, and on other C libraries this does nothing.
 Kept freed memory fragments, though: the Parquet row groups' buffers (MBs,
 allocated and freed every few dozen steps among long-lived small objects) left
 holes that glibc cannot trim from the top, and a run's peak grew by 15-35 MiB
-(docs/performance.md, "A run's memory"). So a run gives the free pages back once
-per row group (:func:`give_back_freed_heap`, glibc's ``malloc_trim``): rarely
-enough that the steps in between keep their pages.
+(docs/performance.md, "A run's memory"). So a run may give the free pages back
+after each row group (:func:`give_back_freed_heap`, glibc's ``malloc_trim``), and
+does once its resident memory has grown past the level of the last give-back by
+:data:`GIVE_BACK_GROWTH`. Giving them back after every group cost more than the
+steps in between save: the next group faults the same pages in again (the default
+city: 262,000 page faults against 37,000 without giving back, and 9.2-9.8 s
+against 8.5 s for the run), while a steady working set does not raise the peak.
 """
 
 from __future__ import annotations
@@ -71,12 +75,33 @@ def retain_freed_heap(limit: int = DEFAULT_LIMIT) -> bool:
     return True
 
 
-def give_back_freed_heap() -> None:
+#: [bytes] how far resident memory grows past its level at the last give-back before
+#: the next one: with 4 MiB a default city run gave back 8 times in 90 row groups and
+#: peaked 252 MiB (248 when giving back after every group, 264-267 never)
+GIVE_BACK_GROWTH = 4 << 20
+_resident_at_give_back = 0  # [bytes] resident memory just before the last give-back
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm", encoding="ascii") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def give_back_freed_heap(growth: int = GIVE_BACK_GROWTH) -> bool:
     """Return the heap's free pages to the OS, where :func:`retain_freed_heap` keeps
     them (glibc's ``malloc_trim(0)``, which also releases whole free pages inside
-    the heap); nothing otherwise."""
-    if _trim is not None:
-        _trim(0)
+    the heap), once resident memory has grown more than ``growth`` bytes past its
+    level before the last give-back (so the first call always gives back); True
+    when it did. Nothing where the heap is not retained."""
+    global _resident_at_give_back
+    if _trim is None:
+        return False
+    resident = _resident_bytes()
+    if resident <= _resident_at_give_back + growth:
+        return False
+    _trim(0)
+    _resident_at_give_back = resident
+    return True
 
 
-__all__ = ["DEFAULT_LIMIT", "give_back_freed_heap", "retain_freed_heap"]
+__all__ = ["DEFAULT_LIMIT", "GIVE_BACK_GROWTH", "give_back_freed_heap", "retain_freed_heap"]

@@ -63,23 +63,38 @@ def anon_mib():
         return next(int(l.split()[1]) for l in f if l.startswith("RssAnon:")) / 1024
 
 assert retain_freed_heap()
-# like a run's row groups: MB-sized buffers among small objects that stay alive
-keep, blocks = [], []
-for _ in range(200):
-    blocks.append(np.ones(1 << 17))  # 1 MiB
-    keep.append(np.ones(16))
-del blocks
+keep = []
+
+def churn(mib):  # like a run's row groups: MB-sized buffers among small objects that stay
+    blocks = []
+    for _ in range(mib):
+        blocks.append(np.ones(1 << 17))  # 1 MiB
+        keep.append(np.ones(16))
+
+churn(200)
 kept = anon_mib()
-give_back_freed_heap()
-print(kept, anon_mib())
+first = give_back_freed_heap()
+after = anon_mib()
+churn(150)  # the same pages faulted in again: no growth past the last give-back's level
+again = give_back_freed_heap()
+steady = anon_mib()
+churn(400)  # past it: given back again
+grown = anon_mib()
+third = give_back_freed_heap()
+print(kept, first, after, again, steady, grown, third, anon_mib())
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
-def test_freed_heap_kept_between_steps_is_given_back_per_row_group():
+def test_freed_heap_is_given_back_once_resident_memory_grows():
     out = subprocess.run(
         [sys.executable, "-c", GIVE_BACK], capture_output=True, text=True, check=True
     ).stdout.split()
-    kept, after = float(out[0]), float(out[1])
-    # the 200 MiB freed stay resident while retained, and go back on request
-    assert kept - after > 150, (kept, after)
+    kept, after, steady, grown, last = (float(out[k]) for k in (0, 2, 4, 5, 7))
+    first, again, third = (out[k] == "True" for k in (1, 3, 6))
+    # the 200 MiB freed stay resident while retained, and go back on the first request
+    assert first and kept - after > 150, out
+    # 150 MiB churned again stay below that level: kept, for the next steps to reuse
+    assert not again and steady - after > 100, out
+    # 400 MiB take it past the level: given back
+    assert third and grown - last > 300, out
