@@ -130,10 +130,12 @@ class PartWriter:
     the same thread (in step order); ``after_group()`` runs once the group is
     written (the run gives freed memory back there).
 
-    Row groups hold at most ``flush_rows`` rows: 100,000 (DuckDB's own groups are
-    122,880) keeps the buffers of a group, its Arrow copy and the groups waiting
-    for the writer to tens of MB; with 250,000 a 380-vehicle highway run peaked
-    about 25 MiB higher (docs/performance.md, "A run's memory").
+    A row group closes once it holds ``flush_rows`` rows (or one step that holds
+    more): 65,536 keeps the buffers of a group, its Arrow copy and the group waiting
+    for the writer to a few MB at the default scenes. Against 100,000 it lowered the
+    peak of a 300 s run by 10 MiB on the highway, 8 on the intersection and 13 on the
+    city, at the same speed; with 250,000 a 380-vehicle highway run peaked about 25
+    MiB higher than with 100,000 (docs/performance.md, "A run's memory").
     """
 
     def __init__(
@@ -141,7 +143,7 @@ class PartWriter:
         folder: Path,
         schema: pa.Schema,
         *,
-        flush_rows: int = 100_000,
+        flush_rows: int = 65_536,
         flush_steps: int = DEFAULT_FLUSH_STEPS,
         row_groups_per_part: int = 4,
         dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
