@@ -497,13 +497,16 @@ def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, e
 
 # -- grouping while the run steps ---------------------------------------------------
 #
-# The open encounters live in a hash table keyed by the pair (open addressing, linear
-# probing): each row of a step finds its encounter and folds into it where it is, so
-# a step costs its rows, not the open encounters. A sorted array merged with each
-# step's sorted rows copied every open encounter at every step instead: 27-36 ms a
-# step against 13 ms on 200 steps of a 5,000-vehicle city (docs/performance.md).
+# The open encounters are dense rows (a free list takes back the rows of closed ones),
+# found through a hash index keyed by the pair (open addressing, linear probing): each
+# row of a step finds its encounter and folds into it where it is, so a step costs its
+# rows, not the open encounters. A sorted array merged with each step's sorted rows
+# copied every open encounter at every step instead: 35-37 ms a step against 11 ms on
+# 200 steps of a 5,000-vehicle city (docs/performance.md). The index, not the rows,
+# is kept at most half full: rows in the index's slots held 2-4x the open encounters,
+# 50-100 MiB more at 10,000 vehicles.
 
-_EMPTY, _DEAD = -1, -2  # slot markers of the table's key array (keys are >= 0)
+_EMPTY, _DEAD = -1, -2  # markers of the index's key slots and of free rows (keys are >= 0)
 # the columns of an encounter's row (float64; the steps and kinds exact as floats)
 _START, _LAST, _STEPS, _KIND_LO, _KIND_HI = 0, 1, 2, 3, 4
 _AGG = 5  # the extremes (_MIN_COLUMNS, then _MAX_COLUMNS), then PET
@@ -513,15 +516,15 @@ _ROW_WIDTH = _ARG + 2 * len(_ARG_COLUMNS)
 
 
 @KERNELS.kernel()
-def _slot_of(slots, key):
-    """Where ``key`` sits in the table (True), else the slot it would take (False)."""
-    mask = slots.shape[0] - 1
+def _slot_of(index_keys, key):
+    """Where ``key`` sits in the index (True), else the slot it would take (False)."""
+    mask = index_keys.shape[0] - 1
     h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
     h ^= h >> np.uint64(32)
     s = np.int64(h & np.uint64(mask))
     free = -1
     while True:
-        k = slots[s]
+        k = index_keys[s]
         if k == key:
             return s, True
         if k == _EMPTY:
@@ -532,97 +535,140 @@ def _slot_of(slots, key):
 
 
 @KERNELS.kernel()
-def _rehash(slots, rows, capacity):
-    """The live encounters in a fresh table of ``capacity`` slots (a power of two)."""
-    new_slots = np.full(capacity, _EMPTY, np.int64)
-    new_rows = np.empty((capacity, rows.shape[1]))
-    for s in range(slots.shape[0]):
-        if slots[s] >= 0:
-            d, _ = _slot_of(new_slots, slots[s])
-            new_slots[d] = slots[s]
-            new_rows[d] = rows[s]
-    return new_slots, new_rows
+def _reindex(index_keys, index_rows, capacity):
+    """The index's live entries in a fresh index of ``capacity`` slots (a power of two)."""
+    new_keys = np.full(capacity, _EMPTY, np.int64)
+    new_rows = np.empty(capacity, np.int64)
+    for s in range(index_keys.shape[0]):
+        if index_keys[s] >= 0:
+            d, _ = _slot_of(new_keys, index_keys[s])
+            new_keys[d] = index_keys[s]
+            new_rows[d] = index_rows[s]
+    return new_keys, new_rows
+
+
+@KERNELS.kernel()
+def _room(keys, rows, n):
+    """``keys`` and ``rows`` with room for row ``n`` (twice the size when full)."""
+    if n < keys.shape[0]:
+        return keys, rows
+    grown_keys = np.empty(2 * keys.shape[0], np.int64)
+    grown_keys[:n] = keys[:n]
+    grown_rows = np.empty((2 * keys.shape[0], rows.shape[1]))
+    grown_rows[:n] = rows[:n]
+    return grown_keys, grown_rows
 
 
 @KERNELS.kernel(
-    "Tuple((int64[:], float64[:, :], int64, int64, int64))(int64[:], float64[:, :], int64, "
-    "int64, int64[:], int64[:], int64[:], int64[:], float32[:, :], float64[:], int64[:], "
+    "Tuple((int64[:], int64[:], int64, int64[:], float64[:, :], int64[:], int64, int64, "
+    "int64[:], float64[:, :], int64))(int64[:], int64[:], int64, int64[:], float64[:, :], "
+    "int64[:], int64, int64, "
+    "int64[:], int64[:], int64[:], int64[:], float32[:, :], float64[:], int64[:], "
     "float64[:], int64, int64[:], float64, int64[:], float64[:, :])"
 )
-def _track_steps(slots, rows, live, dead, ego, other, ego_kind, other_kind, vals, angle,
-                 bounds, times, n_min, arg_cols, gap, closed_keys, closed_rows):  # fmt: skip
-    """Fold several steps of pair rows into the open encounters (``slots``: each
-    encounter's key or a marker; ``rows``: its columns, ``_START`` ...); step k's
-    rows are ``bounds[k]:bounds[k + 1]``, any order, both orders of a pair allowed.
+def _track_steps(index_keys, index_rows, dead, row_keys, rows, free, n_free, n_used,
+                 ego, other, ego_kind, other_kind, vals, angle, bounds, times, n_min,
+                 arg_cols, gap, closed_keys, closed_rows):  # fmt: skip
+    """Fold several steps of pair rows into the open encounters: ``rows`` (their
+    columns, ``_START`` ...; rows from ``n_used`` on never used yet), ``row_keys``
+    (each row's pair key, ``_DEAD`` for a free row), ``free[:n_free]`` (the free
+    rows), found through ``index_keys``/``index_rows`` (a pair's key and its row per
+    slot, or a marker; ``dead`` slots marked ``_DEAD``). Step k's pair rows are
+    ``bounds[k]:bounds[k + 1]``, any order, both orders of a pair allowed.
 
     ``vals [columns, rows]``: minima of the first ``n_min`` columns are kept, maxima
-    of the rest; the row's ``_ARG + k`` is the first time the minimum of column
-    ``arg_cols[k]`` was seen, ``_ARG + len(arg_cols) + k`` the ``angle`` of the row
-    that set it. An encounter seen again after more than ``gap`` closes and a new
-    one opens; after the last step those not seen for more than ``gap`` close.
-    The closed ones go to ``closed_keys``/``closed_rows`` (room for every open
-    encounter and every row). Returns the table (a new one once it had filled
-    half), its live and dead counts, and how many closed."""
+    of the rest; an encounter's ``_ARG + k`` is the first time the minimum of column
+    ``arg_cols[k]`` was seen, ``_ARG + len(arg_cols) + k`` the ``angle`` of the pair
+    row that set it. An encounter seen again after more than ``gap`` closes and a new
+    one opens; after the last step those not seen for more than ``gap`` close. The
+    closed ones go to ``closed_keys``/``closed_rows`` (doubled when full). Returns
+    the state, the closed arrays (new ones where one had to grow) and how many
+    closed."""
     n_closed = 0
     n_arg = arg_cols.shape[0]
     for k in range(times.shape[0]):
         t = times[k]
-        for r in range(bounds[k], bounds[k + 1]):
-            e, o = ego[r], other[r]
+        for p in range(bounds[k], bounds[k + 1]):
+            e, o = ego[p], other[p]
             key = (e << 32) | o if e <= o else (o << 32) | e
-            s, found = _slot_of(slots, key)
-            row = rows[s]
-            if found and row[_LAST] != t:  # the pair's first row of this step
-                if t - row[_LAST] > gap:  # seen again, but after a pause: a new one
-                    closed_keys[n_closed] = key
-                    closed_rows[n_closed] = row
-                    n_closed += 1
-                    found = False
+            s, found = _slot_of(index_keys, key)
+            fresh = not found
+            if found:
+                r = index_rows[s]
+                if rows[r, _LAST] != t:  # the pair's first row of this step
+                    if t - rows[r, _LAST] > gap:  # seen again, but after a pause: a new one
+                        closed_keys, closed_rows = _room(closed_keys, closed_rows, n_closed)
+                        closed_keys[n_closed] = key
+                        closed_rows[n_closed] = rows[r]
+                        n_closed += 1
+                        fresh = True
+                    else:
+                        rows[r, _STEPS] += 1
+                        rows[r, _LAST] = t
+            else:
+                if n_free:
+                    n_free -= 1
+                    r = free[n_free]
                 else:
-                    row[_STEPS] += 1
-                    row[_LAST] = t
-            if not found:
-                if slots[s] != key:  # a free slot (else: the same slot reopened)
-                    if slots[s] == _DEAD:
-                        dead -= 1
-                    live += 1
-                    slots[s] = key
-                row[_START] = row[_LAST] = t
-                row[_STEPS] = 1
-                row[_KIND_LO] = ego_kind[r] if e <= o else other_kind[r]
-                row[_KIND_HI] = other_kind[r] if e <= o else ego_kind[r]
+                    if n_used == rows.shape[0]:  # full: twice the room
+                        grown = np.empty((2 * n_used, rows.shape[1]))
+                        grown[:n_used] = rows
+                        rows = grown
+                        grown_keys = np.full(2 * n_used, _DEAD, np.int64)
+                        grown_keys[:n_used] = row_keys
+                        row_keys = grown_keys
+                        free = np.empty(2 * n_used, np.int64)  # empty when it fills
+                    r = n_used
+                    n_used += 1
+                if index_keys[s] == _DEAD:
+                    dead -= 1
+                index_keys[s] = key
+                index_rows[s] = r
+                row_keys[r] = key
+            if fresh:
+                rows[r, _START] = rows[r, _LAST] = t
+                rows[r, _STEPS] = 1
+                rows[r, _KIND_LO] = ego_kind[p] if e <= o else other_kind[p]
+                rows[r, _KIND_HI] = other_kind[p] if e <= o else ego_kind[p]
                 for c in range(_AGG, rows.shape[1]):
-                    row[c] = np.nan
+                    rows[r, c] = np.nan
             for c in range(vals.shape[0]):
-                v = vals[c, r]
-                cur = row[_AGG + c]
+                v = vals[c, p]
+                cur = rows[r, _AGG + c]
                 if c < n_min:
                     if math.isnan(cur) or v < cur:
-                        row[_AGG + c] = v
+                        rows[r, _AGG + c] = v
                         if not math.isnan(v):  # a new minimum: remember when, and the angle
                             for a in range(n_arg):
                                 if arg_cols[a] == c:
-                                    row[_ARG + a] = t
-                                    row[_ARG + n_arg + a] = angle[r]
+                                    rows[r, _ARG + a] = t
+                                    rows[r, _ARG + n_arg + a] = angle[p]
                 elif math.isnan(cur) or v > cur:
-                    row[_AGG + c] = v
-            if 2 * (live + dead) > slots.shape[0]:  # half full: grow, or only sweep the dead
-                grow = 2 if 4 * live > slots.shape[0] else 1
-                slots, rows = _rehash(slots, rows, grow * slots.shape[0])
+                    rows[r, _AGG + c] = v
+            live = n_used - n_free
+            if 2 * (live + dead) > index_keys.shape[0]:  # half full: grow, or drop the dead
+                grow = 2 if 4 * live > index_keys.shape[0] else 1
+                index_keys, index_rows = _reindex(index_keys, index_rows,
+                                                  grow * index_keys.shape[0])  # fmt: skip
                 dead = 0
     t = times[times.shape[0] - 1]
-    for s in range(slots.shape[0]):
-        if slots[s] >= 0 and t - rows[s, _LAST] > gap:
-            closed_keys[n_closed] = slots[s]
-            closed_rows[n_closed] = rows[s]
+    for r in range(n_used):
+        if row_keys[r] >= 0 and t - rows[r, _LAST] > gap:
+            closed_keys, closed_rows = _room(closed_keys, closed_rows, n_closed)
+            closed_keys[n_closed] = row_keys[r]
+            closed_rows[n_closed] = rows[r]
             n_closed += 1
-            slots[s] = _DEAD
-            live -= 1
+            s, _ = _slot_of(index_keys, row_keys[r])
+            index_keys[s] = _DEAD
             dead += 1
-    if 2 * (live + dead) > slots.shape[0]:
-        slots, rows = _rehash(slots, rows, slots.shape[0])
+            row_keys[r] = _DEAD
+            free[n_free] = r
+            n_free += 1
+    if 2 * (n_used - n_free + dead) > index_keys.shape[0]:
+        index_keys, index_rows = _reindex(index_keys, index_rows, index_keys.shape[0])
         dead = 0
-    return slots, rows, live, dead, n_closed
+    return (index_keys, index_rows, dead, row_keys, rows, free, n_free, n_used, closed_keys,
+            closed_rows, n_closed)  # fmt: skip
 
 
 def _concat(chunks, name: str, dtype=np.float64) -> np.ndarray:
@@ -700,7 +746,7 @@ class EncounterTracker:
     _N_MIN = len(_MIN_COLUMNS)
     _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
     _PET = _AGG + len(_AGG_NAMES)  # the row column that holds PET (NaN: no touch yet)
-    _FIRST_SLOTS = 1024  # the table doubles whenever it is half full
+    _FIRST_SLOTS = 1024  # the index doubles whenever it is half full, the rows when full
     # a pair's key is lower code << 32 | higher code: the PET kernel's a * n_agents + b
     _KEY_BASE = np.int64(1 << 32)
 
@@ -710,11 +756,18 @@ class EncounterTracker:
         self._clear()
 
     def _clear(self) -> None:
-        # the open encounters: a pair's key (lower code << 32 | higher code) or a
-        # marker per slot (_EMPTY, _DEAD), and the encounter's row (_START ...)
-        self._slots = np.full(self._FIRST_SLOTS, _EMPTY, np.int64)
-        self._rows = np.empty((self._FIRST_SLOTS, _ROW_WIDTH))
-        self._live = self._dead = 0
+        # the open encounters: rows (_START ...; those from _used on not used yet), each
+        # row's pair key (lower code << 32 | higher code; _DEAD for a free row), the free
+        # rows (a stack of _n_free), and the hash index: a key or marker per slot and
+        # the row it points to
+        self._rows = np.empty((self._FIRST_SLOTS // 2, _ROW_WIDTH))
+        self._row_keys = np.full(self._FIRST_SLOTS // 2, _DEAD, np.int64)
+        self._free = np.empty(self._FIRST_SLOTS // 2, np.int64)
+        self._n_free = self._used = 0
+        self._index_keys = np.full(self._FIRST_SLOTS, _EMPTY, np.int64)
+        self._index_rows = np.empty(self._FIRST_SLOTS, np.int64)
+        self._dead = 0  # index slots marked _DEAD
+        self._closed_room = 1024  # the room the next call starts with for closing rows
         self._closed: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, rows) per call
         self._closed_end: list[float] = []  # the latest end time in each closed part
         # PET as the run goes: the points of each agents group not yet behind every slab
@@ -758,17 +811,22 @@ class EncounterTracker:
             angle = _concat(chunks, "_angle")
         else:
             angle = np.full(rows, np.nan)
-        # room for every encounter that can close: each open one and one per row
-        closed_keys = np.empty(self._live + rows, np.int64)
-        closed_rows = np.empty((self._live + rows, _ROW_WIDTH))
-        self._slots, self._rows, self._live, self._dead, n_closed = _track_steps(
-            self._slots, self._rows, self._live, self._dead,
+        # room for as many closed encounters as the last call had (the kernel doubles it
+        # when more close): room for every open one and every row, the bound, was 26 MB
+        # a step at 5,000 vehicles, and held the heap's pages of it
+        room = max(self._closed_room, 1)
+        (self._index_keys, self._index_rows, self._dead, self._row_keys, self._rows,
+         self._free, self._n_free, self._used, closed_keys, closed_rows,
+         n_closed) = _track_steps(
+            self._index_keys, self._index_rows, self._dead, self._row_keys, self._rows,
+            self._free, self._n_free, self._used,
             _concat(chunks, "ego_id", np.int64), _concat(chunks, "other_id", np.int64),
             _concat(chunks, "ego_kind", np.int64), _concat(chunks, "other_kind", np.int64),
             vals, angle, bounds, times, self._N_MIN, self._ARG_COLS, self._gap,
-            closed_keys, closed_rows)  # fmt: skip
+            np.empty(room, np.int64), np.empty((room, _ROW_WIDTH)))  # fmt: skip
+        self._closed_room = max(1024, 2 * n_closed)
         if n_closed:
-            # copies of exactly those rows: the buffers have room for a whole group
+            # copies of exactly those rows: the buffers may have more room
             part = (closed_keys[:n_closed].copy(), closed_rows[:n_closed].copy())
             self._closed.append(part)
             self._closed_end.append(float(part[1][:, _LAST].max()))
@@ -777,8 +835,8 @@ class EncounterTracker:
 
     def _open(self) -> tuple[np.ndarray, np.ndarray]:
         """The open encounters' keys and rows (copies, in slot order)."""
-        live = self._slots >= 0
-        return self._slots[live], self._rows[live]
+        live = self._row_keys[: self._used] >= 0
+        return self._row_keys[: self._used][live], self._rows[: self._used][live]
 
     # -- PET as the run goes ----------------------------------------------------------
 
@@ -835,8 +893,11 @@ class EncounterTracker:
         while (self._live_closed < len(self._closed)
                and self._closed_end[self._live_closed] < ended_from):  # fmt: skip
             self._live_closed += 1
-        parts = [*self._closed[self._live_closed :], (self._slots, self._rows)]
-        # an empty or dead slot's row is not an encounter's (its time may be anything)
+        parts = [
+            *self._closed[self._live_closed :],
+            (self._row_keys[: self._used], self._rows[: self._used]),
+        ]
+        # a free row is not an encounter's (its times may be anything)
         chosen = [np.flatnonzero((keys >= 0) & (rows[:, _LAST] >= ended_from))
                   for keys, rows in parts]  # fmt: skip
         keys = np.concatenate([k[at] for (k, _), at in zip(parts, chosen, strict=True)])

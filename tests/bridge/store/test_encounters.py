@@ -388,7 +388,7 @@ def test_tracker_equals_find_encounters_while_its_table_grows_and_reuses_slots()
     while lo < steps:
         tracker.update_steps(chunks[lo : lo + sizes[lo % len(sizes)]])
         lo += sizes[lo % len(sizes)]
-    assert tracker._slots.size >= 8 * 1024  # it grew
+    assert tracker._index_keys.size >= 8 * 1024 and tracker._rows.shape[0] >= 4 * 1024  # grew
     got = pd.DataFrame(tracker.result(vocab))
     words = np.sort(vocab)
     expected = find_encounters(pa.concat_tables(table), words, step_length, params)
