@@ -87,17 +87,17 @@ def _resident_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def give_back_freed_heap(growth: int = GIVE_BACK_GROWTH) -> bool:
+def give_back_freed_heap(growth: int | None = GIVE_BACK_GROWTH) -> bool:
     """Return the heap's free pages to the OS, where :func:`retain_freed_heap` keeps
     them (glibc's ``malloc_trim(0)``, which also releases whole free pages inside
     the heap), once resident memory has grown more than ``growth`` bytes past its
-    level before the last give-back (so the first call always gives back); True
-    when it did. Nothing where the heap is not retained."""
+    level before the last give-back (so the first call always gives back; None:
+    whatever the growth); True when it did. Nothing where the heap is not retained."""
     global _resident_at_give_back
     if _trim is None:
         return False
     resident = _resident_bytes()
-    if resident <= _resident_at_give_back + growth:
+    if growth is not None and resident <= _resident_at_give_back + growth:
         return False
     _trim(0)
     _resident_at_give_back = resident

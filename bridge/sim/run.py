@@ -23,7 +23,7 @@ import numpy as np
 
 import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
-from bridge.sim.allocator import give_back_freed_heap
+from bridge.sim.allocator import GIVE_BACK_GROWTH, give_back_freed_heap
 from bridge.sim.finisher import StepFinisher
 from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
@@ -203,6 +203,19 @@ class _Tally:
         self.phase["bookkeeping"] += wallclock.perf_counter() - t0
 
 
+def _after_row_group(steps: int) -> None:
+    """Give the freed heap back after a Parquet row group of ``steps`` steps.
+
+    A group of one step is a dense scene's (a step with more rows than a group
+    holds): its transient buffers are tens of MB, and giving them back after every
+    such step keeps them out of the peak (a 60 s 5,000-vehicle city: 519-524 MiB
+    against 575-588 MiB given back only on growth), for a few per cent of a step
+    that takes 100 ms or more. The groups of smaller scenes span many steps, whose
+    pages a give-back after each group would fault in again: those give back only
+    once resident memory has grown (``bridge.sim.allocator``)."""
+    give_back_freed_heap(None if steps == 1 else GIVE_BACK_GROWTH)
+
+
 def _version(package: str) -> str:
     try:
         return metadata.version(package)
@@ -337,7 +350,7 @@ class _Run:
                 self.run_id,
                 spec.step_length,
                 spec.flush_steps,
-                after_group=give_back_freed_heap,
+                after_group=_after_row_group,
             )
             self.sinks.append(self.parquet)
             self.sinks.extend(factory(context) for factory in sink_factories)

@@ -127,7 +127,7 @@ class PartWriter:
     ``flush_rows`` rows) the buffer becomes one row group, converted and
     written by ``executor`` (a :class:`BackgroundWriter`, or inline).
     ``on_group(chunks)``, if given, sees each group's per-step chunks first, on
-    the same thread (in step order); ``after_group()`` runs once the group is
+    the same thread (in step order); ``after_group(steps)`` runs once the group is
     written (the run gives freed memory back there).
 
     A row group closes once it holds ``flush_rows`` rows (or one step that holds
@@ -149,7 +149,7 @@ class PartWriter:
         dictionaries: Callable[[], dict[str, pa.Array]] | None = None,
         executor: BackgroundWriter | _Inline | None = None,
         on_group: Callable[[list[dict[str, np.ndarray]]], None] | None = None,
-        after_group: Callable[[], None] | None = None,
+        after_group: Callable[[int], None] | None = None,
     ) -> None:
         self.folder = folder
         self.on_group = on_group
@@ -210,7 +210,7 @@ class PartWriter:
             self._finish_part()
         del table  # its buffers (some are numpy's, zero-copy) are free to give back now
         if self.after_group is not None:
-            self.after_group()
+            self.after_group(len(chunks))
 
     def _finish_part(self) -> None:
         if self._writer is None:
@@ -248,9 +248,9 @@ class ParquetSink:
         run_id: str,
         step_length: float,
         flush_steps: int = DEFAULT_FLUSH_STEPS,
-        after_group: Callable[[], None] | None = None,
+        after_group: Callable[[int], None] | None = None,
     ) -> None:
-        """``after_group``: called on the writer's thread after each row group."""
+        """``after_group(steps)``: called on the writer's thread after each row group."""
         self.root = Path(root)
         self.scenario, self.run_id = scenario, run_id
         # The encounters are grouped, and their PET found, as the pairs and agents go by
