@@ -581,7 +581,8 @@ def _track_steps(index_keys, index_rows, dead, row_keys, rows, free, n_free, n_u
     ``arg_cols[k]`` was seen, ``_ARG + len(arg_cols) + k`` the ``angle`` of the pair
     row that set it. An encounter seen again after more than ``gap`` closes and a new
     one opens; after the last step those not seen for more than ``gap`` close. The
-    closed ones go to ``closed_keys``/``closed_rows`` (doubled when full). Returns
+    closed ones go to ``closed_keys``/``closed_rows``; these and the rows double
+    when full (:func:`_room`; row keys past ``n_used`` are never read). Returns
     the state, the closed arrays (new ones where one had to grow) and how many
     closed."""
     n_closed = 0
@@ -610,14 +611,9 @@ def _track_steps(index_keys, index_rows, dead, row_keys, rows, free, n_free, n_u
                     n_free -= 1
                     r = free[n_free]
                 else:
-                    if n_used == rows.shape[0]:  # full: twice the room
-                        grown = np.empty((2 * n_used, rows.shape[1]))
-                        grown[:n_used] = rows
-                        rows = grown
-                        grown_keys = np.full(2 * n_used, _DEAD, np.int64)
-                        grown_keys[:n_used] = row_keys
-                        row_keys = grown_keys
-                        free = np.empty(2 * n_used, np.int64)  # empty when it fills
+                    row_keys, rows = _room(row_keys, rows, n_used)
+                    if free.shape[0] < rows.shape[0]:  # grown: no row is free now
+                        free = np.empty(rows.shape[0], np.int64)
                     r = n_used
                     n_used += 1
                 if index_keys[s] == _DEAD:
@@ -814,7 +810,7 @@ class EncounterTracker:
         # room for as many closed encounters as the last call had (the kernel doubles it
         # when more close): room for every open one and every row, the bound, was 26 MB
         # a step at 5,000 vehicles, and held the heap's pages of it
-        room = max(self._closed_room, 1)
+        room = self._closed_room
         (self._index_keys, self._index_rows, self._dead, self._row_keys, self._rows,
          self._free, self._n_free, self._used, closed_keys, closed_rows,
          n_closed) = _track_steps(
@@ -834,7 +830,7 @@ class EncounterTracker:
         self._pet_ready_slabs()
 
     def _open(self) -> tuple[np.ndarray, np.ndarray]:
-        """The open encounters' keys and rows (copies, in slot order)."""
+        """The open encounters' keys and rows (copies, in row order)."""
         live = self._row_keys[: self._used] >= 0
         return self._row_keys[: self._used][live], self._rows[: self._used][live]
 
