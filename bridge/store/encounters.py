@@ -459,13 +459,74 @@ def post_encroachment_times(
         if first == hi:  # no point of its own (nobody there for a while): nothing to do
             continue
         lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
-        slab = [time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
-                points.width[lo:hi]]  # fmt: skip
-        _pet_slab(slab, float(t_from), n_agents, enc_keys, enc_start, enc_end, pet_max,
-                  pet_sorted)  # fmt: skip
+        piece = _Points(time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
+                        points.width[lo:hi])  # fmt: skip
+        _pet_in_strips([piece], float(t_from), n_agents, enc_keys, enc_start, enc_end,
+                       pet_max, pet_sorted)  # fmt: skip
     pet[enc_order] = pet_sorted
     pet[np.isinf(pet)] = np.nan
     return pet
+
+
+#: PET takes a slab's points in strips of x of about this many points (each with a
+#: margin of the widest agent), so that the sorted copies its pass
+#: makes (~70 bytes a point) hold a strip, not the slab: a slab of a 5,000-vehicle city
+#: is ~1 M points, and its pass raised the run's resident memory by 50-70 MiB at once.
+PET_STRIP_POINTS = 1 << 18
+
+
+@dataclass(frozen=True)
+class _Points:
+    """Some of a slab's points: time, code, x, y and width (views where they can be)."""
+
+    time: np.ndarray
+    code: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    width: np.ndarray
+
+    def take(self, at: np.ndarray) -> tuple[np.ndarray, ...]:
+        return self.time[at], self.code[at], self.x[at], self.y[at], self.width[at]
+
+    def widest(self) -> float:
+        return float(self.width.max())
+
+
+def _pet_in_strips(pieces, t_from, n_agents, enc_keys, enc_start, enc_end, pet_max,
+                   pet) -> None:  # fmt: skip
+    """:func:`_pet_slab` over ``pieces`` (objects with ``x``, ``take(at)`` and
+    ``widest()``: a slab's points from ``t_from - pet_max`` on), one strip of x at a
+    time. A strip holds the points of its core and of a margin below it as wide as
+    the widest agent: touching footprints are nearer than that, so the lower-x point
+    of a touch lies in the strip whose core holds the other, and the pass meets every
+    pair of a strip's points. A touch within a margin may be found twice; PET keeps
+    the smaller time, so it counts once."""
+    pieces = [piece for piece in pieces if piece.x.size]
+    total = sum(piece.x.size for piece in pieces)
+    if total == 0:
+        return
+    strips = -(-total // PET_STRIP_POINTS)
+    if strips == 1:
+        edges = np.array([-np.inf, np.inf])
+    else:
+        # cuts at quantiles of x, from every k-th point: strips of about equal size
+        step = max(total // (256 * strips), 1)
+        sample = np.concatenate([piece.x[::step] for piece in pieces])
+        cuts = np.unique(np.quantile(sample, np.arange(1, strips) / strips))
+        edges = np.concatenate(([-np.inf], cuts, [np.inf]))
+    margin = max(piece.widest() for piece in pieces)
+    everything = slice(None)
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        taken = [
+            piece.take(everything if len(edges) == 2 else
+                       np.flatnonzero((piece.x >= lo - margin) & (piece.x < hi)))
+            for piece in pieces
+        ]  # fmt: skip
+        strip = [np.concatenate(c) if len(taken) > 1 else c[0]
+                 for c in zip(*taken, strict=True)]  # fmt: skip
+        del taken
+        if strip[0].size and strip[0].max() >= t_from:  # a point of its own
+            _pet_slab(strip, t_from, n_agents, enc_keys, enc_start, enc_end, pet_max, pet)
 
 
 def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, enc_end, pet_max,
@@ -699,14 +760,40 @@ class _PointBlock:
             width_values=widths,
         )
 
-    def between(self, t_from: float, t_to: float) -> tuple[np.ndarray, ...]:
-        """time, code, x, y and width of the points with t_from <= time < t_to."""
+    def between(self, t_from: float, t_to: float) -> _BlockPoints:
+        """The points with t_from <= time < t_to (nothing copied until taken)."""
         first, last = np.searchsorted(self.step_time, (t_from, t_to))
         lo = int(self.step_end[first - 1]) if first else 0
         hi = int(self.step_end[last - 1]) if last else 0
-        counts = np.diff(self.step_end[first:last], prepend=lo)
-        return (np.repeat(self.step_time[first:last], counts), self.code[lo:hi], self.x[lo:hi],
-                self.y[lo:hi], self.width_values[self.width_code[lo:hi]])  # fmt: skip
+        return _BlockPoints(self, lo, hi)
+
+
+@dataclass(frozen=True)
+class _BlockPoints:
+    """Rows ``lo:hi`` of a :class:`_PointBlock`, as :func:`_pet_in_strips` takes them:
+    the time and width of a row are only made for the rows taken."""
+
+    block: _PointBlock
+    lo: int
+    hi: int
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.block.x[self.lo : self.hi]
+
+    def last_time(self) -> float:
+        return float(self.block.step_time[np.searchsorted(self.block.step_end, self.hi - 1,
+                                                          side="right")])  # fmt: skip
+
+    def take(self, at) -> tuple[np.ndarray, ...]:
+        block = self.block
+        rows = np.arange(self.lo, self.hi)[at]
+        step = np.searchsorted(block.step_end, rows, side="right")
+        return (block.step_time[step], block.code[rows], block.x[rows], block.y[rows],
+                block.width_values[block.width_code[rows]])  # fmt: skip
+
+    def widest(self) -> float:
+        return float(self.block.width_values.max())
 
 
 class EncounterTracker:
@@ -878,11 +965,9 @@ class EncounterTracker:
         while self._points and self._points[0].step_time[-1] < partners_from:
             self._points.pop(0)  # behind this slab's partners, so behind every later slab's
         pieces = [block.between(partners_from, t_to) for block in self._points]
-        pieces = [piece for piece in pieces if piece[0].size]
-        if not pieces or pieces[-1][0][-1] < t_from:  # no point of its own
+        pieces = [piece for piece in pieces if piece.hi > piece.lo]
+        if not pieces or pieces[-1].last_time() < t_from:  # no point of its own
             return
-        slab = [np.concatenate(c) for c in zip(*pieces, strict=True)]
-        del pieces
         # the encounters a touch of this slab can belong to: ended at most 2 pet_max
         # before it (a touch's earlier point is at most pet_max before the slab)
         ended_from = t_from - 2 * pet_max
@@ -905,8 +990,8 @@ class EncounterTracker:
         )  # fmt: skip
         order = np.argsort(keys, kind="stable")
         pet = np.full(keys.size, np.inf)
-        _pet_slab(slab, float(t_from), self._KEY_BASE, keys[order],
-                  starts[order], ends[order], float(pet_max), pet)  # fmt: skip
+        _pet_in_strips(pieces, float(t_from), self._KEY_BASE, keys[order],
+                       starts[order], ends[order], float(pet_max), pet)  # fmt: skip
         found = np.full(keys.size, np.inf)
         found[order] = pet
         offset = 0

@@ -31,9 +31,22 @@ def pet_in_short_slabs(agents, vocabulary, encounters, params):
         encounters_module.PET_SLAB_S = saved
 
 
+def pet_in_narrow_strips(agents, vocabulary, encounters, params):
+    """The compiled PET in short slabs, each cut into strips of x of a few points (a
+    run's hold 262,144): a touch must be found whichever side of a cut its points lie."""
+    saved = encounters_module.PET_STRIP_POINTS
+    encounters_module.PET_STRIP_POINTS = 5
+    try:
+        return pet_in_short_slabs(agents, vocabulary, encounters, params)
+    finally:
+        encounters_module.PET_STRIP_POINTS = saved
+
+
 PETS = pytest.mark.parametrize(
-    "pet_of", [post_encroachment_times, pet_in_short_slabs, post_encroachment_times_reference]
-)
+    "pet_of",
+    [post_encroachment_times, pet_in_short_slabs, pet_in_narrow_strips,
+     post_encroachment_times_reference],
+)  # fmt: skip
 
 
 def tracked_encounters(pairs, vocabulary, step_length, params):
@@ -290,12 +303,14 @@ def streamed_scene():
     return pa.table(agents), pa.Table.from_pylist(pairs)
 
 
-def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch):
+@pytest.mark.parametrize("strip_points", [1 << 18, 7])
+def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch, strip_points):
     """The tracker fed as a run's sink feeds it (pairs with their conflict angles, the
     agents' points, in row groups of a few steps) finds the PET and conflict types that
     the reference path computes from the stored tables afterwards, and most of it
-    before the end."""
+    before the end; also with each slab cut into strips of a few points."""
     monkeypatch.setattr(encounters_module, "PET_SLAB_S", 0.5)
+    monkeypatch.setattr(encounters_module, "PET_STRIP_POINTS", strip_points)
     params = EncounterParams(gap_s=1.0, pet_max_s=3.0)
     agents, pairs = streamed_scene()
     vocab = np.array(["F", "E", "D", "C", "B", "A"], dtype=object)  # codes unlike string order
