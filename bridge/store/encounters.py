@@ -469,10 +469,11 @@ def post_encroachment_times(
 
 
 #: PET takes a slab's points in strips of x of about this many points (each with a
-#: margin of the widest agent), so that the sorted copies its pass
-#: makes (~70 bytes a point) hold a strip, not the slab: a slab of a 5,000-vehicle city
-#: is ~1 M points, and its pass raised the run's resident memory by 50-70 MiB at once.
-PET_STRIP_POINTS = 1 << 18
+#: margin of the widest agent), so that the sorted copies its pass makes (~70 bytes a
+#: point) hold a strip, not the slab: a slab of a 5,000-vehicle city is ~1 M points,
+#: and its pass raised the run's resident memory by 50-70 MiB at once. Strips of
+#: 65,536 points cost the 5,000-vehicle city's passes no measurable time.
+PET_STRIP_POINTS = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -796,6 +797,53 @@ class _BlockPoints:
         return float(self.block.width_values.max())
 
 
+class _Encounters:
+    """Encounters column-wise and compactly: the closed ones of a tracker call, and at
+    the end the open ones. The kernel's rows hold 17 float64 each (144 bytes with the
+    key); these 82: the extremes of float32 measures as float32 (exact), the steps and
+    kinds as integers, and only the critical step's time and angle, which are final
+    once an encounter has closed. A 5,000-vehicle city closes ~4,400 encounters a
+    second, all held until the run ends."""
+
+    _FIELDS = ("keys", "start", "last", "steps", "kinds", "extremes", "pet", "critical")
+
+    def __init__(self, keys, start, last, steps, kinds, extremes, pet, critical) -> None:
+        self.keys = keys  # int64: lower code << 32 | higher code
+        self.start, self.last = start, last  # float64 [s]
+        self.steps = steps  # int32
+        self.kinds = kinds  # int8 [n, 2]: the kinds of the lower and of the higher code
+        self.extremes = extremes  # float32 [n, 7]: _MIN_COLUMNS, then _MAX_COLUMNS
+        self.pet = pet  # float64 [s], NaN: no touch (yet)
+        self.critical = critical  # float64 [n, 2]: time and conflict angle of the critical step
+
+    @classmethod
+    def of_rows(cls, keys: np.ndarray, rows: np.ndarray) -> _Encounters:
+        """From the kernel's rows (copies: the rows may be reused). The critical step is
+        the first of the minimum 2-D TTC, else (never finite) of the minimum distance."""
+        n_arg = len(_ARG_COLUMNS)
+        finite = np.isfinite(rows[:, _AGG + _MIN_COLUMNS.index("ttc_2d")])[:, None]
+        critical = np.where(finite, rows[:, _ARG : _ARG + 2 * n_arg : n_arg],
+                            rows[:, _ARG + 1 : _ARG + 2 * n_arg : n_arg])  # fmt: skip
+        return cls(
+            keys.copy(), rows[:, _START].copy(), rows[:, _LAST].copy(),
+            rows[:, _STEPS].astype(np.int32), rows[:, _KIND_LO : _KIND_HI + 1].astype(np.int8),
+            rows[:, _AGG : _AGG + len(_AGG_NAMES)].astype(np.float32),
+            rows[:, _AGG + len(_AGG_NAMES)].copy(), critical,
+        )  # fmt: skip
+
+    @classmethod
+    def concat(cls, parts: list[_Encounters], release: bool) -> _Encounters:
+        """One of all ``parts``; with ``release`` each part lets go of a column once it
+        is copied (nothing else may hold them then), so they are not held twice."""
+        columns = {}
+        for name in cls._FIELDS:
+            columns[name] = np.concatenate([getattr(part, name) for part in parts])
+            if release:
+                for part in parts:
+                    setattr(part, name, None)
+        return cls(**columns)
+
+
 class EncounterTracker:
     """Groups the scored pairs into encounters step by step (what ``find_encounters``
     does on a stored pairs table, with the same result; a test holds it to that).
@@ -851,7 +899,7 @@ class EncounterTracker:
         self._index_rows = np.empty(self._FIRST_SLOTS, np.int64)
         self._dead = 0  # index slots marked _DEAD
         self._closed_room = 1024  # the room the next call starts with for closing rows
-        self._closed: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, rows) per call
+        self._closed: list[_Encounters] = []  # those closed, one part per call
         self._closed_end: list[float] = []  # the latest end time in each closed part
         # PET as the run goes: the points of each agents group not yet behind every slab
         # to come (_PointBlock), and how far the inputs have come
@@ -909,10 +957,9 @@ class EncounterTracker:
             np.empty(room, np.int64), np.empty((room, _ROW_WIDTH)))  # fmt: skip
         self._closed_room = max(1024, 2 * n_closed)
         if n_closed:
-            # copies of exactly those rows: the buffers may have more room
-            part = (closed_keys[:n_closed].copy(), closed_rows[:n_closed].copy())
+            part = _Encounters.of_rows(closed_keys[:n_closed], closed_rows[:n_closed])
             self._closed.append(part)
-            self._closed_end.append(float(part[1][:, _LAST].max()))
+            self._closed_end.append(float(part.last.max()))
         self._pairs_until = float(times[-1])
         self._pet_ready_slabs()
 
@@ -974,19 +1021,21 @@ class EncounterTracker:
         while (self._live_closed < len(self._closed)
                and self._closed_end[self._live_closed] < ended_from):  # fmt: skip
             self._live_closed += 1
-        parts = [
-            *self._closed[self._live_closed :],
-            (self._row_keys[: self._used], self._rows[: self._used]),
-        ]
+        # (keys, start, end, PET) of the closed parts that may still be touched, then of
+        # the open rows (whose PET column is written in place)
+        rows = self._rows[: self._used]
+        parts = [(part.keys, part.start, part.last, part.pet)
+                 for part in self._closed[self._live_closed :]]  # fmt: skip
+        parts.append((self._row_keys[: self._used], rows[:, _START], rows[:, _LAST], None))
         # a free row is not an encounter's (its times may be anything)
-        chosen = [np.flatnonzero((keys >= 0) & (rows[:, _LAST] >= ended_from))
-                  for keys, rows in parts]  # fmt: skip
-        keys = np.concatenate([k[at] for (k, _), at in zip(parts, chosen, strict=True)])
+        chosen = [np.flatnonzero((keys >= 0) & (last >= ended_from))
+                  for keys, _, last, _ in parts]  # fmt: skip
+        keys = np.concatenate([part[0][at] for part, at in zip(parts, chosen, strict=True)])
         if keys.size == 0:
             return
         starts, ends = (
-            np.concatenate([r[at, col] for (_, r), at in zip(parts, chosen, strict=True)])
-            for col in (_START, _LAST)
+            np.concatenate([part[col][at] for part, at in zip(parts, chosen, strict=True)])
+            for col in (1, 2)
         )  # fmt: skip
         order = np.argsort(keys, kind="stable")
         pet = np.full(keys.size, np.inf)
@@ -995,12 +1044,16 @@ class EncounterTracker:
         found = np.full(keys.size, np.inf)
         found[order] = pet
         offset = 0
-        for (_, rows), at in zip(parts, chosen, strict=True):
+        for (*_, pet_of), at in zip(parts, chosen, strict=True):
             mine = found[offset : offset + at.size]
             offset += at.size
             hit = np.isfinite(mine)
-            if hit.any():
+            if not hit.any():
+                continue
+            if pet_of is None:  # the open rows
                 rows[at[hit], self._PET] = np.fmin(rows[at[hit], self._PET], mine[hit])
+            else:
+                pet_of[at[hit]] = np.fmin(pet_of[at[hit]], mine[hit])
 
     def result(self, vocabulary: np.ndarray, *, release: bool = False) -> dict[str, np.ndarray]:
         """All encounters, the columns ``find_encounters`` returns, ``vocabulary``
@@ -1012,19 +1065,14 @@ class EncounterTracker:
         are what was found as the run went (call :meth:`finish_pet` first). With
         ``release`` the tracker gives up its encounters as it builds the result (the
         run's path, once at its end: a dense city holds hundreds of thousands)."""
-        parts = [*self._closed, self._open()]
+        parts = [*self._closed, _Encounters.of_rows(*self._open())]
         if release:
             self._clear()
-        keys = np.concatenate([k for k, _ in parts])
-        table = np.concatenate([r for _, r in parts])
+        found = _Encounters.concat(parts, release)
         del parts
-        times = table[:, _START : _LAST + 1]
-        steps = table[:, _STEPS]
-        kinds = table[:, _KIND_LO : _KIND_HI + 1].astype(np.int64)
-        agg = table[:, _AGG : _AGG + _N_AGG]
-        arg = table[:, _ARG:]
-        lo, hi = keys >> 32, keys & 0xFFFFFFFF
-        del keys
+        kinds = found.kinds.astype(np.int64)
+        lo, hi = found.keys >> 32, found.keys & 0xFFFFFFFF
+        found.keys = None
         vocabulary = np.asarray(vocabulary, dtype=object)
         # each id's place in string order: compared and sorted as integers
         rank = np.empty(len(vocabulary), np.int64)
@@ -1034,13 +1082,7 @@ class EncounterTracker:
         kind_a = np.where(swap, kinds[:, 1], kinds[:, 0])
         kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
         del lo, hi, swap, kinds
-        min_ttc_2d = agg[:, _MIN_COLUMNS.index("ttc_2d")]
-        finite = np.isfinite(min_ttc_2d)
-        n_arg = len(_ARG_COLUMNS)
-        critical = np.where(finite, arg[:, 0], arg[:, 1])
-        angle = np.where(finite, arg[:, n_arg], arg[:, n_arg + 1])
-        del arg
-        order = np.lexsort((times[:, 0], rank[b], rank[a]))
+        order = np.lexsort((found.start, rank[b], rank[a]))
         a, b = a[order], b[order]
         labels = np.array(KIND_LABELS, dtype=object)
         extremes = (*_MIN_COLUMNS, *_MAX_COLUMNS)
@@ -1050,16 +1092,15 @@ class EncounterTracker:
             "agent_b": vocabulary[b],
             "kind_a": labels[kind_a[order]],
             "kind_b": labels[kind_b[order]],
-            "start_time": times[order, 0],
-            "end_time": times[order, 1],
-            "steps": steps[order].astype(np.int32),
-            # float64 extremes of float32 measures: exact in float32, as stored
-            **{_AGG_NAMES[c]: agg[order, k].astype(np.float32) for k, c in enumerate(extremes)},
-            "pet": table[order, self._PET],
+            "start_time": found.start[order],
+            "end_time": found.last[order],
+            "steps": found.steps[order],
+            **{_AGG_NAMES[c]: found.extremes[order, k] for k, c in enumerate(extremes)},
+            "pet": found.pet[order],
             "_a": a,
             "_b": b,
-            "_critical_time": critical[order],
-            "_critical_angle": angle[order],
+            "_critical_time": found.critical[order, 0],
+            "_critical_angle": found.critical[order, 1],
         }
 
 

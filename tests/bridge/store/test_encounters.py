@@ -33,7 +33,7 @@ def pet_in_short_slabs(agents, vocabulary, encounters, params):
 
 def pet_in_narrow_strips(agents, vocabulary, encounters, params):
     """The compiled PET in short slabs, each cut into strips of x of a few points (a
-    run's hold 262,144): a touch must be found whichever side of a cut its points lie."""
+    run's hold 65,536): a touch must be found whichever side of a cut its points lie."""
     saved = encounters_module.PET_STRIP_POINTS
     encounters_module.PET_STRIP_POINTS = 5
     try:
@@ -303,7 +303,7 @@ def streamed_scene():
     return pa.table(agents), pa.Table.from_pylist(pairs)
 
 
-@pytest.mark.parametrize("strip_points", [1 << 18, 7])
+@pytest.mark.parametrize("strip_points", [1 << 16, 7])
 def test_pet_and_conflict_types_found_as_the_run_goes(monkeypatch, strip_points):
     """The tracker fed as a run's sink feeds it (pairs with their conflict angles, the
     agents' points, in row groups of a few steps) finds the PET and conflict types that
