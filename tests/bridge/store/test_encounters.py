@@ -1,5 +1,7 @@
 """Encounters and post-encroachment time on hand-made trajectories."""
 
+import contextlib
+
 import numpy as np
 import pandas as pd
 import pyarrow as pa
@@ -19,27 +21,32 @@ from bridge.store.encounters import (
 from risknet.frame import KIND_LABELS
 
 
+@contextlib.contextmanager
+def _module_values(**values):
+    """The encounters module's constants set to ``values`` for the block."""
+    saved = {name: getattr(encounters_module, name) for name in values}
+    for name, value in values.items():
+        setattr(encounters_module, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(encounters_module, name, value)
+
+
 # the compiled PET used by runs, and the KD-tree definition it must equal
 def pet_in_short_slabs(agents, vocabulary, encounters, params):
     """The compiled PET with time slabs far shorter than the trajectories and than
-    pet_max (a run's are 20 s): each point must still meet every earlier partner."""
-    saved = encounters_module.PET_SLAB_S
-    encounters_module.PET_SLAB_S = 0.35
-    try:
+    pet_max (a run's are 10 s): each point must still meet every earlier partner."""
+    with _module_values(PET_SLAB_S=0.35):
         return post_encroachment_times(agents, vocabulary, encounters, params)
-    finally:
-        encounters_module.PET_SLAB_S = saved
 
 
 def pet_in_narrow_strips(agents, vocabulary, encounters, params):
     """The compiled PET in short slabs, each cut into strips of x of a few points (a
     run's hold 65,536): a touch must be found whichever side of a cut its points lie."""
-    saved = encounters_module.PET_STRIP_POINTS
-    encounters_module.PET_STRIP_POINTS = 5
-    try:
-        return pet_in_short_slabs(agents, vocabulary, encounters, params)
-    finally:
-        encounters_module.PET_STRIP_POINTS = saved
+    with _module_values(PET_SLAB_S=0.35, PET_STRIP_POINTS=5):
+        return post_encroachment_times(agents, vocabulary, encounters, params)
 
 
 PETS = pytest.mark.parametrize(
