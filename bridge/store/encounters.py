@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -1065,6 +1065,17 @@ class EncounterTracker:
         are what was found as the run went (call :meth:`finish_pet` first). With
         ``release`` the tracker gives up its encounters as it builds the result (the
         run's path, once at its end: a dense city holds hundreds of thousands)."""
+        (whole,) = self.result_slices(vocabulary, release=release)
+        return whole
+
+    def result_slices(
+        self, vocabulary: np.ndarray, *, release: bool = False, rows: int | None = None
+    ) -> Iterator[dict[str, np.ndarray]]:
+        """:meth:`result`'s columns, ``rows`` encounters at a time in encounter-id order
+        (None: all in one), so that a dense run's table need not be built whole: its
+        columns for 264,000 encounters (a 5,000-vehicle city's minute) are ~40 MB.
+        Nothing is done until the first slice is asked for; at least one slice comes,
+        empty where there are no encounters."""
         parts = [*self._closed, _Encounters.of_rows(*self._open())]
         if release:
             self._clear()
@@ -1083,51 +1094,65 @@ class EncounterTracker:
         kind_b = np.where(swap, kinds[:, 0], kinds[:, 1])
         del lo, hi, swap, kinds
         order = np.lexsort((found.start, rank[b], rank[a]))
-        a, b = a[order], b[order]
         labels = np.array(KIND_LABELS, dtype=object)
         extremes = (*_MIN_COLUMNS, *_MAX_COLUMNS)
-        return {
-            "encounter_id": np.arange(order.size, dtype=np.int32),
-            "agent_a": vocabulary[a],
-            "agent_b": vocabulary[b],
-            "kind_a": labels[kind_a[order]],
-            "kind_b": labels[kind_b[order]],
-            "start_time": found.start[order],
-            "end_time": found.last[order],
-            "steps": found.steps[order],
-            **{_AGG_NAMES[c]: found.extremes[order, k] for k, c in enumerate(extremes)},
-            "pet": found.pet[order],
-            "_a": a,
-            "_b": b,
-            "_critical_time": found.critical[order, 0],
-            "_critical_angle": found.critical[order, 1],
-        }
+        n = order.size
+        step = n if rows is None else max(int(rows), 1)
+        for first in range(0, n, step) if n else (0,):
+            at = order[first : first + step]
+            yield {
+                "encounter_id": np.arange(first, first + at.size, dtype=np.int32),
+                "agent_a": vocabulary[a[at]],
+                "agent_b": vocabulary[b[at]],
+                "kind_a": labels[kind_a[at]],
+                "kind_b": labels[kind_b[at]],
+                "start_time": found.start[at],
+                "end_time": found.last[at],
+                "steps": found.steps[at],
+                **{_AGG_NAMES[c]: found.extremes[at, k] for k, c in enumerate(extremes)},
+                "pet": found.pet[at],
+                "_a": a[at],
+                "_b": b[at],
+                "_critical_time": found.critical[at, 0],
+                "_critical_angle": found.critical[at, 1],
+            }
 
 
 _ENCOUNTER_GROUP_ROWS = 1 << 17  # rows converted to Arrow at a time when writing
 
 
 def _write_table(root: Path, scenario: str, run_id: str, encounters: Columns | pd.DataFrame) -> int:
-    """Write the encounters as one part file, converting a slice of rows at a time (a
-    dense run's table would otherwise be held twice, as numpy and as Arrow)."""
-    columns = {f.name: np.asarray(encounters[f.name]) for f in ENCOUNTERS_SCHEMA}
-    rows = _rows(encounters)
+    """Write the encounters as one part file (see :func:`_write_slices`)."""
+    return _write_slices(root, scenario, run_id, [encounters])
+
+
+def _write_slices(root: Path, scenario: str, run_id: str, slices: Iterable) -> int:
+    """Write the encounters, given as consecutive slices of rows (each columns or a
+    DataFrame), as one part file, converting at most ``_ENCOUNTER_GROUP_ROWS`` rows
+    at a time (a dense run's table would otherwise be held twice, as numpy and as
+    Arrow); how many rows."""
     folder = partition_dir(root, "encounters", scenario, run_id)
     folder.mkdir(parents=True, exist_ok=True)
     final = folder / "part-00000.parquet"
     tmp = temporary_path(final)
+    total = 0
     with pq.ParquetWriter(tmp, ENCOUNTERS_SCHEMA, compression="zstd") as writer:
-        for lo in range(0, rows, _ENCOUNTER_GROUP_ROWS):
-            part = slice(lo, lo + _ENCOUNTER_GROUP_ROWS)
-            # NaN is stored as null, as pandas' conversion does (from_pandas)
-            writer.write_table(pa.Table.from_arrays(
-                [pa.array(columns[f.name][part], type=f.type, from_pandas=True)
-                 for f in ENCOUNTERS_SCHEMA],
-                schema=ENCOUNTERS_SCHEMA,
-            ))  # fmt: skip
-            pa.default_memory_pool().release_unused()
+        for encounters in slices:
+            columns = {f.name: np.asarray(encounters[f.name]) for f in ENCOUNTERS_SCHEMA}
+            rows = _rows(encounters)
+            for lo in range(0, rows, _ENCOUNTER_GROUP_ROWS):
+                part = slice(lo, lo + _ENCOUNTER_GROUP_ROWS)
+                # NaN is stored as null, as pandas' conversion does (from_pandas)
+                writer.write_table(pa.Table.from_arrays(
+                    [pa.array(columns[f.name][part], type=f.type, from_pandas=True)
+                     for f in ENCOUNTERS_SCHEMA],
+                    schema=ENCOUNTERS_SCHEMA,
+                ))  # fmt: skip
+                pa.default_memory_pool().release_unused()
+            total += rows
+            del columns, encounters
     os.replace(tmp, final)
-    return rows
+    return total
 
 
 _AGENT_COLUMNS = ["time", "agent_id", "x", "y", "width", "heading"]
@@ -1139,9 +1164,15 @@ def write_tracked_encounters(
     """The run-time path: the tracker's encounters, with the PET and conflict angles it
     found as the run went (nothing is read back)."""
     tracker.finish_pet()
-    encounters = tracker.result(np.asarray(vocabulary, dtype=object), release=True)
+    slices = tracker.result_slices(
+        np.asarray(vocabulary, dtype=object), release=True, rows=_ENCOUNTER_GROUP_ROWS
+    )
+    return _write_slices(Path(root), scenario, run_id, map(_with_conflict_type, slices))
+
+
+def _with_conflict_type(encounters: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     encounters["conflict_type"] = classify_conflict_angles(encounters["_critical_angle"])
-    return _write_table(Path(root), scenario, run_id, encounters)
+    return encounters
 
 
 def write_encounters(

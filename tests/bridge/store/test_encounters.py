@@ -411,7 +411,13 @@ def test_tracker_equals_find_encounters_while_its_table_grows_and_reuses_slots()
         tracker.update_steps(chunks[lo : lo + sizes[lo % len(sizes)]])
         lo += sizes[lo % len(sizes)]
     assert tracker._index_keys.size >= 8 * 1024 and tracker._rows.shape[0] >= 4 * 1024  # grew
-    got = pd.DataFrame(tracker.result(vocab))
+    # the run writes the table in slices: together they are the whole, in id order
+    slices = list(tracker.result_slices(vocab, rows=4_001))
+    whole = tracker.result(vocab, release=True)
+    assert len(slices) == -(-len(whole["encounter_id"]) // 4_001) > 2
+    for name, column in whole.items():
+        np.testing.assert_array_equal(np.concatenate([s[name] for s in slices]), column)
+    got = pd.DataFrame(whole)
     words = np.sort(vocab)
     expected = find_encounters(pa.concat_tables(table), words, step_length, params)
     assert len(expected) > 2 * n_pairs  # most pairs had several encounters
