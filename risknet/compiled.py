@@ -53,6 +53,11 @@ CACHE_ENV = "RISKNET_CACHE"
 # and the GIL released while it runs (SUMO steps on the other thread meanwhile)
 DEFAULT_OPTIONS = {"cache": True, "nogil": True}
 BUILD_TIMEOUT_S = 900.0  # a slow machine compiles a set in about a minute
+# Versions of one module's kernels kept in the cache, the most recently built: two
+# checkouts of different versions sharing the cache (a branch beside main, a clean
+# clone testing beside a working tree) then do not rebuild each other's kernels, a
+# minute each time, nor find them deleted in the middle of a run or a test suite.
+KEPT_VERSIONS = 4
 
 
 @dataclass
@@ -228,13 +233,36 @@ class KernelSet:
             built = Path(tmp) / so.name
             if done is not None and done.returncode == 0 and built.exists():
                 os.replace(built, so)
-                for old in so.parent.glob(f"rk_{self.module.replace('.', '_')}_*"):
-                    if old.name.split(".")[0] != so.name.split(".")[0]:
-                        old.unlink(missing_ok=True)  # earlier versions of this source
+                _prune_versions(so.parent, f"rk_{self.module.replace('.', '_')}")
                 return
         failed.write_text(reason + "\n", encoding="utf-8")
         print(f"risknet: the kernels of {self.module} could not be compiled ahead of time "
               f"({reason}); numba compiles them just in time instead", file=sys.stderr)  # fmt: skip
+
+
+def _prune_versions(folder: Path, prefix: str, keep: int = KEPT_VERSIONS) -> None:
+    """Delete all but the ``keep`` most recently built versions of one module's kernels
+    in ``folder``: the files ``PREFIX_<16 hex digits>.*`` (the extension module, its
+    lock, a failure marker), grouped by version and ordered by their newest file."""
+    versions: dict[str, list[Path]] = {}
+    for path in folder.glob(f"{prefix}_*"):
+        name = path.name.split(".")[0]
+        key = name[len(prefix) + 1 :]
+        if len(key) == 16 and all(c in "0123456789abcdef" for c in key):
+            versions.setdefault(name, []).append(path)
+
+    def built(name: str) -> float:
+        times = []
+        for path in versions[name]:
+            try:
+                times.append(path.stat().st_mtime)
+            except OSError:  # removed meanwhile by another process
+                pass
+        return max(times, default=0.0)
+
+    for name in sorted(versions, key=built, reverse=True)[keep:]:
+        for path in versions[name]:
+            path.unlink(missing_ok=True)
 
 
 def _compile_ahead(module: str, name: str, out_dir: str) -> None:

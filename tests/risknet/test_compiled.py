@@ -115,3 +115,29 @@ def test_an_unusable_cache_falls_back_to_the_jit(tmp_path):
     out, err = _finish(_probe(tmp_path, "a", RISKNET_CACHE=str(blocked)))
     assert out == "jit jit True"
     assert err.count("compiled just in time") == 2, err
+
+
+def test_the_cache_keeps_the_latest_versions_of_a_module(tmp_path):
+    """Building a version prunes the cache to the most recently built few of that
+    module (so that checkouts of different versions sharing it do not rebuild each
+    other's kernels), and leaves every other module's files alone."""
+    from risknet.compiled import _prune_versions
+
+    def version(name: str, built: float, suffixes=(".so", ".lock")) -> list:
+        files = [tmp_path / f"{name}{suffix}" for suffix in suffixes]
+        for path in files:
+            path.write_text("")
+            os.utime(path, (built, built))
+        return files
+
+    newest = version("rk_risknet_fast_" + "a" * 16, 400.0)
+    second = version("rk_risknet_fast_" + "b" * 16, 300.0, (".so",))
+    failed = version("rk_risknet_fast_" + "c" * 16, 200.0, (".failed", ".lock"))
+    oldest = version("rk_risknet_fast_" + "d" * 16, 100.0)
+    other = version("rk_risknet_fast_extra_" + "e" * 16, 50.0)  # another module
+    _prune_versions(tmp_path, "rk_risknet_fast", keep=3)
+    assert all(p.exists() for p in (*newest, *second, *failed, *other))
+    assert not any(p.exists() for p in oldest)
+    _prune_versions(tmp_path, "rk_risknet_fast", keep=1)
+    assert all(p.exists() for p in (*newest, *other))
+    assert not any(p.exists() for p in (*second, *failed))
