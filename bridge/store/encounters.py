@@ -50,6 +50,7 @@ import math
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -573,6 +574,7 @@ _EMPTY, _DEAD = -1, -2  # markers of the index's key slots and of free rows (key
 _START, _LAST, _STEPS, _KIND_LO, _KIND_HI = 0, 1, 2, 3, 4
 _AGG = 5  # the extremes (_MIN_COLUMNS, then _MAX_COLUMNS), then PET
 _N_AGG = len(_AGG_NAMES) + 1
+_PET = _AGG + len(_AGG_NAMES)  # the row column that holds PET (NaN: no touch yet)
 _ARG = _AGG + _N_AGG  # first time of each _ARG_COLUMNS minimum, then the angle then
 _ROW_WIDTH = _ARG + 2 * len(_ARG_COLUMNS)
 
@@ -797,6 +799,7 @@ class _BlockPoints:
         return float(self.block.width_values.max())
 
 
+@dataclass(eq=False)
 class _Encounters:
     """Encounters column-wise and compactly: the closed ones of a tracker call, and at
     the end the open ones. The kernel's rows hold 17 float64 each (144 bytes with the
@@ -805,16 +808,14 @@ class _Encounters:
     once an encounter has closed. A 5,000-vehicle city closes ~4,400 encounters a
     second, all held until the run ends."""
 
-    _FIELDS = ("keys", "start", "last", "steps", "kinds", "extremes", "pet", "critical")
-
-    def __init__(self, keys, start, last, steps, kinds, extremes, pet, critical) -> None:
-        self.keys = keys  # int64: lower code << 32 | higher code
-        self.start, self.last = start, last  # float64 [s]
-        self.steps = steps  # int32
-        self.kinds = kinds  # int8 [n, 2]: the kinds of the lower and of the higher code
-        self.extremes = extremes  # float32 [n, 7]: _MIN_COLUMNS, then _MAX_COLUMNS
-        self.pet = pet  # float64 [s], NaN: no touch (yet)
-        self.critical = critical  # float64 [n, 2]: time and conflict angle of the critical step
+    keys: np.ndarray  # int64: lower code << 32 | higher code
+    start: np.ndarray  # float64 [s]
+    last: np.ndarray  # float64 [s]
+    steps: np.ndarray  # int32
+    kinds: np.ndarray  # int8 [n, 2]: the kinds of the lower and of the higher code
+    extremes: np.ndarray  # float32 [n, 7]: _MIN_COLUMNS, then _MAX_COLUMNS
+    pet: np.ndarray  # float64 [s], NaN: no touch (yet)
+    critical: np.ndarray  # float64 [n, 2]: time and conflict angle of the critical step
 
     @classmethod
     def of_rows(cls, keys: np.ndarray, rows: np.ndarray) -> _Encounters:
@@ -827,8 +828,7 @@ class _Encounters:
         return cls(
             keys.copy(), rows[:, _START].copy(), rows[:, _LAST].copy(),
             rows[:, _STEPS].astype(np.int32), rows[:, _KIND_LO : _KIND_HI + 1].astype(np.int8),
-            rows[:, _AGG : _AGG + len(_AGG_NAMES)].astype(np.float32),
-            rows[:, _AGG + len(_AGG_NAMES)].copy(), critical,
+            rows[:, _AGG:_PET].astype(np.float32), rows[:, _PET].copy(), critical,
         )  # fmt: skip
 
     @classmethod
@@ -836,7 +836,7 @@ class _Encounters:
         """One of all ``parts``; with ``release`` each part lets go of a column once it
         is copied (nothing else may hold them then), so they are not held twice."""
         columns = {}
-        for name in cls._FIELDS:
+        for name in (f.name for f in dataclass_fields(cls)):
             columns[name] = np.concatenate([getattr(part, name) for part in parts])
             if release:
                 for part in parts:
@@ -876,7 +876,6 @@ class EncounterTracker:
 
     _N_MIN = len(_MIN_COLUMNS)
     _ARG_COLS = np.array([_MIN_COLUMNS.index(c) for c in _ARG_COLUMNS], np.int64)
-    _PET = _AGG + len(_AGG_NAMES)  # the row column that holds PET (NaN: no touch yet)
     _FIRST_SLOTS = 1024  # the index doubles whenever it is half full, the rows when full
     # a pair's key is lower code << 32 | higher code: the PET kernel's a * n_agents + b
     _KEY_BASE = np.int64(1 << 32)
@@ -1051,7 +1050,7 @@ class EncounterTracker:
             if not hit.any():
                 continue
             if pet_of is None:  # the open rows
-                rows[at[hit], self._PET] = np.fmin(rows[at[hit], self._PET], mine[hit])
+                rows[at[hit], _PET] = np.fmin(rows[at[hit], _PET], mine[hit])
             else:
                 pet_of[at[hit]] = np.fmin(pet_of[at[hit]], mine[hit])
 
