@@ -24,6 +24,7 @@ import math
 import numpy as np
 
 from risknet.compiled import KernelSet
+from risknet.frame import AgentKind
 
 KERNELS = KernelSet(__name__)
 # The exported kernels' argument types (numba's notation, arrays of any layout): pair
@@ -445,8 +446,6 @@ def ttc2d_columns(frame, pairs) -> dict[str, np.ndarray]:
 def _rss_tables(p) -> np.ndarray:
     """The per-agent inputs of ``rss_kernel`` by AgentKind (pedestrian or vehicle
     values; 1/(2b) precomputed), one row per input."""
-    from risknet.frame import AgentKind
-
     ped = np.array([k == AgentKind.PEDESTRIAN for k in AgentKind])
 
     def pick(ped_value, vehicle_value):
@@ -489,8 +488,6 @@ def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
 
 
 def _drf_costs(p) -> np.ndarray:
-    from risknet.frame import AgentKind
-
     return np.array([p.cost_by_kind[k.label] for k in AgentKind], dtype=np.float64)
 
 
@@ -582,10 +579,12 @@ def _grid_pairs(
 
 
 @KERNELS.kernel()
-def _cells(x, y, size):
+def _cells(x, y, size, group):
     """Square cells of ``size``: each agent's cell (x, y), the agents sorted by cell,
     their sorted cell keys (x * ny + y) and ny; an agent's neighbours within ``size``
-    lie in the 3 x 3 cells around its own."""
+    lie in the 3 x 3 cells around its own. ``group`` (one per agent, or empty: one
+    group) keeps groups apart: each group's cells lie beyond every other's
+    neighbourhood (several steps scored in one call)."""
     n = x.shape[0]
     x0 = x.min()
     y0 = y.min()
@@ -594,6 +593,10 @@ def _cells(x, y, size):
     for a in range(n):
         cell_x[a] = int(math.floor((x[a] - x0) / size))
         cell_y[a] = int(math.floor((y[a] - y0) / size))
+    if group.shape[0] == n:
+        stride = cell_x.max() + 3  # two empty columns of cells between groups
+        for a in range(n):
+            cell_x[a] += group[a] * stride
     ny = cell_y.max() + 1
     keys = cell_x * ny + cell_y
     order = np.argsort(keys, kind="mergesort")  # stable: equal cells keep agent order
@@ -601,12 +604,13 @@ def _cells(x, y, size):
 
 
 @KERNELS.kernel(
-    _sig(*[_A] * 4, "boolean[:]", _F, "boolean", _F, _F, returns=f"Tuple(({_P}, {_P}))")
+    _sig(*[_A] * 4, "boolean[:]", _F, "boolean", _F, _F, _L, returns=f"Tuple(({_P}, {_P}))")
 )
-def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff):
-    """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32."""
+def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cutoff, group):
+    """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32;
+    only pairs within one ``group`` (see ``_cells``)."""
     n = x.shape[0]
-    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius)
+    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius, group)
     args = (x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, radius,
             use_cut, cos_opposing, cutoff)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
@@ -647,7 +651,9 @@ def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
         return
     # cells a little wider than the radius, so that rounding in the cell index never
     # puts a neighbour two cells away
-    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius * (1.0 + 1e-6) + 1e-9)
+    cell_x, cell_y, order, sorted_keys, ny = _cells(
+        x, y, radius * (1.0 + 1e-6) + 1e-9, np.empty(0, dtype=np.int64)
+    )
     best_d = np.empty(max(k, 1))
     best_j = np.empty(max(k, 1), dtype=np.int64)
     for a in range(n):
@@ -684,19 +690,27 @@ def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
             out[a, 1 + u] = best_j[u] if u < m else -1
 
 
-def grid_pairs(frame, params):
-    """Ordered pairs (i, j) sorted by (i, j); the same set as ``neighbors._reference_pairs``."""
-    from risknet.frame import AgentKind, PairIndex
+_ONE_GROUP = np.empty(0, dtype=np.int64)
+_PEDESTRIAN = int(AgentKind.PEDESTRIAN)  # a plain int: an enum member's lookup costs a call
+
+
+def grid_pairs(frame, params, group=None):
+    """Ordered pairs (i, j) sorted by (i, j); the same set as ``neighbors._reference_pairs``.
+
+    ``group`` (int64 per agent, nondecreasing): pairs only within a group, as for
+    several steps' frames concatenated (``risknet.engine.score_frames``)."""
+    from risknet.frame import PairIndex
 
     if frame.n < 2:
         return PairIndex.empty()
-    cos_h, sin_h, _, _ = _per_agent(frame)
+    cos_h, sin_h, _, kind = _per_agent(frame)
     use_cut = params.opposing_lateral_cutoff_m is not None
     out_i, out_j = _grid_index(
-        frame.x, frame.y, cos_h, sin_h, frame.kind != AgentKind.PEDESTRIAN,
+        frame.x, frame.y, cos_h, sin_h, kind != _PEDESTRIAN,
         float(params.radius_m), use_cut,
         float(np.cos(np.deg2rad(params.opposing_angle_deg))),
         float(params.opposing_lateral_cutoff_m) if use_cut else 0.0,
+        _ONE_GROUP if group is None else group,
     )  # fmt: skip
     return PairIndex(out_i, out_j)
 

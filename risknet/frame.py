@@ -274,3 +274,77 @@ class PairScores:
         values = self.measures[measure]
         finite = np.where(np.isfinite(values), values, 0.0)
         return np.bincount(self.pairs.i, weights=finite, minlength=self.frame.n).astype(np.float64)
+
+
+_ARRAY_FIELDS = tuple(f.name for f in fields(Frame) if f.name not in ("step", "time", "controlled"))
+
+
+def concat_frames(frames) -> tuple[Frame, np.ndarray]:
+    """Several frames as one (their agents in order) and the row bounds ``[K + 1]`` of
+    each frame's agents in it. The frame's ``step`` and ``time`` are the first's; the
+    rows' own are in :class:`ScoredSteps`."""
+    frames = list(frames)
+    bounds = np.zeros(len(frames) + 1, dtype=np.int64)
+    np.cumsum([f.n for f in frames], out=bounds[1:])
+    columns = {name: np.concatenate([getattr(f, name) for f in frames]) for name in _ARRAY_FIELDS}
+    controlled = None
+    if any(f.controlled is not None for f in frames):
+        controlled = np.concatenate([
+            np.zeros(f.n, dtype=bool) if f.controlled is None else f.controlled for f in frames
+        ])  # fmt: skip
+    first = frames[0]
+    return Frame(step=first.step, time=first.time, controlled=controlled, **columns), bounds
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredSteps:
+    """Consecutive steps scored in one engine call (``risknet.engine.score_frames``).
+
+    ``scores`` holds every step's agents one after the other (rows
+    ``agent_bounds[k]:agent_bounds[k + 1]`` are step k's, in its frame's order) and
+    their pairs, sorted by (i, j), so step k's pairs are the contiguous rows
+    ``pair_bounds[k]:pair_bounds[k + 1]``, exactly the pairs and values of scoring
+    step k alone. A single step is its own scores (no copy)."""
+
+    frames: tuple[Frame, ...]
+    scores: PairScores
+    agent_bounds: np.ndarray  # int64 [K + 1]
+    pair_bounds: np.ndarray  # int64 [K + 1]
+
+    @classmethod
+    def of_one(cls, scores: PairScores) -> ScoredSteps:
+        return cls(
+            (scores.frame,),
+            scores,
+            np.array([0, scores.frame.n], dtype=np.int64),
+            np.array([0, scores.pairs.size], dtype=np.int64),
+        )
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def step_scores(self, k: int) -> PairScores:
+        """Step k's own scores (its frame, pair indices into it, the measures' rows)."""
+        if len(self.frames) == 1:
+            return self.scores
+        lo, hi = int(self.pair_bounds[k]), int(self.pair_bounds[k + 1])
+        first = np.int32(self.agent_bounds[k])
+        pairs = self.scores.pairs
+        return PairScores(
+            frame=self.frames[k],
+            pairs=PairIndex(pairs.i[lo:hi] - first, pairs.j[lo:hi] - first),
+            measures={name: values[lo:hi] for name, values in self.scores.measures.items()},
+        )
+
+    def per_row(self, values, rows: str = "agents") -> np.ndarray:
+        """One value per step (``values[K]``) repeated over that step's agent or pair rows."""
+        bounds = self.agent_bounds if rows == "agents" else self.pair_bounds
+        return np.repeat(np.asarray(values), np.diff(bounds))
+
+    @property
+    def steps(self) -> np.ndarray:
+        return np.array([f.step for f in self.frames], dtype=np.int32)
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.array([f.time for f in self.frames], dtype=np.float64)

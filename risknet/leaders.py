@@ -60,10 +60,65 @@ def _same_lane(frame: Frame) -> Leaders:
 
 
 def leaders(frame: Frame) -> Leaders:
-    """The leader of every agent (given in the Frame, or derived from lanes)."""
+    """The leader of every agent (given in the Frame, or derived from lanes).
+
+    Frames concatenated from several steps carry theirs, found step by step
+    (``risknet.engine.score_frames``): an id is unique within a step only."""
+    given = frame.__dict__.get("_leaders")
+    if given is not None:
+        return given
     if frame.n and (frame.leader_id != "").any():
         return _from_ids(frame)
     return _same_lane(frame)
+
+
+def leaders_by_step(frame: Frame, bounds: np.ndarray) -> Leaders:
+    """:func:`leaders` of each step of several steps' frames concatenated (rows
+    ``bounds[k]:bounds[k + 1]`` are step k's): each leader is looked up among its own
+    step's agents, with one dict lookup per row for the whole batch."""
+    n = frame.n
+    counts = np.diff(bounds)
+    given = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(frame.leader_id != "", out=given[1:])
+    steps_with_ids = given[bounds[1:]] > given[bounds[:-1]]
+    vocabulary: dict[str, int] = {}
+    code = np.fromiter(
+        (vocabulary.setdefault(w, len(vocabulary)) for w in frame.agent_id.tolist()),
+        dtype=np.int64,
+        count=n,
+    )
+    wanted = np.fromiter(
+        (vocabulary.get(w, -1) for w in frame.leader_id.tolist()), dtype=np.int64, count=n
+    )
+    step = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+    words = len(vocabulary) + 1
+    key = step * words + code  # an agent's (step, id): unique in a valid batch
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    wanted_key = step * words + wanted
+    at = np.minimum(np.searchsorted(sorted_key, wanted_key), max(n - 1, 0))
+    found = (wanted >= 0) & (sorted_key[at] == wanted_key) if n else np.zeros(0, bool)
+    index = np.where(found, order[at], -1)
+    gap = np.where(index >= 0, frame.leader_gap, np.nan)
+    for k in np.flatnonzero(~steps_with_ids & (counts > 0)):  # no leader given: by lane
+        lo, hi = int(bounds[k]), int(bounds[k + 1])
+        own = _same_lane(_rows(frame, lo, hi))
+        index[lo:hi] = np.where(own.index >= 0, own.index + lo, -1)
+        gap[lo:hi] = own.gap
+    return Leaders(index=index, gap=gap)
+
+
+def _rows(frame: Frame, lo: int, hi: int) -> Frame:
+    import dataclasses
+
+    return dataclasses.replace(
+        frame,
+        **{
+            f.name: getattr(frame, f.name)[lo:hi]
+            for f in dataclasses.fields(frame)
+            if isinstance(getattr(frame, f.name), np.ndarray)
+        },
+    )
 
 
 @dataclass(frozen=True, eq=False)

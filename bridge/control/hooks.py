@@ -41,8 +41,8 @@ class ControlHook:
 
         self.z, self.run_id = session, run_id
         self.controller, self.timeout_s = controller, timeout_s
-        # lock-step needs each step's scores before the next step
-        self.lockstep = controller is not None
+        # lock-step needs each step's scores before the next step; free-running, none
+        self.lockstep = self.needs_scores = controller is not None
         self.driver = ExternalDriver()
         self.queries = 0
         self.query_s = 0.0  # [s] wall time waiting for the controller
@@ -133,6 +133,7 @@ class RealtimePacer:
     """
 
     lockstep = False
+    needs_scores = False
 
     def __init__(self, factor: float, report: Callable[[dict], None] | None = None) -> None:
         if not factor > 0:

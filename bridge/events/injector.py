@@ -110,6 +110,11 @@ class EventInjector:
         """Events decide each step on the last one's view (bridge.sim.run.StepHook)."""
         return bool(self.events)
 
+    @property
+    def needs_scores(self) -> bool:
+        """Without events, ``after_step`` has nothing to do (bridge.sim.run.StepHook)."""
+        return bool(self.events)
+
     def before_step(self, session, step: int) -> None:
         if not self.events:
             return

@@ -35,6 +35,14 @@ class StepFinisher:
     queued agents (at least one step): about 50 steps of the 380-vehicle
     highway, two of a 10k-agent scene, so memory stays bounded.
 
+    With ``finish_many`` (a run whose hooks need no step's scores), steps that wait
+    are finished several at a time, ``finish_many(states)``: scored in one engine
+    call and written together, which spreads the per-call cost of the numpy glue
+    over the steps (docs/performance.md). Inline, a step waits for at most
+    ``BATCH_STEPS`` steps or ``BATCH_AGENTS`` agents, and at most ``BATCH_WAIT_S``
+    of wall time (live subscribers and paced runs see every step soon); in the
+    background the second thread takes the steps queued when it turns to them.
+
     Once a step fails the finisher stays failed: no later step is finished,
     whether it was queued before the failure or submitted after it (a sink never
     sees a step after the one it failed on). The failure is kept apart from the
@@ -45,9 +53,24 @@ class StepFinisher:
 
     BACKGROUND_ABOVE_S = 1.0e-3
     INLINE_BELOW_S = 0.5e-3
+    # Tens of steps spread the ~40 us of numpy calls around a call to the kernels and
+    # the sinks' coding; past a few thousand agents a call's own work is most of it.
+    BATCH_STEPS = 32
+    BATCH_AGENTS = 4096
+    BATCH_WAIT_S = 0.02
 
-    def __init__(self, finish: Callable, background: bool, max_agents: int = 20_000) -> None:
+    def __init__(
+        self,
+        finish: Callable,
+        background: bool,
+        max_agents: int = 20_000,
+        finish_many: Callable | None = None,
+    ) -> None:
         self._finish = finish
+        self._finish_many = finish_many
+        self._held: list[StepState] = []  # inline steps waiting for finish_many
+        self._held_agents = 0
+        self._held_since = 0.0
         self._error: BaseException | None = None  # the first failure; never cleared
         self._error_raised = False  # close raises it only if no submit has
         self.failed = threading.Event()
@@ -69,18 +92,44 @@ class StepFinisher:
             with self._changed:
                 while not self._queue:
                     self._changed.wait()
-                item = self._queue[0]
-            if item is None:
+                items = self._take()
+            if not items:  # the end
                 return
             if not self.failed.is_set():
                 try:
-                    self._finish(*item)
+                    if len(items) == 1:
+                        self._finish(*items[0])
+                    else:
+                        self._finish_many([state for state, _ in items])
                 except BaseException as exc:
                     self._fail(exc)
             with self._changed:
-                self._queue.popleft()
-                self._queued_agents -= item[0].frame.n
+                for item in items:
+                    self._queue.popleft()
+                    self._queued_agents -= item[0].frame.n
                 self._changed.notify_all()
+
+    def _take(self) -> list:
+        """The steps at the queue's head to finish together (under the lock)."""
+        head = self._queue[0]
+        if head is None:
+            return []
+        if self._finish_many is None:
+            return [head]
+        items, agents = [], 0
+        limit = self.BATCH_STEPS
+        for item in self._queue:
+            if item is None or len(items) >= limit:
+                break
+            if item[1] is not None:  # scored already: finished on its own
+                if not items:
+                    items.append(item)
+                break
+            agents += item[0].frame.n
+            if items and agents > self.BATCH_AGENTS:
+                break
+            items.append(item)
+        return items
 
     def _fail(self, exc: BaseException) -> None:
         if self._error is None:
@@ -114,6 +163,7 @@ class StepFinisher:
         smooth = sumo_cpu_s if smooth is None else 0.9 * smooth + 0.1 * sumo_cpu_s
         self._sumo_cpu_s = smooth
         if self._inline and smooth > self.BACKGROUND_ABOVE_S:
+            self._finish_held()  # before any later step: order is kept
             self._inline = False
         elif not self._inline and smooth < self.INLINE_BELOW_S:
             self._drain()  # the queued steps first: order is kept
@@ -125,25 +175,59 @@ class StepFinisher:
             self._choose(sumo_cpu_s)  # may wait for the queued steps: raise after it
         self._raise()
         if self._inline:
-            try:
-                self._finish(state, scores)
-            except BaseException as exc:
-                self._fail(exc)
-                self._error_raised = True
-                raise
+            if self._finish_many is not None and scores is None:
+                self._hold(state)
+                return
+            self._inline_call(self._finish, state, scores)
             return
         self.background_steps += 1
         self._put((state, scores), state.frame.n)
 
+    def _inline_call(self, fn: Callable, *args) -> None:
+        try:
+            fn(*args)
+        except BaseException as exc:
+            self._fail(exc)
+            self._error_raised = True
+            raise
+
+    def _hold(self, state: StepState) -> None:
+        if not self._held:
+            self._held_since = wallclock.perf_counter()
+        self._held.append(state)
+        self._held_agents += state.frame.n
+        if (
+            len(self._held) >= self.BATCH_STEPS
+            or self._held_agents >= self.BATCH_AGENTS
+            or wallclock.perf_counter() - self._held_since >= self.BATCH_WAIT_S
+        ):
+            self._finish_held()
+
+    def _finish_held(self) -> None:
+        held, self._held, self._held_agents = self._held, [], 0
+        if not held or self.failed.is_set():
+            return
+        if len(held) == 1:
+            self._inline_call(self._finish, held[0], None)
+        else:
+            self._inline_call(self._finish_many, held)
+
     def close(self, raise_error: bool = True) -> None:
         """Wait until every submitted step is finished or dropped (idempotent); raise
         the first error unless a ``submit`` already has, or ``raise_error`` is false."""
+        held_error = None
+        try:
+            self._finish_held()  # raised now, so no later submit raises it again
+        except BaseException as exc:
+            held_error = exc
         if self._thread is not None:
             self._put(None, 0)
             t0 = wallclock.perf_counter()
             self._thread.join()
             self.wait_s += wallclock.perf_counter() - t0
             self._thread = None
+        if raise_error and held_error is not None:
+            raise held_error
         if raise_error and not self._error_raised:
             self._raise()
 

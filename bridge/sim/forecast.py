@@ -95,6 +95,7 @@ class ForecastHook:
     """A StepHook (see bridge.sim.run): forecasts on the 0.2 s grid, adds risk_forecast."""
 
     lockstep = False
+    needs_scores = True  # it adds the forecast's columns to each step's scores
 
     def __init__(self, forecaster: Forecaster, engine, writer=None) -> None:
         self.forecaster = forecaster

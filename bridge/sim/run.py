@@ -30,8 +30,8 @@ from bridge.sim.spec import RunSpec
 from bridge.store.layout import INPUTS_DIR
 from bridge.store.runs import RunRecord, upsert_run
 from bridge.store.sinks import ParquetSink, Sink
-from risknet.engine import score_frame
-from risknet.frame import AgentKind, PairScores
+from risknet.engine import score_frame, score_frames
+from risknet.frame import AgentKind, PairScores, ScoredSteps
 
 
 class StepHook(Protocol):
@@ -45,9 +45,15 @@ class StepHook(Protocol):
     step's scores (its ``after_step``) before the next ``before_step``, so steps are
     scored on the stepping thread. A hook that does not act on SUMO sets it False
     and the run scores on its second thread while SUMO steps (see ``execute_run``).
+
+    ``needs_scores`` (default True when a hook does not say): its ``after_step``
+    reads or changes each step's scores. When no hook needs them, ``after_step`` is
+    not called, and the run may score several steps in one engine call
+    (``bridge.sim.finisher``).
     """
 
     lockstep: bool
+    needs_scores: bool
 
     def before_step(self, session: SumoSession, step: int) -> None: ...
 
@@ -142,9 +148,9 @@ class _TopPairs:
             return
         if candidates.size > 2 * self.keep:
             top = np.argpartition(-values[candidates], 2 * self.keep - 1)[: 2 * self.keep]
-            candidates = candidates[top]
+            candidates = np.sort(candidates[top])
         frame, pairs = scores.frame, scores.pairs
-        for idx in candidates[np.argsort(-values[candidates])]:
+        for idx in candidates[np.argsort(-values[candidates], kind="stable")]:
             i, j = int(pairs.i[idx]), int(pairs.j[idx])
             ego, other = str(frame.agent_id[i]), str(frame.agent_id[j])
             key = (min(ego, other), max(ego, other))
@@ -162,12 +168,34 @@ class _TopPairs:
                 rel_speed=float(np.hypot(frame.vx[i] - frame.vx[j], frame.vy[i] - frame.vy[j])),
             )
         if len(self.best) > 5 * self.keep:
-            self.best = dict(sorted(self.best.items(), key=lambda kv: -kv[1].value)[: self.keep])
+            kept = sorted(self.best.items(), key=lambda kv: _rank(kv[1]))[: self.keep]
+            self.best = dict(kept)
         if len(self.best) >= self.keep:
             self.floor = sorted(t.value for t in self.best.values())[-self.keep]
 
+    def update_steps(self, batch: ScoredSteps) -> None:
+        """:meth:`update` with each step of ``batch`` in turn (the same result), after
+        one look at the whole batch: usually no row can enter."""
+        if len(batch) == 1:
+            self.update(batch.scores)
+            return
+        values = batch.scores.measures.get(self.measure)
+        if values is None or values.size == 0:
+            return
+        rows = np.flatnonzero(values > self.floor)  # the floor only rises: a superset
+        if rows.size == 0:
+            return
+        for k in np.unique(np.searchsorted(batch.pair_bounds, rows, side="right") - 1):
+            self.update(batch.step_scores(int(k)))
+
     def result(self) -> list[TopPair]:
-        return sorted(self.best.values(), key=lambda t: -t.value)[: self.keep]
+        return sorted(self.best.values(), key=_rank)[: self.keep]
+
+
+def _rank(pair: TopPair) -> tuple:
+    """Highest value first; of equal values the earliest, then by ids: an order that
+    does not depend on how the steps were handed over."""
+    return (-pair.value, pair.time, pair.ego_id, pair.other_id)
 
 
 class _Tally:
@@ -183,21 +211,31 @@ class _Tally:
         for sink in sinks:
             self.phase.setdefault(type(sink).__name__, 0.0)
 
-    def record(self, state: StepState, scores: PairScores, sinks: Sequence[Sink]) -> None:
-        """Feed the sinks with one step, then count it."""
+    def record(self, states: Sequence[StepState], batch: ScoredSteps, sinks: Sequence[Sink]):
+        """Feed the sinks with consecutive steps (one or several scored together), then
+        count them."""
         t0 = wallclock.perf_counter()
+        each = None  # the steps' own scores, made once for the sinks that need them
         for sink in sinks:
-            sink.write(state, scores)
+            write_steps = getattr(sink, "write_steps", None)
+            if write_steps is not None:
+                write_steps(states, batch)
+            else:
+                if each is None:
+                    each = [batch.step_scores(k) for k in range(len(batch))]
+                for state, scores in zip(states, each, strict=True):
+                    sink.write(state, scores)
             t1 = wallclock.perf_counter()
             self.phase[type(sink).__name__] += t1 - t0
             t0 = t1
-        self.top.update(scores)
-        self.top_forecast.update(scores)
-        self.steps += 1
-        self.agent_steps += state.frame.n
+        scores = batch.scores
+        self.top.update_steps(batch)
+        self.top_forecast.update_steps(batch)
+        self.steps += len(batch)
+        self.agent_steps += scores.frame.n
         self.pairs_scored += scores.pairs.size
-        self.collisions += len(state.collisions)
-        self.max_agents = max(self.max_agents, state.frame.n)
+        self.collisions += sum(len(state.collisions) for state in states)
+        self.max_agents = max(self.max_agents, max(state.frame.n for state in states))
         if scores.pairs.size:
             self.max_field = max(self.max_field, float(scores.measures["field"].max()))
         self.phase["bookkeeping"] += wallclock.perf_counter() - t0
@@ -366,14 +404,22 @@ class _Run:
         # unless a hook needs the scores before the next step, then the sinks and the
         # tally) while SUMO computes the next one. Results are the same either way.
         self.lockstep = any(getattr(hook, "lockstep", True) for hook in self.hooks)
-        self.finisher = StepFinisher(self._finish_step, background=self.session.releases_gil)
+        self.hooks_with_scores = [h for h in self.hooks if getattr(h, "needs_scores", True)]
+        # Unless a hook needs each step's scores, steps waiting to be finished are
+        # scored and written several at a time (bridge.sim.finisher).
+        batched = not self.lockstep and not self.hooks_with_scores
+        self.finisher = StepFinisher(
+            self._finish_step,
+            background=self.session.releases_gil,
+            finish_many=self._finish_steps if batched else None,
+        )
         self.session.on_fatal.append(self._on_sumo_failure)
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:
         t0 = wallclock.perf_counter()
         scores = score_frame(state.frame, self.spec.engine)
         t1 = wallclock.perf_counter()
-        for hook in self.hooks:
+        for hook in self.hooks_with_scores:
             # a hook may hand back the state with its collisions annotated (events)
             state = hook.after_step(state, scores) or state
         self.tally.phase["engine"] += t1 - t0
@@ -383,9 +429,20 @@ class _Run:
     def _finish_step(self, state: StepState, scores: PairScores | None) -> None:
         if scores is None:
             state, scores = self._score(state)
-        self.tally.record(state, scores, self.sinks)
+        self.tally.record((state,), ScoredSteps.of_one(scores), self.sinks)
         if self.on_step is not None:
             self.on_step(state.frame.time, state.frame.n, scores.pairs.size)
+
+    def _finish_steps(self, states: Sequence[StepState]) -> None:
+        """Several consecutive steps, none scored yet, when no hook needs the scores."""
+        t0 = wallclock.perf_counter()
+        batch = score_frames([state.frame for state in states], self.spec.engine)
+        self.tally.phase["engine"] += wallclock.perf_counter() - t0
+        self.tally.record(states, batch, self.sinks)
+        if self.on_step is not None:
+            for k, state in enumerate(states):
+                pairs = int(batch.pair_bounds[k + 1] - batch.pair_bounds[k])
+                self.on_step(state.frame.time, state.frame.n, pairs)
 
     def _on_sumo_failure(self, message: str) -> None:
         # SUMO failed inside a GIL-free step: the process exits after this, so the

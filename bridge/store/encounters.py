@@ -731,6 +731,25 @@ def _track_steps(index_keys, index_rows, dead, row_keys, rows, free, n_free, n_u
             closed_rows, n_closed)  # fmt: skip
 
 
+def _steps_of(chunks) -> tuple[np.ndarray, np.ndarray]:
+    """The row after each step's last, and each step's time, of chunks (none empty)
+    that hold one step each or several consecutive steps (a run's batches)."""
+    ends: list[int] = []
+    times: list[float] = []
+    offset = 0
+    for chunk in chunks:
+        time = chunk["time"]
+        if time[0] != time[-1]:  # several steps: each step's first row
+            cut = np.flatnonzero(time[1:] != time[:-1]) + 1
+            ends.extend((cut + offset).tolist())
+            times.extend(np.asarray(time, np.float64)[np.insert(cut, 0, 0)].tolist())
+        else:
+            times.append(float(time[0]))
+        offset += len(time)
+        ends.append(offset)
+    return np.array(ends, dtype=np.int64), np.array(times, dtype=np.float64)
+
+
 def _concat(chunks, name: str, dtype=np.float64) -> np.ndarray:
     """Column ``name`` of several steps' chunks, as one array of ``dtype``."""
     return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
@@ -753,9 +772,10 @@ class _PointBlock:
     @classmethod
     def of_chunks(cls, chunks) -> _PointBlock:
         widths, width_code = np.unique(_concat(chunks, "width"), return_inverse=True)
+        step_end, step_time = _steps_of(chunks)
         return cls(
-            step_time=np.array([float(c["time"][0]) for c in chunks]),
-            step_end=np.cumsum([len(c["time"]) for c in chunks]),
+            step_time=step_time,
+            step_end=step_end,
             code=_concat(chunks, "agent_id", np.int32),
             x=_concat(chunks, "x"),
             y=_concat(chunks, "y"),
@@ -928,9 +948,9 @@ class EncounterTracker:
         chunks = [c for c in chunks if len(c["time"])]
         if not chunks:
             return
-        bounds = np.zeros(len(chunks) + 1, np.int64)
-        np.cumsum([len(c["time"]) for c in chunks], out=bounds[1:])
-        times = np.array([float(c["time"][0]) for c in chunks])
+        ends, times = _steps_of(chunks)
+        bounds = np.zeros(ends.size + 1, np.int64)
+        bounds[1:] = ends
         rows = int(bounds[-1])
         nan = np.full(rows, np.nan, np.float32)
         vals = np.stack([

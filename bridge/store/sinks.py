@@ -19,7 +19,7 @@ stepping.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -49,7 +49,7 @@ from bridge.store.tables import (
     collisions_columns,
     pairs_schema,
 )
-from risknet.frame import PairScores
+from risknet.frame import PairScores, ScoredSteps
 from risknet.measures import COLUMNS
 
 if TYPE_CHECKING:
@@ -59,6 +59,13 @@ TABLES = ("agents", "pairs", "collisions")
 
 
 class Sink(Protocol):
+    """Receives every step of a run, in order.
+
+    A sink may also have ``write_steps(states, batch)``: several consecutive steps
+    scored in one engine call (a :class:`~risknet.frame.ScoredSteps`), as the run
+    hands them over at small scenes (``bridge.sim.finisher``). A sink without it
+    gets each step's own scores through ``write``."""
+
     def write(self, state: StepState, scores: PairScores) -> None: ...
     def close(self, status: str) -> None: ...
 
@@ -166,6 +173,7 @@ class PartWriter:
         self._dictionary_columns = [f.name for f in schema if pa.types.is_dictionary(f.type)]
         self._buffer: list[dict[str, np.ndarray]] = []
         self._buffered_rows = 0
+        self._buffered_steps = 0
         self._writer: pq.ParquetWriter | None = None
         self._part = 0
         self._groups_in_part = 0
@@ -177,21 +185,45 @@ class PartWriter:
         final = self.folder / name
         return temporary_path(final), final
 
-    def append(self, columns: dict[str, np.ndarray]) -> None:
-        """Buffer one step's columns (numpy); Arrow conversion happens per flush."""
+    def append(self, columns: dict[str, np.ndarray], bounds: np.ndarray | None = None) -> None:
+        """Buffer one step's columns (numpy); Arrow conversion happens per flush.
+
+        ``bounds`` (``[K + 1]`` row bounds): the columns hold K consecutive steps.
+        They are cut where a step at a time would have closed a row group, so the
+        groups are the same however the steps came."""
+        if bounds is None:
+            self._add(columns, 1, len(columns["step"]))
+            return
+        steps, lo = len(bounds) - 1, 0
+        while lo < steps:
+            rows = self._buffered_rows + (bounds[lo + 1 :] - bounds[lo])
+            taken = self._buffered_steps + np.arange(1, steps - lo + 1)
+            full = np.flatnonzero((rows >= self.flush_rows) | (taken >= self.flush_steps))
+            hi = steps if full.size == 0 else lo + int(full[0]) + 1
+            if lo == 0 and hi == steps:
+                part = columns
+            else:
+                a, b = int(bounds[lo] - bounds[0]), int(bounds[hi] - bounds[0])
+                part = {name: values[a:b] for name, values in columns.items()}
+            self._add(part, hi - lo, int(bounds[hi] - bounds[lo]))
+            lo = hi
+
+    def _add(self, columns: dict[str, np.ndarray], steps: int, rows: int) -> None:
         self._buffer.append(columns)
-        self._buffered_rows += len(columns["step"])
-        if self._buffered_rows >= self.flush_rows or len(self._buffer) >= self.flush_steps:
+        self._buffered_rows += rows
+        self._buffered_steps += steps
+        if self._buffered_rows >= self.flush_rows or self._buffered_steps >= self.flush_steps:
             self.flush()
 
     def flush(self) -> None:
         if not self._buffer:
             return
-        chunks, self._buffer, self._buffered_rows = self._buffer, [], 0
+        chunks, steps = self._buffer, self._buffered_steps
+        self._buffer, self._buffered_rows, self._buffered_steps = [], 0, 0
         # The dictionaries are snapshotted here: the vocabularies keep growing.
-        self.executor.submit(self._write_group, chunks, self.dictionaries())
+        self.executor.submit(self._write_group, chunks, steps, self.dictionaries())
 
-    def _write_group(self, chunks, dictionaries) -> None:
+    def _write_group(self, chunks, steps: int, dictionaries) -> None:
         if self.on_group is not None:
             self.on_group(chunks)
         table = build_table(chunks, self.schema, dictionaries, consume=True)
@@ -210,7 +242,7 @@ class PartWriter:
             self._finish_part()
         del table  # its buffers (some are numpy's, zero-copy) are free to give back now
         if self.after_group is not None:
-            self.after_group(len(chunks))
+            self.after_group(steps)
 
     def _finish_part(self) -> None:
         if self._writer is None:
@@ -300,17 +332,29 @@ class ParquetSink:
         self._closed = False
 
     def write(self, state: StepState, scores: PairScores) -> None:
-        agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes)
-        self.writers["agents"].append(agents)
-        pairs = coded_pairs_columns(scores, id_codes)
+        self.write_steps((state,), ScoredSteps.of_one(scores))
+
+    def write_steps(self, states: Sequence[StepState], batch: ScoredSteps) -> None:
+        """Several consecutive steps scored together: coded once for all of them."""
+        scores = batch.scores
+        agent_rows = pair_rows = agent_bounds = pair_bounds = None
+        if len(batch) > 1:
+            steps, times = batch.steps, batch.times
+            agent_rows = (batch.per_row(steps), batch.per_row(times))
+            pair_rows = (batch.per_row(steps, "pairs"), batch.per_row(times, "pairs"))
+            agent_bounds, pair_bounds = batch.agent_bounds, batch.pair_bounds
+        agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes, agent_rows)
+        self.writers["agents"].append(agents, agent_bounds)
+        pairs = coded_pairs_columns(scores, id_codes, pair_rows)
         # for the encounters' conflict types (not a column of the table). One angle per
         # row, computed here: carrying the step's headings to the writer's thread
         # instead raised a default city's peak by 15-100 MiB (docs/performance.md)
         heading = scores.frame.heading
         pairs["_angle"] = conflict_angles_deg(heading[scores.pairs.i], heading[scores.pairs.j])
-        self.writers["pairs"].append(pairs)
-        if state.collisions:
-            self.writers["collisions"].append(collisions_columns(state.collisions))
+        self.writers["pairs"].append(pairs, pair_bounds)
+        for state in states:
+            if state.collisions:
+                self.writers["collisions"].append(collisions_columns(state.collisions))
 
     def write_encounters(self) -> int:
         """After ``close``: the run's encounters table (PET and the conflict types found

@@ -201,10 +201,11 @@ def build_table(
 _KIND_NAMES = np.array(KIND_LABELS, dtype=object)
 
 
-def coded_agents_columns(scores: PairScores, ids: Vocabulary, lanes: Vocabulary):
-    """Agents columns with ids, kinds and lanes as codes; also returns the id codes."""
+def coded_agents_columns(scores: PairScores, ids: Vocabulary, lanes: Vocabulary, rows=None):
+    """Agents columns with ids, kinds and lanes as codes; also returns the id codes.
+    ``rows``: see :func:`agents_columns`."""
     frame = scores.frame
-    columns = agents_columns(scores, strings=False)
+    columns = agents_columns(scores, strings=False, rows=rows)
     id_codes = ids.codes(frame.agent_id)
     columns["agent_id"] = id_codes
     columns["kind"] = frame.kind.astype(np.int32)
@@ -214,12 +215,13 @@ def coded_agents_columns(scores: PairScores, ids: Vocabulary, lanes: Vocabulary)
 
 
 def coded_pairs_columns(
-    scores: PairScores, id_codes: np.ndarray | None = None
+    scores: PairScores, id_codes: np.ndarray | None = None, rows=None
 ) -> dict[str, np.ndarray]:
     """Pairs columns with ids and kinds as codes (integer gathers, no strings);
-    ``id_codes`` None: the codes are the frame's row numbers."""
+    ``id_codes`` None: the codes are the frame's row numbers. ``rows``: see
+    :func:`pairs_columns`."""
     frame, pairs = scores.frame, scores.pairs
-    columns = pairs_columns(scores, strings=False)
+    columns = pairs_columns(scores, strings=False, rows=rows)
     kind = frame.kind.astype(np.int32)
     columns["ego_id"] = pairs.i if id_codes is None else id_codes[pairs.i]
     columns["other_id"] = pairs.j if id_codes is None else id_codes[pairs.j]
@@ -228,17 +230,25 @@ def coded_pairs_columns(
     return columns
 
 
-def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
+def _step_and_time(frame, count: int, rows) -> dict[str, np.ndarray]:
+    if rows is not None:
+        return {"step": rows[0], "time": rows[1]}
+    return {
+        "step": np.full(count, frame.step, dtype=np.int32),
+        "time": np.full(count, frame.time, dtype=np.float64),
+    }
+
+
+def agents_columns(scores: PairScores, strings: bool = True, rows=None) -> dict[str, np.ndarray]:
     """The step's agents as numpy columns of AGENTS_SCHEMA (cheap: no Arrow yet).
 
     ``strings=False`` leaves out the string columns (the caller codes them).
+    ``rows``: each row's (step, time), for the scores of several steps at once
+    (``risknet.frame.ScoredSteps``); None: the frame's own.
     """
     frame = scores.frame
     n = frame.n
-    columns = {
-        "step": np.full(n, frame.step, dtype=np.int32),
-        "time": np.full(n, frame.time, dtype=np.float64),
-    }
+    columns = _step_and_time(frame, n, rows)
     if strings:
         columns["agent_id"] = frame.agent_id
         columns["kind"] = _KIND_NAMES[frame.kind]
@@ -261,14 +271,12 @@ def agents_columns(scores: PairScores, strings: bool = True) -> dict[str, np.nda
     return columns
 
 
-def pairs_columns(scores: PairScores, strings: bool = True) -> dict[str, np.ndarray]:
-    """The step's scored pairs as numpy columns of ``pairs_schema(...)``."""
+def pairs_columns(scores: PairScores, strings: bool = True, rows=None) -> dict[str, np.ndarray]:
+    """The step's scored pairs as numpy columns of ``pairs_schema(...)``; ``rows``: see
+    :func:`agents_columns`."""
     frame, pairs = scores.frame, scores.pairs
     p = pairs.size
-    columns = {
-        "step": np.full(p, frame.step, dtype=np.int32),
-        "time": np.full(p, frame.time, dtype=np.float64),
-    }
+    columns = _step_and_time(frame, p, rows)
     if strings:
         kinds = _KIND_NAMES[frame.kind]
         columns["ego_id"] = frame.agent_id[pairs.i]
