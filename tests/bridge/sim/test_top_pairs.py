@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import make_frame
 
 from bridge.sim.run import _TopPairs
-from risknet.frame import PairIndex, PairScores
+from risknet.frame import PairIndex, PairScores, ScoredSteps, concat_frames
 
 
 def _steps(n_steps=60, n_agents=7, seed=4):
@@ -43,3 +44,32 @@ def test_top_pairs_equal_a_brute_force_ranking():
     got = top.result()
     assert [t.value for t in got] == [v for _, v in expected]
     assert [tuple(sorted((t.ego_id, t.other_id))) for t in got] == [k for k, _ in expected]
+
+
+def _batch(steps: list[PairScores]) -> ScoredSteps:
+    """Steps' scores as the engine hands several over (rows one step after the other)."""
+    frame, bounds = concat_frames([s.frame for s in steps])
+    i = np.concatenate([s.pairs.i + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
+    j = np.concatenate([s.pairs.j + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
+    measures = {m: np.concatenate([s.measures[m] for s in steps]) for m in steps[0].measures}
+    pair_bounds = np.concatenate([[0], np.cumsum([s.pairs.size for s in steps])])
+    return ScoredSteps(tuple(s.frame for s in steps), PairScores(frame, PairIndex(i, j), measures),
+                       bounds, pair_bounds.astype(np.int64))  # fmt: skip
+
+
+@pytest.mark.parametrize("sizes", [(1,) * 60, (60,), (7, 1, 30, 2, 20)])
+def test_steps_handed_over_together_rank_as_one_at_a_time(sizes):
+    steps = list(_steps(seed=9))
+    # ties: the same value for another pair at another step, and for one pair twice
+    steps[40].measures["field"][3] = steps[10].measures["field"][5] = 2000.0
+    steps[41].measures["field"][5] = 2000.0
+    one = _TopPairs("field", keep=10)
+    for scores in steps:
+        one.update(scores)
+    together, start = _TopPairs("field", keep=10), 0
+    for size in sizes:
+        together.update_steps(_batch(steps[start : start + size]))
+        start += size
+    assert start == len(steps)
+    assert together.result() == one.result()
+    assert sum(t.value == 2000.0 for t in one.result()) == 2

@@ -23,3 +23,47 @@ def test_row_groups_are_cut_at_flush_rows_and_each_is_followed_by_after_group(tm
     meta = pq.ParquetFile(part).metadata
     assert [meta.row_group(k).num_rows for k in range(meta.num_row_groups)] == [10, 10, 10, 5]
     assert pq.read_table(part).column("step").to_pylist() == [s for s in range(7) for _ in range(5)]
+
+
+def _groups(tmp_path, name, appends, **limits):
+    """Row groups (rows, steps) and the steps read back, from ``appends`` of (columns,
+    bounds) with ``limits``."""
+    schema = pa.schema([("step", pa.int32()), ("value", pa.float32())])
+    seen = []
+    writer = PartWriter(
+        tmp_path / name, schema, row_groups_per_part=100,
+        after_group=lambda steps: seen.append((writer.rows_written, steps)), **limits,
+    )  # fmt: skip
+    for columns, bounds in appends:
+        writer.append(columns, bounds)
+    writer.close()
+    (part,) = writer.files
+    return seen, pq.read_table(part).column("step").to_pylist()
+
+
+def test_steps_appended_together_make_the_same_row_groups_as_one_at_a_time(tmp_path):
+    rng = np.random.default_rng(8)
+    rows = rng.integers(0, 9, 60)  # rows a step, some steps without any
+    values = [rng.random(n).astype(np.float32) for n in rows]
+
+    def steps():  # fresh columns each time: a writer takes its chunks' columns
+        return [{"step": np.full(n, s, np.int32), "value": values[s].copy()}
+                for s, n in enumerate(rows)]  # fmt: skip
+
+    def batches():
+        out, start, each = [], 0, steps()
+        for size in (5, 1, 17, 9, 20, 8):  # batches that cross the group limits
+            chunk = each[start : start + size]
+            bounds = np.concatenate([[0], np.cumsum([len(c["step"]) for c in chunk])])
+            out.append(({k: np.concatenate([c[k] for c in chunk]) for k in chunk[0]}, bounds))
+            start += size
+        assert start == len(each)
+        return out
+
+    for name, limits in (("rows", {"flush_rows": 25, "flush_steps": 1000}),
+                         ("steps", {"flush_rows": 10**6, "flush_steps": 7})):  # fmt: skip
+        one = _groups(tmp_path, f"one-{name}", [(c, None) for c in steps()], **limits)
+        together = _groups(tmp_path, f"together-{name}", batches(), **limits)
+        assert together == one
+        assert len(one[0]) > 4  # several groups, cut inside batches
+        assert one[1] == [s for s, n in enumerate(rows) for _ in range(n)]
