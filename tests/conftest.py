@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from risknet.frame import AgentKind, Frame
+from risknet.frame import AgentKind, Frame, PairIndex, PairScores, ScoredSteps, concat_frames
 
 
 def make_frame(agents, step=0, time=0.0):
@@ -24,6 +24,17 @@ def make_frame(agents, step=0, time=0.0):
         lane=col("lane", ""),
         speed_limit=col("speed_limit", np.nan),
     )
+
+
+def batch_of(steps: list[PairScores]) -> ScoredSteps:
+    """Steps' scores as the engine hands several over (rows one step after the other)."""
+    frame, bounds = concat_frames([s.frame for s in steps])
+    i = np.concatenate([s.pairs.i + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
+    j = np.concatenate([s.pairs.j + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
+    measures = {m: np.concatenate([s.measures[m] for s in steps]) for m in steps[0].measures}
+    pair_bounds = np.concatenate([[0], np.cumsum([s.pairs.size for s in steps])])
+    return ScoredSteps(tuple(s.frame for s in steps), PairScores(frame, PairIndex(i, j), measures),
+                       bounds, pair_bounds.astype(np.int64))  # fmt: skip
 
 
 @pytest.fixture

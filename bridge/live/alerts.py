@@ -17,7 +17,7 @@ from bridge.live.options import (
 from bridge.store.tables import (
     Vocabulary,
 )
-from risknet.frame import KIND_LABELS, PairScores
+from risknet.frame import KIND_LABELS, PairScores, ScoredSteps
 
 if TYPE_CHECKING:
     pass
@@ -201,6 +201,30 @@ class AlertTracker:
                 self.raised += 1
                 messages.append(self._raised(rule, state, frame, scores, row))
         return messages
+
+    def update_steps(self, batch: ScoredSteps) -> list[list[dict]]:
+        """:meth:`update` for each step of ``batch`` in turn (each step's messages):
+        a step with no row past any rule's clear level, while no alert is open, has
+        nothing to raise or clear, and is passed over without its own scores."""
+        if len(batch) == 1:
+            return [self.update(batch.scores)]
+        hot_rows = np.zeros(len(batch), dtype=np.int64)
+        for rule in self.rules:
+            values = batch.scores.measures.get(rule.column)
+            if values is None:
+                continue
+            hot = values >= rule.clear if rule.higher_is_riskier else values <= rule.clear
+            rows = np.flatnonzero(hot)
+            if rows.size:
+                at = np.searchsorted(batch.pair_bounds, rows, side="right") - 1
+                hot_rows += np.bincount(at, minlength=len(batch))
+        out = []
+        for k, hot in enumerate(hot_rows.tolist()):
+            if hot or self.open_alerts:
+                out.append(self.update(batch.step_scores(k)))
+            else:
+                out.append([])
+        return out
 
     def _base(self, event: str, rule: AlertRule, state: _Active, frame) -> dict:
         return {

@@ -143,7 +143,30 @@ class _TopPairs:
         # Only pairs above the current k-th best can enter: usually none, so
         # the per-pair bookkeeping below runs on a handful of rows at most.
         # An undefined value (NaN) compares false: it never ranks.
-        candidates = np.flatnonzero(values > self.floor)
+        self._enter(scores, values, np.flatnonzero(values > self.floor), scores.frame.time)
+
+    def update_steps(self, batch: ScoredSteps) -> None:
+        """:meth:`update` with each step of ``batch`` in turn (the same result), after
+        one look at the whole batch: usually no row can enter."""
+        if len(batch) == 1:
+            self.update(batch.scores)
+            return
+        values = batch.scores.measures.get(self.measure)
+        if values is None or values.size == 0:
+            return
+        rows = np.flatnonzero(values > self.floor)  # the floor only rises: a superset
+        if rows.size == 0:
+            return
+        step = np.searchsorted(batch.pair_bounds, rows, side="right") - 1
+        steps, starts = np.unique(step, return_index=True)
+        ends = [*starts[1:].tolist(), rows.size]
+        for k, lo, hi in zip(steps.tolist(), starts.tolist(), ends, strict=True):
+            candidates = rows[lo:hi]
+            candidates = candidates[values[candidates] > self.floor]  # the floor now
+            self._enter(batch.scores, values, candidates, batch.frames[k].time)
+
+    def _enter(self, scores, values, candidates: np.ndarray, time: float) -> None:
+        """One step's rows above the floor (indices into ``scores``) into the ranking."""
         if candidates.size == 0:
             return
         if candidates.size > 2 * self.keep:
@@ -159,7 +182,7 @@ class _TopPairs:
                 continue
             self.best[key] = TopPair(
                 value=value,
-                time=frame.time,
+                time=time,
                 ego_id=ego,
                 other_id=other,
                 ego_kind=AgentKind(int(frame.kind[i])).label,
@@ -172,21 +195,6 @@ class _TopPairs:
             self.best = dict(kept)
         if len(self.best) >= self.keep:
             self.floor = sorted(t.value for t in self.best.values())[-self.keep]
-
-    def update_steps(self, batch: ScoredSteps) -> None:
-        """:meth:`update` with each step of ``batch`` in turn (the same result), after
-        one look at the whole batch: usually no row can enter."""
-        if len(batch) == 1:
-            self.update(batch.scores)
-            return
-        values = batch.scores.measures.get(self.measure)
-        if values is None or values.size == 0:
-            return
-        rows = np.flatnonzero(values > self.floor)  # the floor only rises: a superset
-        if rows.size == 0:
-            return
-        for k in np.unique(np.searchsorted(batch.pair_bounds, rows, side="right") - 1):
-            self.update(batch.step_scores(int(k)))
 
     def result(self) -> list[TopPair]:
         return sorted(self.best.values(), key=_rank)[: self.keep]

@@ -107,6 +107,43 @@ def test_alerts_have_hysteresis_one_alert_per_conflict():
     json.dumps(events[0][2], allow_nan=False)
 
 
+def _alert_steps(n_steps=120, seed=6):
+    """Seven agents, one of them gone now and then, with field and TTC that cross
+    their alert levels in runs of steps."""
+    from conftest import make_frame
+
+    rng = np.random.default_rng(seed)
+    for step in range(n_steps):
+        ids = [f"v{k}" for k in range(7) if k != 3 or (step // 10) % 3]
+        n = len(ids)
+        i, j = np.nonzero(~np.eye(n, dtype=bool))
+        frame = make_frame([{"id": a, "x": 5.0 * k} for k, a in enumerate(ids)], step, 0.1 * step)
+        hot = (step // 7) % 2 == 0
+        field = rng.exponential(8000.0 if hot else 2000.0, i.size)
+        ttc = rng.uniform(0.5 if hot else 2.0, 6.0, i.size)
+        measures = {"field": field, "ttc": ttc, "distance": np.full(i.size, 10.0)}
+        yield PairScores(frame, PairIndex(i.astype(np.int32), j.astype(np.int32)), measures)
+
+
+@pytest.mark.parametrize("sizes", [(120,), (5, 1, 32, 32, 20, 30)])
+def test_alerts_of_steps_handed_over_together_are_those_of_one_at_a_time(sizes):
+    from conftest import batch_of
+
+    steps = list(_alert_steps())
+    rules = default_alert_rules()
+    one = AlertTracker(rules, run_id="r", max_active=6)  # some crossings suppressed
+    expected = [one.update(scores) for scores in steps]
+    together, got, start = AlertTracker(rules, run_id="r", max_active=6), [], 0
+    for size in sizes:
+        got += together.update_steps(batch_of(steps[start : start + size]))
+        start += size
+    assert got == expected
+    events = [m["event"] for messages in expected for m in messages]
+    assert events.count("raised") > 20 and events.count("cleared") > 20
+    assert one.suppressed > 0 and together.suppressed == one.suppressed
+    assert sum(not messages for messages in expected) > 30  # steps with nothing to say
+
+
 def test_alert_rules_parse_and_refuse():
     rule = AlertRule.parse("ttc<1.5", columns=["ttc"])
     assert not rule.higher_is_riskier and rule.clear == pytest.approx(2.25)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_frame
+from conftest import batch_of, make_frame
 
 from bridge.sim.run import _TopPairs
-from risknet.frame import PairIndex, PairScores, ScoredSteps, concat_frames
+from risknet.frame import PairIndex, PairScores
 
 
 def _steps(n_steps=60, n_agents=7, seed=4):
@@ -46,17 +46,6 @@ def test_top_pairs_equal_a_brute_force_ranking():
     assert [tuple(sorted((t.ego_id, t.other_id))) for t in got] == [k for k, _ in expected]
 
 
-def _batch(steps: list[PairScores]) -> ScoredSteps:
-    """Steps' scores as the engine hands several over (rows one step after the other)."""
-    frame, bounds = concat_frames([s.frame for s in steps])
-    i = np.concatenate([s.pairs.i + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
-    j = np.concatenate([s.pairs.j + bounds[k] for k, s in enumerate(steps)]).astype(np.int32)
-    measures = {m: np.concatenate([s.measures[m] for s in steps]) for m in steps[0].measures}
-    pair_bounds = np.concatenate([[0], np.cumsum([s.pairs.size for s in steps])])
-    return ScoredSteps(tuple(s.frame for s in steps), PairScores(frame, PairIndex(i, j), measures),
-                       bounds, pair_bounds.astype(np.int64))  # fmt: skip
-
-
 @pytest.mark.parametrize("sizes", [(1,) * 60, (60,), (7, 1, 30, 2, 20)])
 def test_steps_handed_over_together_rank_as_one_at_a_time(sizes):
     steps = list(_steps(seed=9))
@@ -68,7 +57,7 @@ def test_steps_handed_over_together_rank_as_one_at_a_time(sizes):
         one.update(scores)
     together, start = _TopPairs("field", keep=10), 0
     for size in sizes:
-        together.update_steps(_batch(steps[start : start + size]))
+        together.update_steps(batch_of(steps[start : start + size]))
         start += size
     assert start == len(steps)
     assert together.result() == one.result()
