@@ -54,9 +54,11 @@ class StepFinisher:
     BACKGROUND_ABOVE_S = 1.0e-3
     INLINE_BELOW_S = 0.5e-3
     # Tens of steps spread the ~40 us of numpy calls around a call to the kernels and
-    # the sinks' coding; past a few thousand agents a call's own work is most of it.
+    # the sinks' coding. 2,048 agents keep a batch's transient columns to a few MB:
+    # the default city (~170 agents, finished in the background) peaked 6-9 MiB
+    # higher batched than one step at a time.
     BATCH_STEPS = 32
-    BATCH_AGENTS = 4096
+    BATCH_AGENTS = 2048
     BATCH_WAIT_S = 0.02
 
     def __init__(

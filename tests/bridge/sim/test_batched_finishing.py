@@ -59,9 +59,9 @@ def test_inline_steps_wait_for_a_full_batch_many_agents_or_a_short_time(clock):
     finisher.close()  # the rest, at the end
     assert calls[-1] == list(range(64, 70))
     calls.clear()
-    for k in range(6):  # 1,000 agents a step: BATCH_AGENTS (4,096) after five
-        finisher.submit(_step(k, 1000), None, SHORT)
-    assert calls == [[0, 1, 2, 3, 4]]
+    for k in range(4):  # 600 agents a step: BATCH_AGENTS (2,048) after four
+        finisher.submit(_step(k, 600), None, SHORT)
+    assert calls == [[0, 1, 2, 3]]
     finisher.close()
     calls.clear()
     finisher.submit(_step(0), None, SHORT)
