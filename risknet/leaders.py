@@ -81,15 +81,15 @@ def leaders_by_step(frame: Frame, bounds: np.ndarray) -> Leaders:
     given = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(frame.leader_id != "", out=given[1:])
     steps_with_ids = given[bounds[1:]] > given[bounds[:-1]]
-    vocabulary: dict[str, int] = {}
-    code = np.fromiter(
-        (vocabulary.setdefault(w, len(vocabulary)) for w in frame.agent_id.tolist()),
-        dtype=np.int64,
-        count=n,
-    )
-    wanted = np.fromiter(
-        (vocabulary.get(w, -1) for w in frame.leader_id.tolist()), dtype=np.int64, count=n
-    )
+    ids, leader_ids = frame.agent_id.tolist(), frame.leader_id.tolist()
+    # dict.fromkeys and map run in C: a third of the time of a Python loop per row
+    vocabulary = {word: k for k, word in enumerate(dict.fromkeys(ids))}
+    code = np.fromiter(map(vocabulary.__getitem__, ids), dtype=np.int64, count=n)
+    vocabulary[""] = -1  # no leader
+    try:  # every leader is one of the batch's agents (SUMO's leaders are)
+        wanted = np.fromiter(map(vocabulary.__getitem__, leader_ids), dtype=np.int64, count=n)
+    except KeyError:
+        wanted = np.fromiter((vocabulary.get(w, -1) for w in leader_ids), dtype=np.int64, count=n)
     step = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
     words = len(vocabulary) + 1
     key = step * words + code  # an agent's (step, id): unique in a valid batch

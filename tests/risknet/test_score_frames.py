@@ -16,6 +16,8 @@ def _frame(rng, step: int, n: int, leaders: bool) -> Frame:
     that nearly every pair interacts; with or without leaders given."""
     ids = [f"v{k}" for k in rng.permutation(n + 3)[:n]]  # ids move between rows
     leader_id = [ids[k - 1] if k and rng.random() < 0.6 else "" for k in range(n)]
+    for k in np.flatnonzero(rng.random(n) < 0.15):  # a leader out of view: maybe in
+        leader_id[k] = f"v{rng.integers(0, 40)}"  # another step, maybe in none
     return Frame.from_kinematics(
         step=step,
         time=0.1 * step,
