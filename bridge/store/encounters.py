@@ -331,7 +331,7 @@ def post_encroachment_times_reference(
     pet = np.full(len(encounters), np.nan)
     if agents.num_rows == 0 or encounters.empty:
         return pet
-    x, y = _floats(agents, "x"), _floats(agents, "y")
+    x, y = (_pet_position(_floats(agents, name)).astype(np.float64) for name in ("x", "y"))
     t, width = _floats(agents, "time"), _floats(agents, "width")
     ids = _codes(agents.column("agent_id"), vocabulary)
     reach = float(width.max())  # the largest half-sum of two widths
@@ -366,6 +366,14 @@ def post_encroachment_times_reference(
 
 
 # -- PET, compiled -----------------------------------------------------------------
+
+
+def _pet_position(values: np.ndarray) -> np.ndarray:
+    """Positions as PET reads them, on every path: float32, 0.25 mm apart at 2 km from
+    the origin and 2 mm at 20 km, far below the footprints' metres. They are most of
+    what the run holds for PET (30 s of a 5,000-vehicle city), in 8 bytes a point
+    instead of 16."""
+    return np.asarray(values, dtype=np.float32)
 
 
 @KERNELS.kernel(
@@ -443,6 +451,7 @@ def post_encroachment_times(
     if (np.diff(points.time) < 0).any():  # a run writes its rows in step order; others may not
         points = points.take(np.argsort(points.time, kind="stable"))
     time = points.time
+    x, y = _pet_position(points.x), _pet_position(points.y)
     n_agents = np.int64(max(len(vocabulary), 1))
     ea, eb = _array(encounters, "_a", np.int64), _array(encounters, "_b", np.int64)
     enc_keys = np.minimum(ea, eb) * n_agents + np.maximum(ea, eb)  # codes need not sort as ids
@@ -460,7 +469,7 @@ def post_encroachment_times(
         if first == hi:  # no point of its own (nobody there for a while): nothing to do
             continue
         lo = np.searchsorted(time, t_from - pet_max - 1e-9)  # the partners before it
-        piece = _Points(time[lo:hi], points.code[lo:hi], points.x[lo:hi], points.y[lo:hi],
+        piece = _Points(time[lo:hi], points.code[lo:hi], x[lo:hi], y[lo:hi],
                         points.width[lo:hi])  # fmt: skip
         _pet_in_strips([piece], float(t_from), n_agents, enc_keys, enc_start, enc_end,
                        pet_max, pet_sorted)  # fmt: skip
@@ -550,7 +559,8 @@ def _pet_slab(points: list[np.ndarray], t_from, n_agents, enc_keys, enc_start, e
     cell_keys = keys[cell_first]
     cell_start = np.append(cell_first, keys.size).astype(np.int64)
     del keys, cell_first
-    t, x, y, width = t[order], x[order], y[order], width[order]
+    t, width = t[order], width[order]
+    x, y = x[order].astype(np.float64), y[order].astype(np.float64)  # the kernel's type
     code = code[order].astype(np.int64)
     del order
     offsets = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
@@ -777,8 +787,8 @@ class _PointBlock:
             step_time=step_time,
             step_end=step_end,
             code=_concat(chunks, "agent_id", np.int32),
-            x=_concat(chunks, "x"),
-            y=_concat(chunks, "y"),
+            x=_pet_position(_concat(chunks, "x", np.float32)),
+            y=_pet_position(_concat(chunks, "y", np.float32)),
             width_code=width_code.astype(np.min_scalar_type(max(widths.size - 1, 0))),
             width_values=widths,
         )
@@ -1137,7 +1147,10 @@ class EncounterTracker:
             }
 
 
-_ENCOUNTER_GROUP_ROWS = 1 << 17  # rows converted to Arrow at a time when writing
+# Rows converted to Arrow and written at a time at the end of a run (one row group
+# each): with 131,072 the 5,000-vehicle city's write raised its peak by ~16 MiB at
+# the end; with 32,768 the peak stays where the stepping put it.
+_ENCOUNTER_GROUP_ROWS = 1 << 15
 
 
 def _write_table(root: Path, scenario: str, run_id: str, encounters: Columns | pd.DataFrame) -> int:
