@@ -74,8 +74,6 @@ def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> d
 
 
 def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=True, forecast=None):
-    import pyarrow.parquet as pq
-
     # Imports are not run cost: ``bare`` imports libsumo and the stepper before its
     # clock starts, so ``full`` imports what a run needs (numba, pandas, pyarrow,
     # Zenoh; ~0.8 s) before its own. Compiling/loading the kernels stays inside.
@@ -85,6 +83,7 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=T
     from bridge.sim.allocator import retain_freed_heap
     from bridge.sim.run import execute_run
     from bridge.sim.spec import RunSpec
+    from bridge.store.runs import read_runs
 
     retain_freed_heap()  # as the risknet command does
     out = Path(tmp) / "data"
@@ -106,7 +105,7 @@ def _full(family, params, seed, duration, step_length, zenoh, tmp, release_gil=T
     wall = time.perf_counter() - t0
     if summary.status != "completed":
         raise RuntimeError(f"risknet run ended {summary.status}")
-    row = pq.read_table(out / "runs.parquet").to_pylist()[0]
+    row = read_runs(out).to_pylist()[0]  # as the run reads it: no pyarrow.dataset
     return {"wall_s": wall, "agent_steps": row["agent_steps"], "steps": row["steps"],
             "pairs": row["pairs_scored"]}  # fmt: skip
 

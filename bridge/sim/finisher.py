@@ -180,6 +180,7 @@ class StepFinisher:
             if self._finish_many is not None and scores is None:
                 self._hold(state)
                 return
+            self._finish_held()  # any held step first: order is kept
             self._inline_call(self._finish, state, scores)
             return
         self.background_steps += 1

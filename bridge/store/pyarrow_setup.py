@@ -14,6 +14,12 @@ without pandas installed. The moment pandas is imported afterwards, by anyone,
 a hook tells pyarrow so (its own check, re-run), and everything pandas-aware
 in pyarrow (``pa.array`` of a Series, ``to_pandas``) works as usual.
 
+``pyarrow.dataset`` is not imported here: it maps its own libraries and
+pyarrow's filesystems (14 MiB of resident memory), and a run never needs it
+(it writes with ``ParquetWriter`` and reads ``runs.parquet`` as one file).
+Wherever it is imported later, ``import pandas`` fails for the moment of that
+import too.
+
 ``bridge.store`` calls it on import, before any of its modules converts
 anything; where pyarrow is not loaded yet, the work waits for its import (so a
 process that never uses pyarrow, e.g. bare SUMO stepping, does not load it).
@@ -78,13 +84,49 @@ class _AfterImport(importlib.abc.MetaPathFinder):
         return spec
 
 
+class _RefusingLoader(_ThenLoader):
+    """A module's own loader that refuses ``import pandas`` while the module runs
+    (unless pandas is loaded by then)."""
+
+    def __init__(self, loader) -> None:
+        super().__init__(loader, lambda: None)
+
+    def exec_module(self, module) -> None:
+        if "pandas" in sys.modules:
+            self._loader.exec_module(module)
+            return
+        refuse = _RefuseImport()
+        sys.meta_path.insert(0, refuse)
+        try:
+            self._loader.exec_module(module)
+        finally:
+            sys.meta_path.remove(refuse)
+
+
+class _WithoutPandas(importlib.abc.MetaPathFinder):
+    """Finds the module ``name`` the usual way and has it run with pandas refused
+    (one use)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def find_spec(self, name, path=None, target=None):
+        if name != self.name:
+            return None
+        _unhook(self)
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _RefusingLoader(spec.loader)
+        return spec
+
+
 def _hook(name: str, then: Callable[[], None]) -> None:
     hook = _AfterImport(name, then)
     _waiting.append(hook)
     sys.meta_path.insert(0, hook)
 
 
-def _unhook(hook: _AfterImport) -> None:
+def _unhook(hook: _AfterImport | _WithoutPandas) -> None:
     if hook in sys.meta_path:
         sys.meta_path.remove(hook)
     if hook in _waiting:
@@ -98,7 +140,8 @@ def _tell_pyarrow() -> None:
 
 
 def _initialise_pyarrow() -> None:
-    """pyarrow's first pandas check and ``pyarrow.dataset``, with pandas refused."""
+    """pyarrow's first pandas check with pandas refused, and the same for the first
+    import of ``pyarrow.dataset`` whenever it comes."""
     if "pandas" in sys.modules:
         return
     import pyarrow.lib
@@ -110,9 +153,17 @@ def _initialise_pyarrow() -> None:
     sys.meta_path.insert(0, refuse)
     try:
         seen = shim.have_pandas  # pyarrow asks once and remembers the answer
-        import pyarrow.dataset  # noqa: F401  (its first import asks for pandas too)
+        # Arrow's C++ asks too, the first time it infers the type of Python objects
+        # (it looks for pandas' NA and Timestamp types), and remembers the answer
+        import numpy
+
+        pyarrow.lib.array(numpy.array(["a"], dtype=object))
     finally:
         sys.meta_path.remove(refuse)
+    if "pyarrow.dataset" not in sys.modules:  # its first import asks for pandas too
+        hook = _WithoutPandas("pyarrow.dataset")
+        _waiting.append(hook)
+        sys.meta_path.insert(0, hook)
     if not seen:
         _hook("pandas", _tell_pyarrow)
 

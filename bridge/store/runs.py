@@ -118,7 +118,9 @@ def read_runs(root: str | Path) -> pa.Table:
     path = Path(root) / RUNS_FILE
     if not path.exists():
         return RUNS_SCHEMA.empty_table()
-    return pq.read_table(path)
+    # one file: ParquetFile, not read_table, which would load pyarrow.dataset into a
+    # run's process (bridge.store.pyarrow_setup)
+    return pq.ParquetFile(path).read()
 
 
 def upsert_run(root: str | Path, record: RunRecord) -> None:

@@ -22,9 +22,11 @@ from bridge.sim.run import execute_run
 from bridge.sim.spec import RunSpec
 s = execute_run(RunSpec("intersection", duration=3.0, out={str(tmp_path / "d")!r},
                         events=("failed_yield",)))
-print(s.status, s.steps, "pandas" in sys.modules, "numba" in sys.modules)
+print(s.status, s.steps, "pandas" in sys.modules, "numba" in sys.modules,
+      "pyarrow.dataset" in sys.modules)
 """)
-    assert out.splitlines()[-1] == "completed 30 False False"
+    # nor pyarrow.dataset, whose libraries and filesystems hold 14 MiB
+    assert out.splitlines()[-1] == "completed 30 False False False"
     # and the data reads back (here, in a process that has pandas)
     import pyarrow.dataset as ds
 
@@ -53,6 +55,8 @@ import bridge.store, pyarrow as pa
 from bridge.store.pyarrow_setup import defer_pandas
 assert "pandas" not in sys.modules
 assert pa.array(np.array([1.0, np.nan])).null_count == 0  # converted without pandas
+import pyarrow.dataset  # its first import asks for pandas: refused, as above
+assert "pandas" not in sys.modules
 import pandas as pd
 # a Series is a pandas object again: NaN becomes null, as pyarrow does with pandas
 print(pa.array(pd.Series([1.0, np.nan])).null_count,
