@@ -34,7 +34,7 @@ import importlib.machinery
 import sys
 from collections.abc import Callable
 
-_waiting: list[_AfterImport] = []  # the hooks not yet used
+_waiting: list[_OnImport] = []  # the hooks not yet used
 _deferred = False  # defer_pandas has done its work (or set it waiting)
 
 
@@ -67,12 +67,12 @@ class _ThenLoader(importlib.abc.Loader):
             pass
 
 
-class _AfterImport(importlib.abc.MetaPathFinder):
-    """Finds the top-level package ``name`` the usual way, wraps its loader so that
-    ``then()`` runs once it is imported, and removes itself (one use)."""
+class _OnImport(importlib.abc.MetaPathFinder):
+    """Finds the module ``name`` the usual way, replaces its loader by
+    ``wrap(loader)`` and removes itself (one use)."""
 
-    def __init__(self, name: str, then: Callable[[], None]) -> None:
-        self.name, self.then = name, then
+    def __init__(self, name: str, wrap: Callable) -> None:
+        self.name, self.wrap = name, wrap
 
     def find_spec(self, name, path=None, target=None):
         if name != self.name:
@@ -80,7 +80,7 @@ class _AfterImport(importlib.abc.MetaPathFinder):
         _unhook(self)
         spec = importlib.machinery.PathFinder.find_spec(name, path)
         if spec is not None and spec.loader is not None:
-            spec.loader = _ThenLoader(spec.loader, self.then)
+            spec.loader = self.wrap(spec.loader)
         return spec
 
 
@@ -103,30 +103,16 @@ class _RefusingLoader(_ThenLoader):
             sys.meta_path.remove(refuse)
 
 
-class _WithoutPandas(importlib.abc.MetaPathFinder):
-    """Finds the module ``name`` the usual way and has it run with pandas refused
-    (one use)."""
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-
-    def find_spec(self, name, path=None, target=None):
-        if name != self.name:
-            return None
-        _unhook(self)
-        spec = importlib.machinery.PathFinder.find_spec(name, path)
-        if spec is not None and spec.loader is not None:
-            spec.loader = _RefusingLoader(spec.loader)
-        return spec
-
-
-def _hook(name: str, then: Callable[[], None]) -> None:
-    hook = _AfterImport(name, then)
+def _hook(name: str, then: Callable[[], None] | None = None) -> None:
+    """Once ``name`` is imported, ``then()``; without ``then``, import it with pandas
+    refused."""
+    wrap = _RefusingLoader if then is None else lambda loader: _ThenLoader(loader, then)
+    hook = _OnImport(name, wrap)
     _waiting.append(hook)
     sys.meta_path.insert(0, hook)
 
 
-def _unhook(hook: _AfterImport | _WithoutPandas) -> None:
+def _unhook(hook: _OnImport) -> None:
     if hook in sys.meta_path:
         sys.meta_path.remove(hook)
     if hook in _waiting:
@@ -161,9 +147,7 @@ def _initialise_pyarrow() -> None:
     finally:
         sys.meta_path.remove(refuse)
     if "pyarrow.dataset" not in sys.modules:  # its first import asks for pandas too
-        hook = _WithoutPandas("pyarrow.dataset")
-        _waiting.append(hook)
-        sys.meta_path.insert(0, hook)
+        _hook("pyarrow.dataset")
     if not seen:
         _hook("pandas", _tell_pyarrow)
 
