@@ -57,7 +57,7 @@ def score_frames(frames: Sequence[Frame], config: EngineConfig | None = None) ->
     frame, bounds = concat_frames(frames)
     counts = np.diff(bounds)
     group = np.repeat(np.arange(len(frames), dtype=np.int64), counts)
-    pairs = grid_pairs(frame, config.neighbors, group) if frame.n >= 2 else PairIndex.empty()
+    pairs = grid_pairs(frame, config.neighbors, group)
     frame.__dict__["_leaders"] = leaders_by_step(frame, bounds)
     scores = score_frame(frame, config, pairs=pairs)
     pair_bounds = np.searchsorted(pairs.i, bounds).astype(np.int64)

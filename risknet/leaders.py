@@ -13,7 +13,7 @@ lane information, not from guessing by angle:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -82,7 +82,7 @@ def leaders_by_step(frame: Frame, bounds: np.ndarray) -> Leaders:
     np.cumsum(frame.leader_id != "", out=given[1:])
     steps_with_ids = given[bounds[1:]] > given[bounds[:-1]]
     ids, leader_ids = frame.agent_id.tolist(), frame.leader_id.tolist()
-    # dict.fromkeys and map run in C: a third of the time of a Python loop per row
+    # dict.fromkeys and map run in C, without a Python call per row
     vocabulary = {word: k for k, word in enumerate(dict.fromkeys(ids))}
     code = np.fromiter(map(vocabulary.__getitem__, ids), dtype=np.int64, count=n)
     vocabulary[""] = -1  # no leader
@@ -109,15 +109,10 @@ def leaders_by_step(frame: Frame, bounds: np.ndarray) -> Leaders:
 
 
 def _rows(frame: Frame, lo: int, hi: int) -> Frame:
-    import dataclasses
-
-    return dataclasses.replace(
-        frame,
-        **{
-            f.name: getattr(frame, f.name)[lo:hi]
-            for f in dataclasses.fields(frame)
-            if isinstance(getattr(frame, f.name), np.ndarray)
-        },
+    """Rows ``lo:hi`` of a frame (views)."""
+    arrays = {f.name: getattr(frame, f.name) for f in fields(frame)}
+    return replace(
+        frame, **{name: a[lo:hi] for name, a in arrays.items() if isinstance(a, np.ndarray)}
     )
 
 
