@@ -126,6 +126,12 @@ class Frame:
     def n(self) -> int:
         return int(self.agent_id.shape[0])
 
+    def rows(self, lo: int, hi: int) -> Frame:
+        """Agents ``lo:hi`` as a Frame of their own (views of this one's arrays)."""
+        columns = {name: getattr(self, name)[lo:hi] for name in _ARRAY_FIELDS}
+        controlled = None if self.controlled is None else self.controlled[lo:hi]
+        return Frame(step=self.step, time=self.time, controlled=controlled, **columns)
+
     def __len__(self) -> int:
         return self.n
 

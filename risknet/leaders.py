@@ -13,7 +13,7 @@ lane information, not from guessing by angle:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -102,18 +102,10 @@ def leaders_by_step(frame: Frame, bounds: np.ndarray) -> Leaders:
     gap = np.where(index >= 0, frame.leader_gap, np.nan)
     for k in np.flatnonzero(~steps_with_ids & (counts > 0)):  # no leader given: by lane
         lo, hi = int(bounds[k]), int(bounds[k + 1])
-        own = _same_lane(_rows(frame, lo, hi))
+        own = _same_lane(frame.rows(lo, hi))
         index[lo:hi] = np.where(own.index >= 0, own.index + lo, -1)
         gap[lo:hi] = own.gap
     return Leaders(index=index, gap=gap)
-
-
-def _rows(frame: Frame, lo: int, hi: int) -> Frame:
-    """Rows ``lo:hi`` of a frame (views)."""
-    arrays = {f.name: getattr(frame, f.name) for f in fields(frame)}
-    return replace(
-        frame, **{name: a[lo:hi] for name, a in arrays.items() if isinstance(a, np.ndarray)}
-    )
 
 
 @dataclass(frozen=True, eq=False)

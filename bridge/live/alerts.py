@@ -74,6 +74,10 @@ class AlertRule:
             )
         return cls(name, threshold, clear_value, higher)
 
+    def past(self, values: np.ndarray, level: float) -> np.ndarray:
+        """Which values are at or beyond ``level`` on the risky side."""
+        return values >= level if self.higher_is_riskier else values <= level
+
     def describe(self) -> str:
         op = ">" if self.higher_is_riskier else "<"
         return f"{self.column}{op}{self.threshold:g}:{self.clear:g}"
@@ -142,7 +146,7 @@ class AlertTracker:
             if values is None:
                 continue
             higher = rule.higher_is_riskier
-            hot = values >= rule.clear if higher else values <= rule.clear
+            hot = rule.past(values, rule.clear)
             rows = np.flatnonzero(hot)
             if rows.size == 0 and not active:
                 continue
@@ -175,7 +179,7 @@ class AlertTracker:
                 new = ~is_open
             else:
                 new = np.ones(keys.size, dtype=bool)
-            past = hot_values >= rule.threshold if higher else hot_values <= rule.threshold
+            past = rule.past(hot_values, rule.threshold)
             new &= past
             candidates = np.flatnonzero(new)
             room = self.max_active - len(active)
@@ -213,7 +217,7 @@ class AlertTracker:
             values = batch.scores.measures.get(rule.column)
             if values is None:
                 continue
-            hot = values >= rule.clear if rule.higher_is_riskier else values <= rule.clear
+            hot = rule.past(values, rule.clear)
             rows = np.flatnonzero(hot)
             if rows.size:
                 at = np.searchsorted(batch.pair_bounds, rows, side="right") - 1
