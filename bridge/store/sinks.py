@@ -75,37 +75,43 @@ class BackgroundWriter:
 
     pyarrow releases the GIL while it converts and compresses, so on a
     machine with a second core the writing overlaps SUMO's stepping instead of
-    adding to it. Tasks run in submission order; at most ``max_pending`` wait,
-    after which the stepping thread blocks (back-pressure: nothing is dropped).
-    The first error is raised again in the stepping thread at the next submit
-    or at ``drain``.
+    adding to it. Tasks run in submission order. Each task belongs to a ``lane``
+    (a table): a task waits in the queue only while its lane has no other task
+    there, so the stepping thread blocks at a lane's second task until its first
+    has run (back-pressure: nothing is dropped). The first error is raised again
+    in the stepping thread at the next submit or at ``drain``.
 
-    One task waiting is enough: the writer finishes a row group before the next one
-    fills (every 100-200 steps at the default scenes, every step of a 5,000-vehicle
-    city, whose SUMO step is far longer than the write), and each group waiting
-    holds its buffers: two of them raised the default city's peak by 8-12 MiB
-    (docs/performance.md, "Encounters found as the run goes").
+    One task per lane is enough: the writer finishes a row group before the next one
+    of its table fills (every 100-200 steps at the default scenes, every step of a
+    5,000-vehicle city, whose SUMO step is far longer than the write), and each
+    group waiting holds its buffers: two of one table raised the default city's
+    peak by 8-12 MiB (docs/performance.md, "Encounters found as the run goes").
+    Lanes keep the tables apart: with one task in all, an agents group that closed
+    while the writer was busy with a pairs group (~20 ms at the default
+    intersection) held the stepping thread until the write was done.
     """
 
-    def __init__(self, max_pending: int = 1) -> None:
+    def __init__(self) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
-        self._pending: list = []
-        self.max_pending = max_pending
+        self._pending: list = []  # (lane, future), in submission order
 
-    def submit(self, fn, *args) -> None:
-        self._reap(block=len(self._pending) >= self.max_pending)
-        self._pending.append(self._pool.submit(fn, *args))
+    def submit(self, fn, *args, lane=None) -> None:
+        # One thread runs the tasks in order: once a lane's task is done, so is
+        # every task before it, and waiting for it re-raises the first failure.
+        waited = next((i for i, (other, _) in enumerate(self._pending) if other == lane), -1)
+        self._reap(upto=waited)
+        self._pending.append((lane, self._pool.submit(fn, *args)))
 
-    def _reap(self, block: bool) -> None:
-        while self._pending and (block or self._pending[0].done()):
-            self._pending.pop(0).result()  # re-raises a failed write here
-            block = False
+    def _reap(self, upto: int = -1) -> None:
+        """Collect the finished tasks at the head, waiting for the first ``upto + 1``."""
+        while self._pending and (upto >= 0 or self._pending[0][1].done()):
+            self._pending.pop(0)[1].result()  # re-raises a failed write here
+            upto -= 1
 
     def drain(self) -> None:
-        while self._pending:
-            self._pending.pop(0).result()
+        self._reap(upto=len(self._pending) - 1)
 
     def shutdown(self) -> None:
         try:
@@ -117,7 +123,7 @@ class BackgroundWriter:
 class _Inline:
     """The same interface, running each task at once (for a writer used on its own)."""
 
-    def submit(self, fn, *args) -> None:
+    def submit(self, fn, *args, lane=None) -> None:
         fn(*args)
 
     def drain(self) -> None:
@@ -221,7 +227,7 @@ class PartWriter:
         chunks, steps = self._buffer, self._buffered_steps
         self._buffer, self._buffered_rows, self._buffered_steps = [], 0, 0
         # The dictionaries are snapshotted here: the vocabularies keep growing.
-        self.executor.submit(self._write_group, chunks, steps, self.dictionaries())
+        self.executor.submit(self._write_group, chunks, steps, self.dictionaries(), lane=self)
 
     def _write_group(self, chunks, steps: int, dictionaries) -> None:
         if self.on_group is not None:
@@ -266,7 +272,7 @@ class PartWriter:
 
     def close(self) -> None:
         self.flush()
-        self.executor.submit(self._close_now)
+        self.executor.submit(self._close_now, lane=self)
         self.executor.drain()
 
 
