@@ -137,98 +137,104 @@ class AlertTracker:
         return sum(len(a) for a in self.active.values())
 
     def update(self, scores: PairScores) -> list[dict]:
-        frame, pairs = scores.frame, scores.pairs
-        messages: list[dict] = []
-        present: set | None = None
-        for rule in self.rules:
-            values = scores.measures.get(rule.column)
-            active = self.active[rule.column]
-            if values is None:
-                continue
-            higher = rule.higher_is_riskier
-            hot = rule.past(values, rule.clear)
-            rows = np.flatnonzero(hot)
-            if rows.size == 0 and not active:
-                continue
-            ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
-            cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
-            keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
-            hot_values = values[rows]
-            # One row per unordered pair: the riskier of its two orders.
-            order = np.lexsort((-hot_values if higher else hot_values, keys))
-            sorted_keys = keys[order]
-            first = np.ones(sorted_keys.size, dtype=bool)
-            first[1:] = sorted_keys[1:] != sorted_keys[:-1]
-            pick = order[first]
-            keys, rows, hot_values = keys[pick], rows[pick], hot_values[pick]
-            if active:
-                open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
-                still = _member(open_keys, keys)
-                for k in open_keys[~still].tolist():
-                    if present is None:
-                        present = set(frame.agent_id.tolist())
-                    messages.append(self._cleared(rule, active.pop(k), frame, present, k))
-                is_open = _member(keys, open_keys[still])
-                for k, value in zip(
-                    keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True
-                ):
-                    state = active[k]
-                    state.value = value
-                    if (value > state.peak) if higher else (value < state.peak):
-                        state.peak = value
-                new = ~is_open
-            else:
-                new = np.ones(keys.size, dtype=bool)
-            past = rule.past(hot_values, rule.threshold)
-            new &= past
-            candidates = np.flatnonzero(new)
-            room = self.max_active - len(active)
-            if candidates.size > room:
-                self.suppressed += candidates.size - max(room, 0)
-                candidates = candidates[
-                    np.argsort(-hot_values[candidates] if higher else hot_values[candidates])
-                ][: max(room, 0)]
-            for idx in candidates.tolist():
-                row, value = int(rows[idx]), float(hot_values[idx])
-                i, j = int(pairs.i[row]), int(pairs.j[row])
-                state = _Active(
-                    self._next_id,
-                    frame.step,
-                    frame.time,
-                    value,
-                    value,
-                    str(frame.agent_id[i]),
-                    str(frame.agent_id[j]),
-                )
-                self._next_id += 1
-                active[int(keys[idx])] = state
-                self.raised += 1
-                messages.append(self._raised(rule, state, frame, scores, row))
-        return messages
+        """One step's messages: the alerts it raises and clears."""
+        bounds = np.array([0, scores.pairs.size], dtype=np.int64)
+        return self._update(scores, (scores.frame,), bounds)[0]
 
     def update_steps(self, batch: ScoredSteps) -> list[list[dict]]:
         """:meth:`update` for each step of ``batch`` in turn (each step's messages):
-        a step with no row past any rule's clear level, while no alert is open, has
-        nothing to raise or clear, and is passed over without its own scores."""
-        if len(batch) == 1:
-            return [self.update(batch.scores)]
-        hot_rows = np.zeros(len(batch), dtype=np.int64)
-        for rule in self.rules:
-            values = batch.scores.measures.get(rule.column)
-            if values is None:
-                continue
-            hot = rule.past(values, rule.clear)
-            rows = np.flatnonzero(hot)
-            if rows.size:
-                at = np.searchsorted(batch.pair_bounds, rows, side="right") - 1
-                hot_rows += np.bincount(at, minlength=len(batch))
+        the rows past each rule's clear level are found and keyed for all the steps at
+        once, and Python visits only the steps with such rows or an alert open."""
+        return self._update(batch.scores, batch.frames, batch.pair_bounds)
+
+    def _update(self, scores: PairScores, frames, bounds: np.ndarray) -> list[list[dict]]:
+        """``scores`` holds the steps' pairs one step after the other (step k's are rows
+        ``bounds[k]:bounds[k + 1]``, their agents in ``scores.frame``); ``frames[k]``
+        is step k's own frame (its step, time and agents)."""
+        hot = {
+            rule.column: self._hot_pairs(rule, scores, bounds)
+            for rule in self.rules
+            if rule.column in scores.measures
+        }
         out = []
-        for k, hot in enumerate(hot_rows.tolist()):
-            if hot or self.open_alerts:
-                out.append(self.update(batch.step_scores(k)))
-            else:
-                out.append([])
+        for k, frame in enumerate(frames):
+            messages: list[dict] = []
+            present: set | None = None  # step k's agent ids, once a clear needs them
+            for rule in self.rules:
+                if rule.column not in hot:
+                    continue
+                keys, rows, values, at = hot[rule.column]
+                lo, hi = int(at[k]), int(at[k + 1])
+                if lo == hi and not self.active[rule.column]:
+                    continue
+                present = self._advance(rule, keys[lo:hi], rows[lo:hi], values[lo:hi], scores,
+                                        frame, present, messages)  # fmt: skip
+            out.append(messages)
         return out
+
+    def _hot_pairs(self, rule: AlertRule, scores: PairScores, bounds: np.ndarray):
+        """Each step's unordered pairs past ``rule``'s clear level: their keys, the row
+        of the riskier order and its value, in row order (so by step), and the bounds
+        ``[K + 1]`` of each step's pairs in them. Row order, not key order: the keys'
+        codes depend on which ids came first, and so on how the steps were batched."""
+        values = scores.measures[rule.column]
+        rows = np.flatnonzero(rule.past(values, rule.clear))
+        step = np.searchsorted(bounds, rows, side="right") - 1
+        frame, pairs = scores.frame, scores.pairs
+        ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
+        cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
+        keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
+        hot_values = values[rows]
+        # One row per unordered pair and step: the riskier of its two orders.
+        risk = -hot_values if rule.higher_is_riskier else hot_values
+        order = np.lexsort((risk, keys, step))
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = (keys[order][1:] != keys[order][:-1]) | (step[order][1:] != step[order][:-1])
+        pick = np.sort(order[first])
+        at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
+        return keys[pick], rows[pick], hot_values[pick], at
+
+    def _advance(self, rule, keys, rows, hot_values, scores, frame, present, messages):
+        """One step of ``rule``'s hysteresis: its hot pairs (``keys``, their ``rows``
+        in ``scores`` and values) against the alerts open; messages appended. Returns
+        the step's agent ids if a clear needed them (``present``, made once a step)."""
+        higher = rule.higher_is_riskier
+        active = self.active[rule.column]
+        if active:
+            open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
+            still = _member(open_keys, keys)
+            for k in open_keys[~still].tolist():
+                if present is None:
+                    present = set(frame.agent_id.tolist())
+                messages.append(self._cleared(rule, active.pop(k), frame, present, k))
+            is_open = _member(keys, open_keys[still])
+            for k, value in zip(keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True):
+                state = active[k]
+                state.value = value
+                if (value > state.peak) if higher else (value < state.peak):
+                    state.peak = value
+            new = ~is_open
+        else:
+            new = np.ones(keys.size, dtype=bool)
+        new &= rule.past(hot_values, rule.threshold)
+        candidates = np.flatnonzero(new)
+        room = self.max_active - len(active)
+        if candidates.size > room:
+            self.suppressed += candidates.size - max(room, 0)
+            candidates = candidates[
+                np.argsort(-hot_values[candidates] if higher else hot_values[candidates])
+            ][: max(room, 0)]
+        agent_id, pairs = scores.frame.agent_id, scores.pairs
+        for idx in candidates.tolist():
+            row, value = int(rows[idx]), float(hot_values[idx])
+            i, j = int(pairs.i[row]), int(pairs.j[row])
+            state = _Active(self._next_id, frame.step, frame.time, value, value,
+                            str(agent_id[i]), str(agent_id[j]))  # fmt: skip
+            self._next_id += 1
+            active[int(keys[idx])] = state
+            self.raised += 1
+            messages.append(self._raised(rule, state, frame, scores, row))
+        return present
 
     def _base(self, event: str, rule: AlertRule, state: _Active, frame) -> dict:
         return {
@@ -246,12 +252,13 @@ class AlertTracker:
         }
 
     def _raised(self, rule, state, frame, scores, row) -> dict:
-        pairs = scores.pairs
+        """``row`` of ``scores`` (whose frame holds the pair's agents), at ``frame``'s step."""
+        pairs, kind = scores.pairs, scores.frame.kind
         i, j = int(pairs.i[row]), int(pairs.j[row])
         message = self._base("raised", rule, state, frame)
         message["value"] = _finite(state.value)
-        message["ego_kind"] = KIND_LABELS[int(frame.kind[i])]
-        message["other_kind"] = KIND_LABELS[int(frame.kind[j])]
+        message["ego_kind"] = KIND_LABELS[int(kind[i])]
+        message["other_kind"] = KIND_LABELS[int(kind[j])]
         for name in ("distance",):
             if name in scores.measures:
                 message[name] = _finite(float(scores.measures[name][row]))

@@ -107,14 +107,16 @@ def test_alerts_have_hysteresis_one_alert_per_conflict():
     json.dumps(events[0][2], allow_nan=False)
 
 
-def _alert_steps(n_steps=120, seed=6):
+def _alert_steps(n_steps=120, seed=6, arrivals=False):
     """Seven agents, one of them gone now and then, with field and TTC that cross
-    their alert levels in runs of steps."""
+    their alert levels in runs of steps. With ``arrivals``, one agent leaves and a
+    new one comes every 8 steps (the tracker meets new ids inside a batch)."""
     from conftest import make_frame
 
     rng = np.random.default_rng(seed)
     for step in range(n_steps):
-        ids = [f"v{k}" for k in range(7) if k != 3 or (step // 10) % 3]
+        first = step // 8 if arrivals else 0
+        ids = [f"v{k}" for k in range(first, first + 7) if k != first + 3 or (step // 10) % 3]
         n = len(ids)
         i, j = np.nonzero(~np.eye(n, dtype=bool))
         frame = make_frame([{"id": a, "x": 5.0 * k} for k, a in enumerate(ids)], step, 0.1 * step)
@@ -125,11 +127,12 @@ def _alert_steps(n_steps=120, seed=6):
         yield PairScores(frame, PairIndex(i.astype(np.int32), j.astype(np.int32)), measures)
 
 
+@pytest.mark.parametrize("arrivals", [False, True])
 @pytest.mark.parametrize("sizes", [(120,), (5, 1, 32, 32, 20, 30)])
-def test_alerts_of_steps_handed_over_together_are_those_of_one_at_a_time(sizes):
+def test_alerts_of_steps_handed_over_together_are_those_of_one_at_a_time(sizes, arrivals):
     from conftest import batch_of
 
-    steps = list(_alert_steps())
+    steps = list(_alert_steps(arrivals=arrivals))
     rules = default_alert_rules()
     one = AlertTracker(rules, run_id="r", max_active=6)  # some crossings suppressed
     expected = [one.update(scores) for scores in steps]
