@@ -517,16 +517,36 @@ def _cell_span(sorted_keys, ny, gx, gy):
     )
 
 
+@KERNELS.kernel(inline="always")
+def _interacts(dx, dy, r2, cos_a, sin_a, cos_b, sin_b, both_road, use_cut, cos_opposing, cutoff):
+    """Whether b, at (dx, dy) from a, is a's neighbour: within the radius (``r2`` its
+    square), and not an opposing road vehicle beyond the lateral ``cutoff`` when
+    ``use_cut``. Scalars only: with the arrays as arguments the search ran 2-4x
+    slower (numba counts references to each array at every call)."""
+    if dx * dx + dy * dy > r2:
+        return False
+    if use_cut and both_road and cos_a * cos_b + sin_a * sin_b < cos_opposing:
+        ux = cos_a - cos_b
+        uy = sin_a - sin_b
+        norm = max(math.sqrt(ux * ux + uy * uy), 1e-12)
+        if abs(ux * dy - uy * dx) / norm > cutoff:
+            return False
+    return True
+
+
 @KERNELS.kernel()
 def _grid_pairs(
     x, y, cos_h, sin_h, is_road, order, cell_of_sorted, cell_x, cell_y, ny, radius, use_cut,
-    cos_opposing, cutoff, count_only, starts, out_j,
+    cos_opposing, cutoff, small_lo, small_hi, count_only, starts, out_j,
 ):  # fmt: skip
     """For every agent a, the agents b != a within ``radius`` (minus opposing separated
-    road vehicles), in increasing b. With ``count_only`` it only counts them (into
-    ``starts``); otherwise it writes them at ``starts`` (known from a counting pass)
-    or, when ``starts[n]`` is -1, one agent after the other, filling ``starts`` as it
-    goes, and returns -1 as soon as ``out_j`` is too small."""
+    road vehicles), in increasing b. An agent whose group is small (``small_lo[a]``
+    >= 0) is tested against each agent of its group, ``small_lo[a]:small_hi[a]``,
+    in turn; any other looks in the 3 x 3 cells around its own. With ``count_only``
+    it only counts them (into ``starts``); otherwise it writes them at ``starts``
+    (known from a counting pass) or, when ``starts[n]`` is -1, one agent after the
+    other, filling ``starts`` as it goes, and returns -1 as soon as ``out_j`` is too
+    small."""
     n = x.shape[0]
     r2 = radius * radius
     buf = np.empty(n, dtype=np.int32)
@@ -534,29 +554,25 @@ def _grid_pairs(
     sequential = not count_only and starts[n] == -1
     for a in range(n):
         m = 0
-        for gx in range(cell_x[a] - 1, cell_x[a] + 2):
-            for gy in range(cell_y[a] - 1, cell_y[a] + 2):
-                lo, hi = _cell_span(cell_of_sorted, ny, gx, gy)
-                for k in range(lo, hi):
-                    b = order[k]
-                    if b == a:
-                        continue
-                    dx = x[b] - x[a]
-                    dy = y[b] - y[a]
-                    if dx * dx + dy * dy > r2:
-                        continue
-                    if use_cut and is_road[a] and is_road[b]:
-                        if cos_h[a] * cos_h[b] + sin_h[a] * sin_h[b] < cos_opposing:
-                            ux = cos_h[a] - cos_h[b]
-                            uy = sin_h[a] - sin_h[b]
-                            norm = max(math.sqrt(ux * ux + uy * uy), 1e-12)
-                            if abs(ux * dy - uy * dx) / norm > cutoff:
-                                continue
+        if small_lo[a] >= 0:  # in increasing b already
+            for b in range(small_lo[a], small_hi[a]):
+                if b != a and _interacts(x[b] - x[a], y[b] - y[a], r2, cos_h[a], sin_h[a],
+                                         cos_h[b], sin_h[b], is_road[a] and is_road[b],
+                                         use_cut, cos_opposing, cutoff):  # fmt: skip
                     buf[m] = b
                     m += 1
-        if count_only:
-            starts[a + 1] = starts[a] + m
         else:
+            for gx in range(cell_x[a] - 1, cell_x[a] + 2):
+                for gy in range(cell_y[a] - 1, cell_y[a] + 2):
+                    lo, hi = _cell_span(cell_of_sorted, ny, gx, gy)
+                    for k in range(lo, hi):
+                        b = order[k]
+                        if b != a and _interacts(x[b] - x[a], y[b] - y[a], r2, cos_h[a],
+                                                 sin_h[a], cos_h[b], sin_h[b],
+                                                 is_road[a] and is_road[b], use_cut,
+                                                 cos_opposing, cutoff):  # fmt: skip
+                            buf[m] = b
+                            m += 1
             # insertion sort: a handful to a few hundred neighbours per agent
             for u in range(1, m):
                 v = buf[u]
@@ -565,6 +581,9 @@ def _grid_pairs(
                     buf[w + 1] = buf[w]
                     w -= 1
                 buf[w + 1] = v
+        if count_only:
+            starts[a + 1] = starts[a] + m
+        else:
             if sequential:
                 if total + m > out_j.shape[0]:
                     return -1
@@ -603,6 +622,34 @@ def _cells(x, y, size, group):
     return cell_x, cell_y, order, keys[order], ny
 
 
+#: A group (a step) of at most this many agents tests every pair of its agents: at
+#: the default intersection (~32 agents a step, most of them within each other's
+#: radius) that is cheaper than nine cell look-ups and a sort per agent.
+SMALL_GROUP = 64
+
+
+@KERNELS.kernel()
+def _small_groups(group, n):
+    """Per agent, the rows [lo, hi) of its group if the group holds at most
+    ``SMALL_GROUP`` agents, else -1 (``group``: nondecreasing, or empty: one group)."""
+    small_lo = np.full(n, -1, dtype=np.int64)
+    small_hi = np.full(n, -1, dtype=np.int64)
+    lo = 0
+    while lo < n:
+        hi = lo + 1
+        if group.shape[0] == n:
+            while hi < n and group[hi] == group[lo]:
+                hi += 1
+        else:
+            hi = n
+        if hi - lo <= SMALL_GROUP:
+            for a in range(lo, hi):
+                small_lo[a] = lo
+                small_hi[a] = hi
+        lo = hi
+    return small_lo, small_hi
+
+
 @KERNELS.kernel(
     _sig(*[_A] * 4, "boolean[:]", _F, "boolean", _F, _F, _L, returns=f"Tuple(({_P}, {_P}))")
 )
@@ -611,8 +658,9 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     only pairs within one ``group`` (see ``_cells``)."""
     n = x.shape[0]
     cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius, group)
+    small_lo, small_hi = _small_groups(group, n)
     args = (x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, radius,
-            use_cut, cos_opposing, cutoff)  # fmt: skip
+            use_cut, cos_opposing, cutoff, small_lo, small_hi)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
     # denser frames overflow it and take the count-then-fill pair of passes.
     starts = np.zeros(n + 1, dtype=np.int64)

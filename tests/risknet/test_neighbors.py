@@ -45,11 +45,13 @@ def brute_force(frame, p):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("cutoff", [None, 4.0])
 # about 20, 50 and 180 neighbours per agent: the compiled search's single pass
-# (a buffer of 64 per agent on average) and its count-then-fill fallback both run
-@pytest.mark.parametrize("n", [150, 400, 1500])
-def test_equals_brute_force(seed, cutoff, n):
+# (a buffer of 64 per agent on average) and its count-then-fill fallback both run;
+# up to SMALL_GROUP agents (64) it tests every pair, above it looks in the cells
+@pytest.mark.parametrize("n, size", [(40, 150.0), (64, 150.0), (65, 150.0), (150, 600.0),
+                                     (400, 600.0), (1500, 600.0)])  # fmt: skip
+def test_equals_brute_force(seed, cutoff, n, size):
     rng = np.random.default_rng(seed)
-    frame = random_frame(rng, n)
+    frame = random_frame(rng, n, size)
     p = NeighborParams(radius_m=60.0, opposing_lateral_cutoff_m=cutoff)
     expected = brute_force(frame, p)
     for reference in (True, False):

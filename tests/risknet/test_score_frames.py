@@ -54,8 +54,9 @@ def _assert_same(batch: ScoredSteps, alone: list) -> None:
 def test_a_batch_scores_each_step_as_if_alone(lane_factor):
     rng = np.random.default_rng(21)
     config = EngineConfig(field=FieldParams(lane_boundary_factor=lane_factor))
-    # empty steps, single agents, steps with and without leaders (the lane fallback)
-    sizes = [12, 0, 1, 30, 2, 17, 0, 25]
+    # empty steps, single agents, steps with and without leaders (the lane fallback);
+    # one step too large for the grid's every-pair test (risknet.fast.SMALL_GROUP)
+    sizes = [12, 0, 1, 30, 2, 17, 0, 25, 90, 6]
     frames = [_frame(rng, s, n, leaders=s % 3 != 1) for s, n in enumerate(sizes)]
     alone = [score_frame(f, config) for f in frames]
     assert sum(s.pairs.size for s in alone) > 1000
@@ -65,7 +66,8 @@ def test_a_batch_scores_each_step_as_if_alone(lane_factor):
     np.testing.assert_array_equal(np.diff(batch.agent_bounds), sizes)
     # each row's step and time, as the sinks write them
     steps = batch.per_row(batch.steps, "pairs")
-    np.testing.assert_array_equal(steps, np.repeat(np.arange(8), [s.pairs.size for s in alone]))
+    expected = np.repeat(np.arange(len(sizes)), [s.pairs.size for s in alone])
+    np.testing.assert_array_equal(steps, expected)
 
 
 def test_agents_in_different_steps_never_pair():
