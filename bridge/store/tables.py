@@ -131,19 +131,19 @@ class Vocabulary:
         self._words: list[str] = []  # the word of each code
 
     def codes(self, values: np.ndarray) -> np.ndarray:
+        """Each value's code; a new word gets the next code, in order of first appearance."""
         index = self._index
-        try:  # the usual step: every word known (about 2x faster than the loop below)
+        try:  # the usual step: every word known
             return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
         except KeyError:
             pass
-        out = np.empty(len(values), dtype=np.int32)
-        for n, word in enumerate(values):
-            code = index.get(word)
-            if code is None:  # a new word gets the next code
-                code = index[word] = len(self._words)
+        # Some word is new (a batch of steps nearly always has an arrival): the distinct
+        # words first, then the same lookups (a loop over every value cost 3x more)
+        for word in dict.fromkeys(values):
+            if word not in index:
+                index[word] = len(self._words)
                 self._words.append(word)
-            out[n] = code
-        return out
+        return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
 
     def word(self, code: int) -> str:
         return self._words[code]
