@@ -262,10 +262,25 @@ def find_encounters(
 
 
 def conflict_angles_deg(heading_a: np.ndarray, heading_b: np.ndarray) -> np.ndarray:
-    """The angle [deg, 0..180] between two headings [rad]; the same bits in either order
-    (the run finds it from a pair's rows in whichever order they come)."""
-    turn = np.mod(np.abs(np.asarray(heading_a) - np.asarray(heading_b)), 2 * np.pi)
-    return np.degrees(np.minimum(turn, 2 * np.pi - turn))
+    """The angle [deg, 0..180] between two headings [rad] (1-D); the same bits in either
+    order (the run finds it from a pair's rows in whichever order they come)."""
+    a = np.ascontiguousarray(heading_a, dtype=np.float64)
+    b = np.ascontiguousarray(heading_b, dtype=np.float64)
+    out = np.empty(a.shape[0], dtype=np.float64)
+    _conflict_angles(a, b, out)
+    return out
+
+
+@KERNELS.kernel("void(float64[:], float64[:], float64[:])")
+def _conflict_angles(heading_a, heading_b, out):
+    """One pass for what numpy did in six (the sink finds an angle for every pair row,
+    26,000 a batch at the default intersection)."""
+    full = 2.0 * math.pi
+    to_deg = 180.0 / math.pi
+    for k in range(out.shape[0]):
+        turn = abs(heading_a[k] - heading_b[k]) % full
+        other = full - turn
+        out[k] = (turn if turn <= other else other) * to_deg  # NaN stays NaN
 
 
 def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:

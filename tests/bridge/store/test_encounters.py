@@ -257,6 +257,8 @@ def test_conflict_type_from_the_headings_at_the_critical_step(group):
 def test_ssam_conflict_angles():
     angles = conflict_angles_deg(np.radians([350.0, 0.0, 90.0, 0.0]), np.radians([10, 180, 0, 0]))
     assert angles == pytest.approx([20.0, 180.0, 90.0, 0.0])
+    # an agent's unknown heading: no angle, so no type
+    assert np.isnan(conflict_angles_deg(np.array([np.nan, 0.0]), np.array([0.0, np.nan]))).all()
     types = classify_conflict_angles(np.array([29.9, 30.0, 85.0, 85.1, 180.0, np.nan])).tolist()
     assert types == ["rear-end", "lane-change", "lane-change", "crossing", "crossing", None]
     # the same bits in either order: a run finds the angle from whichever row comes first
