@@ -193,51 +193,45 @@ class ZenohSink:
 
     # -- stepping thread -------------------------------------------------------
     def write(self, state: StepState, scores: PairScores) -> None:
-        t0 = wallclock.thread_time()  # CPU: wall time here mostly measures other load
-        alerts = self.tracker.update(scores) if self.tracker.rules else []
-        self._hand_over(state, scores.frame, scores.pairs.size, lambda: scores, alerts)
-        self.write_s += wallclock.thread_time() - t0
+        self.write_steps((state,), ScoredSteps.of_one(scores))
 
     def write_steps(self, states: Sequence[StepState], batch: ScoredSteps) -> None:
-        """Consecutive steps scored together: alerts looked for in all of them at once,
-        and a step's own scores made only where a subscriber or a query needs them."""
-        t0 = wallclock.thread_time()
+        """Consecutive steps (one, or several scored together): alerts looked for in all
+        of them at once, each step's own scores made only where a subscriber listens,
+        or for the last step (state queries), and handed over under one lock."""
+        t0 = wallclock.thread_time()  # CPU: wall time here mostly measures other load
         alerts = self.tracker.update_steps(batch) if self.tracker.rules else None
-        last = len(batch) - 1
-        for k, state in enumerate(states):
-            pairs = int(batch.pair_bounds[k + 1] - batch.pair_bounds[k])
-            self._hand_over(state, batch.frames[k], pairs, lambda k=k: batch.step_scores(k),
-                            [] if alerts is None else alerts[k], latest=k == last)  # fmt: skip
-        self.write_s += wallclock.thread_time() - t0
-
-    def _hand_over(self, state, frame, pairs: int, scores_of, alerts, latest=True) -> None:
-        """One step's messages and tables to the publisher thread (``scores_of()`` makes
-        its scores; only the latest of a batch is kept for state queries)."""
-        self.steps += 1
-        status = None
-        if frame.time + 1e-9 >= self._next_status_time:
-            status = self._status(frame.step, frame.time, frame.n, pairs, "running")
-            self._next_status_time = (
-                math.floor(frame.time / self.status_period_s + 1e-9) + 1
-            ) * self.status_period_s
+        messages: list[tuple[str, dict]] = []
+        for k, frame in enumerate(batch.frames):
+            self.steps += 1
+            if alerts is not None:
+                messages.extend(("alerts", alert) for alert in alerts[k])
+            if frame.time + 1e-9 >= self._next_status_time:
+                pairs = int(batch.pair_bounds[k + 1] - batch.pair_bounds[k])
+                status = self._status(frame.step, frame.time, frame.n, pairs, "running")
+                messages.append(("status", status))
+                self._next_status_time = (
+                    math.floor(frame.time / self.status_period_s + 1e-9) + 1
+                ) * self.status_period_s
         # Tables go to the publisher thread only while someone subscribes to them;
         # the latest step is kept for state queries either way.
+        now = wallclock.time()
         wanted = any(self._matching.values())
-        item = _Step(scores_of(), wallclock.time(), state.forecast) if wanted or latest else None
+        last = len(batch) - 1
+        kept = range(len(batch)) if wanted else (last,)
+        items = [_Step(batch.step_scores(k), now, states[k].forecast) for k in kept]
         with self._cond:
-            if latest:
-                self._latest = item
+            self._latest = items[-1]
             if wanted:
-                if len(self._steps) >= self.queue_steps:
-                    self._steps.popleft()
-                    self.dropped_steps += 1
-                self._steps.append(item)
-            for alert in alerts:
-                self._messages.append(("alerts", alert))
-            if status is not None:
-                self._messages.append(("status", status))
-            if wanted or alerts or status is not None:
+                for item in items:
+                    if len(self._steps) >= self.queue_steps:
+                        self._steps.popleft()
+                        self.dropped_steps += 1
+                    self._steps.append(item)
+            self._messages.extend(messages)
+            if wanted or messages:
                 self._cond.notify()
+        self.write_s += wallclock.thread_time() - t0
 
     def _status(self, step: int, sim_time: float, agents: int, pairs: int, status: str) -> dict:
         now = wallclock.perf_counter()
