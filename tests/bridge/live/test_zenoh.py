@@ -403,14 +403,18 @@ def test_no_zenoh_publishes_nothing(tmp_path):
 
 @pytest.mark.sumo
 def test_a_forecasting_run_publishes_its_forecasts(tmp_path):
-    """A run with --forecast in another process; this process hears risknet/R/forecast."""
+    """A run with --forecast in another process; this process hears risknet/R/forecast.
+
+    Paced (``--realtime 2``): unpaced, the stepping thread outran the publisher on a
+    busy machine and the sink dropped most forecast steps, as it is meant to (it
+    never stalls the run), which is not what this test is about."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_id = "live-forecast"
     with RiskSubscriber(f"risknet/{run_id}/forecast", listen=[endpoint], max_pending=1000) as sub:
         risknet(
             "run", "highway", "--duration", 4, "--out", tmp_path / "d", "--run-id", run_id,
             "--no-progress", "--connect", endpoint, "--zenoh-budget", 1,
-            "--forecast", "--forecast-model", "cv",
+            "--forecast", "--forecast-model", "cv", "--realtime", 2,
         )  # fmt: skip
         tables = [msg.table() for msg in sub.messages(timeout=5.0, topics={"forecast"})]
     assert len(tables) >= 10  # 20 forecast times; DROP may lose some, never most
