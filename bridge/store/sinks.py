@@ -76,19 +76,19 @@ class BackgroundWriter:
     pyarrow releases the GIL while it converts and compresses, so on a
     machine with a second core the writing overlaps SUMO's stepping instead of
     adding to it. Tasks run in submission order. Each task belongs to a ``lane``
-    (a table): a task waits in the queue only while its lane has no other task
-    there, so the stepping thread blocks at a lane's second task until its first
-    has run (back-pressure: nothing is dropped). The first error is raised again
-    in the stepping thread at the next submit or at ``drain``.
+    (a table), and a lane has at most one task in the writer's hands: submitting
+    its next one first waits until the previous one has run (back-pressure:
+    nothing is dropped). The first error is raised again in the stepping thread
+    at the next submit or at ``drain``.
 
     One task per lane is enough: the writer finishes a row group before the next one
     of its table fills (every 100-200 steps at the default scenes, every step of a
     5,000-vehicle city, whose SUMO step is far longer than the write), and each
-    group waiting holds its buffers: two of one table raised the default city's
-    peak by 8-12 MiB (docs/performance.md, "Encounters found as the run goes").
-    Lanes keep the tables apart: with one task in all, an agents group that closed
-    while the writer was busy with a pairs group (~20 ms at the default
-    intersection) held the stepping thread until the write was done.
+    group waiting holds its buffers: two tasks waiting in all, of any tables,
+    raised the default city's peak by 8-12 MiB (docs/performance.md, "Encounters
+    found as the run goes"). Lanes keep the tables apart: with one task in all, an
+    agents group that closed while the writer was busy with a pairs group (~20 ms
+    at the default intersection) held the stepping thread until that write was done.
     """
 
     def __init__(self) -> None:
