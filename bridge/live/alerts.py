@@ -188,8 +188,9 @@ class AlertTracker:
         # One row per unordered pair and step: the riskier of its two orders.
         risk = -hot_values if rule.higher_is_riskier else hot_values
         order = np.lexsort((risk, keys, step))
+        sorted_keys, sorted_step = keys[order], step[order]
         first = np.ones(order.size, dtype=bool)
-        first[1:] = (keys[order][1:] != keys[order][:-1]) | (step[order][1:] != step[order][:-1])
+        first[1:] = (sorted_keys[1:] != sorted_keys[:-1]) | (sorted_step[1:] != sorted_step[:-1])
         pick = np.sort(order[first])
         at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
         return keys[pick], rows[pick], hot_values[pick], at
