@@ -266,6 +266,8 @@ def conflict_angles_deg(heading_a: np.ndarray, heading_b: np.ndarray) -> np.ndar
     order (the run finds it from a pair's rows in whichever order they come)."""
     a = np.ascontiguousarray(heading_a, dtype=np.float64)
     b = np.ascontiguousarray(heading_b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:  # the kernel does not check its bounds
+        raise ValueError(f"headings of shapes {a.shape} and {b.shape}: expected two equal 1-D")
     out = np.empty(a.shape[0], dtype=np.float64)
     _conflict_angles(a, b, out)
     return out

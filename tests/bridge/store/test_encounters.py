@@ -259,6 +259,8 @@ def test_ssam_conflict_angles():
     assert angles == pytest.approx([20.0, 180.0, 90.0, 0.0])
     # an agent's unknown heading: no angle, so no type
     assert np.isnan(conflict_angles_deg(np.array([np.nan, 0.0]), np.array([0.0, np.nan]))).all()
+    with pytest.raises(ValueError, match="equal 1-D"):
+        conflict_angles_deg(np.zeros(3), np.zeros(2))
     types = classify_conflict_angles(np.array([29.9, 30.0, 85.0, 85.1, 180.0, np.nan])).tolist()
     assert types == ["rear-end", "lane-change", "lane-change", "crossing", "crossing", None]
     # the same bits in either order: a run finds the angle from whichever row comes first
