@@ -48,6 +48,7 @@ from bridge.store.tables import (
     coded_pairs_columns,
     collisions_columns,
     pairs_schema,
+    statistics_columns,
 )
 from risknet.frame import PairScores, ScoredSteps
 from risknet.measures import COLUMNS
@@ -177,6 +178,7 @@ class PartWriter:
         # kinds, lanes): trying it on every float column costs more than the
         # compression itself and makes the files larger.
         self._dictionary_columns = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+        self._statistics_columns = statistics_columns(schema)
         self._buffer: list[dict[str, np.ndarray]] = []
         self._buffered_rows = 0
         self._buffered_steps = 0
@@ -239,7 +241,11 @@ class PartWriter:
             self.folder.mkdir(parents=True, exist_ok=True)
             tmp, _ = self._paths()
             self._writer = pq.ParquetWriter(
-                tmp, self.schema, compression="zstd", use_dictionary=self._dictionary_columns
+                tmp,
+                self.schema,
+                compression="zstd",
+                use_dictionary=self._dictionary_columns,
+                write_statistics=self._statistics_columns,
             )
         self._writer.write_table(table, row_group_size=table.num_rows)
         self.rows_written += table.num_rows

@@ -114,6 +114,21 @@ def pairs_schema(measure_columns: Iterable[str]) -> pa.Schema:
     )
 
 
+#: The columns a query narrows a run's rows by, the only ones whose row groups carry
+#: min/max statistics. A row group holds hundreds to thousands of pairs (or
+#: agents), so its min and max of a measure, a position or an id span nearly the
+#: whole range and let a reader skip nothing, while computing them took a fifth
+#: to a quarter of the pairs table's write (docs/performance.md).
+STATISTICS_COLUMNS = ("step", "time")
+
+
+def statistics_columns(schema: pa.Schema) -> list[str] | bool:
+    """The columns of ``schema`` to write statistics for: :data:`STATISTICS_COLUMNS`
+    where it has them; every column of a table that has neither (events)."""
+    names = [name for name in STATISTICS_COLUMNS if name in schema.names]
+    return names or True
+
+
 def _is_dictionary(field: pa.Field) -> bool:
     return pa.types.is_dictionary(field.type)
 

@@ -67,3 +67,35 @@ def test_steps_appended_together_make_the_same_row_groups_as_one_at_a_time(tmp_p
         assert together == one
         assert len(one[0]) > 4  # several groups, cut inside batches
         assert one[1] == [s for s, n in enumerate(rows) for _ in range(n)]
+
+
+def test_row_groups_carry_statistics_for_step_and_time_only(tmp_path):
+    """A reader narrowing by step skips row groups by their min/max; the measures
+    carry none (they would let nothing be skipped, and cost a fifth of the write)."""
+    schema = pa.schema([("step", pa.int32()), ("time", pa.float64()), ("ttc", pa.float32())])
+    writer = PartWriter(tmp_path / "t", schema, flush_rows=10, flush_steps=1000)
+    for step in range(4):  # 5 rows a step: groups of steps 0-1 and 2-3
+        writer.append({"step": np.full(5, step, np.int32), "time": np.full(5, 0.1 * step),
+                       "ttc": np.linspace(0.5, 9.0, 5, dtype=np.float32)})  # fmt: skip
+    writer.close()
+    (part,) = writer.files
+    meta = pq.ParquetFile(part).metadata
+    steps = [meta.row_group(k).column(0).statistics for k in range(meta.num_row_groups)]
+    assert [(s.min, s.max) for s in steps] == [(0, 1), (2, 3)]
+    times = meta.row_group(1).column(1).statistics
+    assert (times.min, times.max) == (0.2, 0.1 * 3)
+    assert not meta.row_group(0).column(2).is_stats_set
+    # the filter still finds its rows (there is just no group it can skip by ttc)
+    got = pq.read_table(part, filters=[("step", ">=", 2), ("ttc", "<", 1.0)])
+    assert got.column("step").to_pylist() == [2, 3]
+
+
+def test_a_table_without_step_or_time_keeps_statistics_on_every_column(tmp_path):
+    schema = pa.schema([("event_id", pa.string()), ("trigger_time", pa.float64())])
+    writer = PartWriter(tmp_path / "e", schema)
+    writer.append({"event_id": np.array(["a", "b"], dtype=object),
+                   "trigger_time": np.array([3.0, 1.0])}, np.array([0, 2]))  # fmt: skip
+    writer.close()
+    group = pq.ParquetFile(writer.files[0]).metadata.row_group(0)
+    assert [group.column(k).is_stats_set for k in range(2)] == [True, True]
+    assert (group.column(1).statistics.min, group.column(1).statistics.max) == (1.0, 3.0)
