@@ -23,6 +23,7 @@ many rows.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
 
 import numpy as np
@@ -144,27 +145,37 @@ class Vocabulary:
     def __init__(self) -> None:
         self._index: dict[str, int] = {}
         self._words: list[str] = []  # the word of each code
+        self._array: pa.Array = pa.array([], type=pa.string())  # the words so far, in Arrow
 
     def codes(self, values: np.ndarray) -> np.ndarray:
         """Each value's code; a new word gets the next code, in order of first appearance."""
         index = self._index
-        try:  # the usual step: every word known
-            return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
-        except KeyError:
-            pass
-        # Some word is new (a batch of steps nearly always has an arrival): the distinct
-        # words first, then the same lookups (a loop over every value cost 3x more)
-        for word in dict.fromkeys(values):
-            if word not in index:
-                index[word] = len(self._words)
-                self._words.append(word)
-        return np.fromiter(map(index.__getitem__, values), dtype=np.int32, count=len(values))
+        # One pass with -1 for a new word, then only the new ones again: a step of a
+        # busy scene nearly always has an arrival, and trying every value first,
+        # then adding, then looking all up again took 3x as long at 5,000 agents.
+        codes = np.fromiter(
+            map(index.get, values, itertools.repeat(-1)), dtype=np.int32, count=len(values)
+        )
+        new = np.flatnonzero(codes < 0)
+        if new.size:
+            unseen = values[new]
+            words = self._words
+            for word in dict.fromkeys(unseen.tolist()):
+                index[word] = len(words)
+                words.append(word)
+            codes[new] = np.fromiter(map(index.__getitem__, unseen), np.int32, count=new.size)
+        return codes
 
     def word(self, code: int) -> str:
         return self._words[code]
 
     def dictionary(self) -> pa.Array:
-        return pa.array(self._words, type=pa.string())
+        """The words so far as an Arrow array (each flush takes one; only the words
+        added since the last are converted)."""
+        if len(self._array) < len(self._words):
+            added = pa.array(self._words[len(self._array) :], type=pa.string())
+            self._array = pa.concat_arrays([self._array, added])
+        return self._array
 
     def words(self) -> np.ndarray:
         """Every word seen, at the index of its code."""

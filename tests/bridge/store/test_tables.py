@@ -68,3 +68,17 @@ def test_vocabulary_codes_are_stable():
     second = vocab.codes(np.array(["c", "a"], dtype=object))
     assert first.tolist() == [0, 1, 0] and second.tolist() == [2, 1]
     assert vocab.dictionary().to_pylist() == ["b", "a", "c"]
+
+
+def test_vocabulary_new_words_among_known_ones_and_the_dictionary_kept_up():
+    vocab = Vocabulary()
+    vocab.codes(np.array(["a", "b"], dtype=object))
+    before = vocab.dictionary()
+    assert vocab.dictionary() is before  # nothing added: the same array again
+    # new words between known ones, one of them twice: codes in order of first appearance
+    got = vocab.codes(np.array(["b", "d", "a", "c", "d", ""], dtype=object))
+    assert got.tolist() == [1, 2, 0, 3, 2, 4]
+    assert vocab.dictionary().to_pylist() == ["a", "b", "d", "c", ""]
+    assert before.to_pylist() == ["a", "b"]  # a flush's snapshot does not change
+    assert vocab.codes(np.array([], dtype=object)).tolist() == []
+    assert [vocab.word(k) for k in (3, 0)] == ["c", "a"]
