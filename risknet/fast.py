@@ -505,15 +505,17 @@ def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
 
 
 @KERNELS.kernel(inline="always")
-def _cell_span(sorted_keys, ny, gx, gy):
-    """The positions in the agents sorted by cell (``_cells``) of cell (gx, gy); empty
-    outside the grid."""
-    if gy < 0 or gy >= ny or gx < 0:
+def _column_span(sorted_keys, ny, gx, gy):
+    """The positions, in the agents sorted by cell (``_cells``), of the cells (gx, gy - 1)
+    to (gx, gy + 1) that lie in the grid: their keys are consecutive, so the three
+    cells are one span, found with two binary searches instead of six."""
+    if gx < 0:
         return 0, 0
-    key = gx * ny + gy
+    lo = gx * ny + max(gy - 1, 0)
+    hi = gx * ny + min(gy + 1, ny - 1)
     return (
-        np.searchsorted(sorted_keys, key, side="left"),
-        np.searchsorted(sorted_keys, key, side="right"),
+        np.searchsorted(sorted_keys, lo, side="left"),
+        np.searchsorted(sorted_keys, hi, side="right"),
     )
 
 
@@ -563,16 +565,15 @@ def _grid_pairs(
                     m += 1
         else:
             for gx in range(cell_x[a] - 1, cell_x[a] + 2):
-                for gy in range(cell_y[a] - 1, cell_y[a] + 2):
-                    lo, hi = _cell_span(cell_of_sorted, ny, gx, gy)
-                    for k in range(lo, hi):
-                        b = order[k]
-                        if b != a and _interacts(x[b] - x[a], y[b] - y[a], r2, cos_h[a],
-                                                 sin_h[a], cos_h[b], sin_h[b],
-                                                 is_road[a] and is_road[b], use_cut,
-                                                 cos_opposing, cutoff):  # fmt: skip
-                            buf[m] = b
-                            m += 1
+                lo, hi = _column_span(cell_of_sorted, ny, gx, cell_y[a])
+                for k in range(lo, hi):
+                    b = order[k]
+                    if b != a and _interacts(x[b] - x[a], y[b] - y[a], r2, cos_h[a],
+                                             sin_h[a], cos_h[b], sin_h[b],
+                                             is_road[a] and is_road[b], use_cut,
+                                             cos_opposing, cutoff):  # fmt: skip
+                        buf[m] = b
+                        m += 1
             # insertion sort: a handful to a few hundred neighbours per agent
             for u in range(1, m):
                 v = buf[u]
@@ -707,32 +708,31 @@ def nearest_neighbours(x, y, cos_h, sin_h, radius, same_direction, out):
     for a in range(n):
         m = 0
         for gx in range(cell_x[a] - 1, cell_x[a] + 2):
-            for gy in range(cell_y[a] - 1, cell_y[a] + 2):
-                lo, hi = _cell_span(sorted_keys, ny, gx, gy)
-                for s in range(lo, hi):
-                    b = order[s]
-                    if b == a:
+            lo, hi = _column_span(sorted_keys, ny, gx, cell_y[a])
+            for s in range(lo, hi):
+                b = order[s]
+                if b == a:
+                    continue
+                dx = x[b] - x[a]
+                dy = y[b] - y[a]
+                d = math.sqrt(dx * dx + dy * dy)
+                if d > radius:
+                    continue
+                if same_direction and cos_h[a] * cos_h[b] + sin_h[a] * sin_h[b] <= 0.0:
+                    continue
+                if m == k:  # full: b must come before the last kept
+                    if k == 0 or not _nearer(d, b, best_d[k - 1], best_j[k - 1]):
                         continue
-                    dx = x[b] - x[a]
-                    dy = y[b] - y[a]
-                    d = math.sqrt(dx * dx + dy * dy)
-                    if d > radius:
-                        continue
-                    if same_direction and cos_h[a] * cos_h[b] + sin_h[a] * sin_h[b] <= 0.0:
-                        continue
-                    if m == k:  # full: b must come before the last kept
-                        if k == 0 or not _nearer(d, b, best_d[k - 1], best_j[k - 1]):
-                            continue
-                        w = k - 1
-                    else:
-                        w = m
-                        m += 1
-                    while w > 0 and _nearer(d, b, best_d[w - 1], best_j[w - 1]):
-                        best_d[w] = best_d[w - 1]
-                        best_j[w] = best_j[w - 1]
-                        w -= 1
-                    best_d[w] = d
-                    best_j[w] = b
+                    w = k - 1
+                else:
+                    w = m
+                    m += 1
+                while w > 0 and _nearer(d, b, best_d[w - 1], best_j[w - 1]):
+                    best_d[w] = best_d[w - 1]
+                    best_j[w] = best_j[w - 1]
+                    w -= 1
+                best_d[w] = d
+                best_j[w] = b
         out[a, 0] = a
         for u in range(k):
             out[a, 1 + u] = best_j[u] if u < m else -1
