@@ -539,12 +539,14 @@ def _interacts(dx, dy, r2, cos_a, sin_a, cos_b, sin_b, both_road, use_cut, cos_o
 @KERNELS.kernel()
 def _grid_pairs(
     x, y, cos_h, sin_h, is_road, order, cell_of_sorted, cell_x, cell_y, ny, radius, use_cut,
-    cos_opposing, cutoff, small_lo, small_hi, count_only, starts, out_j,
+    cos_opposing, cutoff, small_lo, small_hi, xs, ys, cos_s, sin_s, road_s, count_only,
+    starts, out_j,
 ):  # fmt: skip
     """For every agent a, the agents b != a within ``radius`` (minus opposing separated
     road vehicles), in increasing b. An agent whose group is small (``small_lo[a]``
     >= 0) is tested against each agent of its group, ``small_lo[a]:small_hi[a]``,
-    in turn; any other looks in the 3 x 3 cells around its own. With ``count_only``
+    in turn; any other looks in the 3 x 3 cells around its own, whose agents' x, y,
+    heading and road flag ``xs`` ... ``road_s`` hold in cell order. With ``count_only``
     it only counts them (into ``starts``); otherwise it writes them at ``starts``
     (known from a counting pass) or, when ``starts[n]`` is -1, one agent after the
     other, filling ``starts`` as it goes, and returns -1 as soon as ``out_j`` is too
@@ -568,9 +570,9 @@ def _grid_pairs(
                 lo, hi = _column_span(cell_of_sorted, ny, gx, cell_y[a])
                 for k in range(lo, hi):
                     b = order[k]
-                    if b != a and _interacts(x[b] - x[a], y[b] - y[a], r2, cos_h[a],
-                                             sin_h[a], cos_h[b], sin_h[b],
-                                             is_road[a] and is_road[b], use_cut,
+                    if b != a and _interacts(xs[k] - x[a], ys[k] - y[a], r2, cos_h[a],
+                                             sin_h[a], cos_s[k], sin_s[k],
+                                             is_road[a] and road_s[k], use_cut,
                                              cos_opposing, cutoff):  # fmt: skip
                         buf[m] = b
                         m += 1
@@ -660,8 +662,11 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     n = x.shape[0]
     cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius, group)
     small_lo, small_hi = _small_groups(group, n)
+    # the candidates' attributes in cell order: a cell's agents are read one after the
+    # other instead of gathered through ``order``
+    cand = (x[order], y[order], cos_h[order], sin_h[order], is_road[order])
     args = (x, y, cos_h, sin_h, is_road, order, sorted_keys, cell_x, cell_y, ny, radius,
-            use_cut, cos_opposing, cutoff, small_lo, small_hi)  # fmt: skip
+            use_cut, cos_opposing, cutoff, small_lo, small_hi, *cand)  # fmt: skip
     # One pass into a buffer of 64 neighbours per agent on average (traffic has tens);
     # denser frames overflow it and take the count-then-fill pair of passes.
     starts = np.zeros(n + 1, dtype=np.int64)
