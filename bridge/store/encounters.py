@@ -778,8 +778,17 @@ def _steps_of(chunks) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _concat(chunks, name: str, dtype=np.float64) -> np.ndarray:
-    """Column ``name`` of several steps' chunks, as one array of ``dtype``."""
-    return np.concatenate([np.asarray(c[name], dtype) for c in chunks])
+    """Column ``name`` of several steps' chunks, as one new array of ``dtype``."""
+    return np.concatenate([c[name] for c in chunks], dtype=dtype)
+
+
+def _read_only(chunks, name: str, dtype) -> np.ndarray:
+    """:func:`_concat` for a kernel that only reads the column during the call: one
+    chunk's own array where it is of ``dtype`` already (a dense step is a row group
+    of its own, whose copies were ~10 MB a step at 5,000 vehicles)."""
+    if len(chunks) == 1:
+        return np.asarray(chunks[0][name], dtype)
+    return _concat(chunks, name, dtype)
 
 
 @dataclass(frozen=True)
@@ -979,13 +988,15 @@ class EncounterTracker:
         bounds = np.zeros(ends.size + 1, np.int64)
         bounds[1:] = ends
         rows = int(bounds[-1])
-        nan = np.full(rows, np.nan, np.float32)
-        vals = np.stack([
-            _concat(chunks, c, np.float32) if c in chunks[0] else nan
-            for c in (*_MIN_COLUMNS, *_MAX_COLUMNS)
-        ])  # fmt: skip
+        columns = (*_MIN_COLUMNS, *_MAX_COLUMNS)
+        vals = np.empty((len(columns), rows), np.float32)  # filled in place: no stack
+        for k, column in enumerate(columns):
+            if column in chunks[0]:
+                np.concatenate([c[column] for c in chunks], out=vals[k], casting="same_kind")
+            else:
+                vals[k] = np.nan
         if all("_angle" in c for c in chunks):
-            angle = _concat(chunks, "_angle")
+            angle = _read_only(chunks, "_angle", np.float64)
         else:
             angle = np.full(rows, np.nan)
         # room for as many closed encounters as the last call had (the kernel doubles it
@@ -997,8 +1008,9 @@ class EncounterTracker:
          n_closed) = _track_steps(
             self._index_keys, self._index_rows, self._dead, self._row_keys, self._rows,
             self._free, self._n_free, self._used,
-            _concat(chunks, "ego_id", np.int64), _concat(chunks, "other_id", np.int64),
-            _concat(chunks, "ego_kind", np.int64), _concat(chunks, "other_kind", np.int64),
+            _read_only(chunks, "ego_id", np.int64), _read_only(chunks, "other_id", np.int64),
+            _read_only(chunks, "ego_kind", np.int64),
+            _read_only(chunks, "other_kind", np.int64),
             vals, angle, bounds, times, self._N_MIN, self._ARG_COLS, self._gap,
             np.empty(room, np.int64), np.empty((room, _ROW_WIDTH)))  # fmt: skip
         self._closed_room = max(1024, 2 * n_closed)

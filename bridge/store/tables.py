@@ -118,8 +118,8 @@ def pairs_schema(measure_columns: Iterable[str]) -> pa.Schema:
 #: The columns a query narrows a run's rows by, the only ones whose row groups carry
 #: min/max statistics. A row group holds hundreds to thousands of pairs (or
 #: agents), so its min and max of a measure, a position or an id span nearly the
-#: whole range and let a reader skip nothing, while computing them took a fifth
-#: to a quarter of the pairs table's write (docs/performance.md).
+#: whole range and let a reader skip nothing, while computing them took 21-28 % of
+#: the pairs table's write (docs/performance.md).
 STATISTICS_COLUMNS = ("step", "time")
 
 
