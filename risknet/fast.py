@@ -501,6 +501,24 @@ def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
     return {"drf": out}
 
 
+@KERNELS.kernel(_sig(_P, _O, "float64[:]"))
+def ego_totals_kernel(i, values, out):
+    """Adds each pair's finite value to its ego's total, ``out[i[p]]``, in pair order
+    and in float64 (no fastmath: the sums are numpy's ``bincount``'s, bit for bit).
+    A run of pairs of one ego (pairs come sorted by ego) adds in a register."""
+    n = i.shape[0]
+    p = 0
+    while p < n:
+        a = i[p]
+        total = out[a]
+        while p < n and i[p] == a:
+            v = values[p]
+            if math.isfinite(v):
+                total += v
+            p += 1
+        out[a] = total
+
+
 # -- neighbours: a uniform grid, pairs emitted already sorted --------------------
 
 

@@ -278,6 +278,13 @@ class PairScores:
     def ego_totals(self, measure: str = "field") -> np.ndarray:
         """Per-ego sum over its pairs (eq. 5 / 11 of the paper), shape ``[N]``."""
         values = self.measures[measure]
+        if values.dtype == np.float32 and self.pairs.i.dtype == np.int32:  # as scored
+            from risknet.fast import ego_totals_kernel  # (fast imports this module)
+
+            # one compiled pass: bincount took ~0.3 ms for a batch's 26,000 pairs
+            totals = np.zeros(self.frame.n, dtype=np.float64)
+            ego_totals_kernel(self.pairs.i, values, totals)
+            return totals
         finite = np.where(np.isfinite(values), values, 0.0)
         return np.bincount(self.pairs.i, weights=finite, minlength=self.frame.n).astype(np.float64)
 

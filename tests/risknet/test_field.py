@@ -183,3 +183,27 @@ def test_ego_totals_sum_over_others(frame_factory):
 def test_bad_field_params_are_refused(kwargs):
     with pytest.raises(ValueError):
         FieldParams(**kwargs)
+
+
+def test_ego_totals_compiled_are_bincounts_sums_bit_for_bit():
+    """The compiled per-ego sums (scored pairs: int32 egos, float32 values) add the
+    finite values in pair order, as numpy's bincount does; NaN and inf count as 0."""
+    from risknet.frame import Frame, PairScores
+
+    rng = np.random.default_rng(12)
+    n, p = 50, 4000
+    frame = Frame.from_kinematics(
+        step=0, time=0.0, agent_id=[f"a{k}" for k in range(n)], kind=np.zeros(n),
+        x=np.arange(n, dtype=float), y=np.zeros(n), heading=np.zeros(n), speed=np.zeros(n),
+        length=np.ones(n), width=np.ones(n),
+    )  # fmt: skip
+    values = (rng.standard_normal(p) * 10.0 ** rng.uniform(-3, 6, p)).astype(np.float32)
+    values[::9], values[::31], values[::37] = np.nan, np.inf, -np.inf
+    for egos in (np.sort(rng.integers(0, n - 1, p)), rng.integers(0, n - 1, p)):  # sorted or not
+        pairs = PairIndex(egos.astype(np.int32), np.full(p, n - 1, np.int32))
+        got = PairScores(frame, pairs, {"field": values}).ego_totals()
+        finite = np.where(np.isfinite(values), values, 0.0)
+        want = np.bincount(egos, weights=finite, minlength=n)
+        assert got.dtype == np.float64 and got.shape == (n,)
+        assert np.array_equal(got.view(np.int64), want.view(np.int64))
+        assert got[n - 1] == 0.0  # an agent that is no pair's ego
