@@ -71,7 +71,7 @@ def test_steps_appended_together_make_the_same_row_groups_as_one_at_a_time(tmp_p
 
 def test_row_groups_carry_statistics_for_step_and_time_only(tmp_path):
     """A reader narrowing by step skips row groups by their min/max; the measures
-    carry none (they would let nothing be skipped, and cost a fifth of the write)."""
+    carry none (they would let nothing be skipped, and took 21-28 % of the write)."""
     schema = pa.schema([("step", pa.int32()), ("time", pa.float64()), ("ttc", pa.float32())])
     writer = PartWriter(tmp_path / "t", schema, flush_rows=10, flush_steps=1000)
     for step in range(4):  # 5 rows a step: groups of steps 0-1 and 2-3
