@@ -172,13 +172,15 @@ class KernelSet:
 
     def source_key(self) -> str:
         """What the compiled module depends on: the kernels' source file, this file (the
-        build recipe), Python, numpy's version and the platform."""
+        build recipe), Python, numpy's version, the platform and the CPU it is built
+        for (:func:`host_cpu`)."""
         digest = hashlib.sha256()
         for path in (sys.modules[self.module].__file__, __file__):
             digest.update(Path(path).read_bytes())
         import numpy
 
-        for part in (sys.version, numpy.__version__, platform.machine(), platform.system()):
+        for part in (sys.version, numpy.__version__, platform.machine(), platform.system(),
+                     host_cpu()):  # fmt: skip
             digest.update(part.encode())
         return digest.hexdigest()[:16]
 
@@ -240,6 +242,46 @@ class KernelSet:
               f"({reason}); numba compiles them just in time instead", file=sys.stderr)  # fmt: skip
 
 
+def host_cpu() -> str:
+    """The CPU model and its instruction-set flags, from ``/proc/cpuinfo`` (cheap: a run
+    must not load LLVM to ask), or "" where that cannot be read.
+
+    Where it is known, the module is compiled for this CPU, as numba's JIT compiles
+    for it: AVX2, AVX-512 and FMA where the CPU has them. On the 2-core EPYC the
+    engine's kernels took 7-12 % less time than compiled for the generic x86-64 CPU
+    (docs/performance.md). The key of the cached module includes it, so a cache
+    shared by machines with other CPUs (a home folder on a cluster) keeps one module
+    per CPU and never loads code a CPU cannot run. Where it is unknown, the module is
+    built for the architecture's generic CPU."""
+    global _HOST_CPU
+    if _HOST_CPU is None:
+        _HOST_CPU = read_cpu("/proc/cpuinfo")
+    return _HOST_CPU
+
+
+def read_cpu(cpuinfo: str | Path) -> str:
+    """``model|flags`` of the first processor in a ``/proc/cpuinfo`` listing (the flags
+    sorted; ARM's ``Features`` count as flags); "" without flags or without the file."""
+    model = flags = ""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and not model:
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = " ".join(sorted(value.split()))
+                if model and flags:
+                    break
+    except OSError:
+        pass
+    return f"{model}|{flags}" if flags else ""
+
+
+_HOST_CPU: str | None = None
+
+
 def _prune_versions(folder: Path, prefix: str, keep: int = KEPT_VERSIONS) -> None:
     """Delete all but the ``keep`` most recently built versions of one module's kernels
     in ``folder``: the files ``PREFIX_<16 hex digits>.*`` (the extension module, its
@@ -280,6 +322,13 @@ def _compile_ahead(module: str, name: str, out_dir: str) -> None:
     by_func = {}
     cc = CC(name)
     cc.output_dir = out_dir
+    if host_cpu():  # the CPU named in the module's key (see host_cpu)
+        from numba.core import codegen
+
+        cc.target_cpu = "host"
+        # with the CPU's own feature flags, as the JIT takes them: a model name alone
+        # implies features that a virtual machine may have turned off
+        codegen.AOTCPUCodegen._customize_tm_features = codegen.CPUCodegen._get_host_cpu_features
     for kernel in kernels.kernels.values():
         if kernel.signature is not None:
             func = world[kernel.name].py_func

@@ -141,3 +141,33 @@ def test_the_cache_keeps_the_latest_versions_of_a_module(tmp_path):
     _prune_versions(tmp_path, "rk_risknet_fast", keep=1)
     assert all(p.exists() for p in (*newest, *other))
     assert not any(p.exists() for p in (*second, *failed))
+
+
+def test_the_cpu_is_read_from_cpuinfo(tmp_path):
+    from risknet.compiled import read_cpu
+
+    x86 = tmp_path / "x86"
+    x86.write_text(
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n"
+        "flags\t\t: sse2 avx2 fpu\n\nprocessor\t: 1\nmodel name\t: Other\nflags\t\t: sse2\n"
+    )
+    assert read_cpu(x86) == "AMD EPYC|avx2 fpu sse2"  # the first processor, flags sorted
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd aes\n")
+    assert read_cpu(arm) == "|aes asimd fp"
+    no_flags = tmp_path / "none"
+    no_flags.write_text("processor\t: 0\nmodel name\t: Something\n")
+    assert read_cpu(no_flags) == ""  # unknown: the module is built for the generic CPU
+    assert read_cpu(tmp_path / "missing") == ""
+
+
+def test_the_module_key_names_the_cpu(monkeypatch):
+    # a cache shared by machines with other CPUs must never load another CPU's module
+    from risknet import compiled, fast
+
+    key = fast.KERNELS.source_key()
+    monkeypatch.setattr(compiled, "_HOST_CPU", "Another CPU|avx2 fpu sse2")
+    assert fast.KERNELS.source_key() != key
+    monkeypatch.setattr(compiled, "_HOST_CPU", "")
+    generic = fast.KERNELS.source_key()
+    assert generic != key
