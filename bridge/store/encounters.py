@@ -285,6 +285,32 @@ def _conflict_angles(heading_a, heading_b, out):
         out[k] = (turn if turn <= other else other) * to_deg  # NaN stays NaN
 
 
+def pair_conflict_angles_deg(i: np.ndarray, j: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """:func:`conflict_angles_deg` of ``heading[i]`` and ``heading[j]`` (rows of pairs),
+    the same bits, without the two gathered copies."""
+    i = np.ascontiguousarray(i, dtype=np.int32)
+    j = np.ascontiguousarray(j, dtype=np.int32)
+    heading = np.ascontiguousarray(heading, dtype=np.float64)
+    n = heading.shape[0]
+    if i.shape != j.shape or i.ndim != 1 or (i.size and max(i.max(), j.max()) >= n):
+        raise ValueError(f"pairs of shapes {i.shape} and {j.shape} over {n} headings")
+    if i.size and min(i.min(), j.min()) < 0:
+        raise ValueError("negative agent rows")
+    out = np.empty(i.shape[0], dtype=np.float64)
+    _pair_conflict_angles(i, j, heading, out)
+    return out
+
+
+@KERNELS.kernel("void(int32[:], int32[:], float64[:], float64[:])")
+def _pair_conflict_angles(i, j, heading, out):
+    full = 2.0 * math.pi
+    to_deg = 180.0 / math.pi
+    for k in range(out.shape[0]):
+        turn = abs(heading[i[k]] - heading[j[k]]) % full
+        other = full - turn
+        out[k] = (turn if turn <= other else other) * to_deg  # as _conflict_angles
+
+
 def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
     """SSAM's conflict types from conflict angles [deg] (None where the angle is NaN)."""
     angle_deg = np.asarray(angle_deg, dtype=np.float64)

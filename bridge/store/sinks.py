@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -29,7 +30,7 @@ import pyarrow.parquet as pq
 
 from bridge.store.encounters import (
     EncounterTracker,
-    conflict_angles_deg,
+    pair_conflict_angles_deg,
     write_tracked_encounters,
 )
 from bridge.store.layout import (
@@ -45,8 +46,8 @@ from bridge.store.tables import (
     Vocabulary,
     build_table,
     coded_agents_columns,
-    coded_pairs_columns,
     collisions_columns,
+    pairs_columns,
     pairs_schema,
     statistics_columns,
 )
@@ -282,6 +283,48 @@ class PartWriter:
         self.executor.drain()
 
 
+@dataclass(frozen=True)
+class PairAgents:
+    """A pairs chunk's columns that come from its rows' two agents (``ego_id``,
+    ``other_id``, ``ego_kind``, ``other_kind``, and ``_angle``, the conflict angle the
+    encounters read), not gathered yet: each row's agents (``i``, ``j``, rows of the
+    batch's agents) and those agents' id codes, kinds and headings.
+
+    The Parquet writer's thread gathers them (:func:`gather_pair_agents`) instead of
+    the stepping thread, where the four gathers and the angles were a tenth of a
+    default intersection step's finishing. Buffered, a row holds two int32 instead of
+    four and a float64; the agents' arrays are a batch's, far fewer than its pairs.
+    A chunk cut in two (a row group full in the middle of a batch) cuts the rows."""
+
+    KEY = "_pair_agents"
+
+    i: np.ndarray  # int32 [P]
+    j: np.ndarray  # int32 [P]
+    codes: np.ndarray  # int32 [N] the agents' id codes
+    kind: np.ndarray  # int32 [N]
+    heading: np.ndarray  # float64 [N]
+
+    def __len__(self) -> int:
+        return len(self.i)
+
+    def __getitem__(self, rows: slice) -> PairAgents:
+        return replace(self, i=self.i[rows], j=self.j[rows])
+
+
+def gather_pair_agents(chunks: list[dict]) -> None:
+    """Replace each chunk's :class:`PairAgents` by the columns it stands for (in place,
+    on the writer's thread: the chunks are the writer's once handed over)."""
+    for chunk in chunks:
+        rows = chunk.pop(PairAgents.KEY, None)
+        if rows is None:
+            continue
+        chunk["ego_id"] = rows.codes[rows.i]
+        chunk["other_id"] = rows.codes[rows.j]
+        chunk["ego_kind"] = rows.kind[rows.i]
+        chunk["other_kind"] = rows.kind[rows.j]
+        chunk["_angle"] = pair_conflict_angles_deg(rows.i, rows.j, rows.heading)
+
+
 class ParquetSink:
     """Writes agents, pairs and collisions of one run into the dataset root."""
 
@@ -333,7 +376,7 @@ class ParquetSink:
                 dictionaries=coded[table],
                 executor=self._executor,
                 on_group={
-                    "pairs": self.encounters.update_steps,
+                    "pairs": self._pairs_group,
                     "agents": self.encounters.add_points,
                 }.get(table),
                 after_group=after_group,
@@ -342,6 +385,10 @@ class ParquetSink:
             for table, schema in schemas.items()
         }
         self._closed = False
+
+    def _pairs_group(self, chunks: list[dict]) -> None:
+        gather_pair_agents(chunks)  # the writer's thread: the ids, kinds and angles first
+        self.encounters.update_steps(chunks)
 
     def write(self, state: StepState, scores: PairScores) -> None:
         self.write_steps((state,), ScoredSteps.of_one(scores))
@@ -357,12 +404,10 @@ class ParquetSink:
             agent_bounds, pair_bounds = batch.agent_bounds, batch.pair_bounds
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes, agent_rows)
         self.writers["agents"].append(agents, agent_bounds)
-        pairs = coded_pairs_columns(scores, id_codes, pair_rows)
-        # for the encounters' conflict types (not a column of the table). One angle per
-        # row, computed here: carrying the step's headings to the writer's thread
-        # instead raised a default city's peak by 15-100 MiB (docs/performance.md)
-        heading = scores.frame.heading
-        pairs["_angle"] = conflict_angles_deg(heading[scores.pairs.i], heading[scores.pairs.j])
+        pairs = pairs_columns(scores, strings=False, rows=pair_rows)
+        frame = scores.frame
+        pairs[PairAgents.KEY] = PairAgents(scores.pairs.i, scores.pairs.j, id_codes,
+                                           frame.kind.astype(np.int32), frame.heading)  # fmt: skip
         self.writers["pairs"].append(pairs, pair_bounds)
         for state in states:
             if state.collisions:

@@ -15,6 +15,7 @@ from bridge.store.encounters import (
     conflict_angles_deg,
     conflict_types,
     find_encounters,
+    pair_conflict_angles_deg,
     post_encroachment_times,
     post_encroachment_times_reference,
 )
@@ -252,6 +253,21 @@ def test_conflict_type_from_the_headings_at_the_critical_step(group):
     enc = group(pairs, vocab, 0.1, EncounterParams())
     assert conflict_types(turned, vocab, enc).tolist() == ["lane-change"]
     assert conflict_types(turned.slice(0, 10), vocab, enc).tolist() == [None]
+
+
+def test_pair_conflict_angles_are_those_of_the_gathered_headings():
+    rng = np.random.default_rng(11)
+    heading = np.append(rng.uniform(-np.pi, np.pi, 300), np.nan)  # one agent unknown
+    i, j = (rng.integers(0, heading.size, 5000).astype(np.int32) for _ in range(2))
+    angles = pair_conflict_angles_deg(i, j, heading)
+    assert np.array_equal(angles, conflict_angles_deg(heading[i], heading[j]), equal_nan=True)
+    assert np.isnan(angles[(i == 300) | (j == 300)]).all() and np.isfinite(angles).sum() > 4000
+    with pytest.raises(ValueError, match="over 301 headings"):
+        pair_conflict_angles_deg(np.array([301], np.int32), np.array([0], np.int32), heading)
+    with pytest.raises(ValueError, match="negative"):
+        pair_conflict_angles_deg(np.array([-1], np.int32), np.array([0], np.int32), heading)
+    with pytest.raises(ValueError, match="shapes"):
+        pair_conflict_angles_deg(np.zeros(2, np.int32), np.zeros(3, np.int32), heading)
 
 
 def test_ssam_conflict_angles():

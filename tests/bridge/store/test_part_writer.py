@@ -99,3 +99,39 @@ def test_a_table_without_step_or_time_keeps_statistics_on_every_column(tmp_path)
     group = pq.ParquetFile(writer.files[0]).metadata.row_group(0)
     assert [group.column(k).is_stats_set for k in range(2)] == [True, True]
     assert (group.column(1).statistics.min, group.column(1).statistics.max) == (1.0, 3.0)
+
+
+def test_pair_agents_are_gathered_on_the_writer_thread_also_across_a_cut(tmp_path):
+    """A batch's pairs carry their agents' rows (PairAgents); a group full in the middle
+    of the batch cuts them, and each group gathers its own rows' ids, kinds and angles."""
+    from bridge.store.encounters import conflict_angles_deg
+    from bridge.store.sinks import PairAgents, gather_pair_agents
+
+    rng = np.random.default_rng(3)
+    agents = 40
+    codes = rng.permutation(1000)[:agents].astype(np.int32)
+    kind = rng.integers(0, 6, agents).astype(np.int32)
+    heading = rng.uniform(-np.pi, np.pi, agents)
+    i, j = (rng.integers(0, agents, 30).astype(np.int32) for _ in range(2))
+    step = np.repeat(np.arange(3, dtype=np.int32), 10)  # three steps of ten pairs
+    schema = pa.schema([("step", pa.int32()), ("ego_id", pa.int32()), ("other_id", pa.int32()),
+                        ("ego_kind", pa.int32()), ("other_kind", pa.int32())])  # fmt: skip
+    seen = []
+
+    def on_group(chunks):
+        gather_pair_agents(chunks)
+        seen.append(np.concatenate([c["_angle"] for c in chunks]))
+
+    writer = PartWriter(tmp_path / "t", schema, flush_rows=15, flush_steps=100,
+                        on_group=on_group)  # fmt: skip
+    batch = {"step": step, PairAgents.KEY: PairAgents(i, j, codes, kind, heading)}
+    writer.append(batch, np.array([0, 10, 20, 30]))
+    writer.close()
+    assert [len(angles) for angles in seen] == [20, 10]  # cut after the second step
+    table = pa.concat_tables([pq.read_table(f) for f in writer.files])
+    assert table.column("step").to_pylist() == step.tolist()
+    assert table.column("ego_id").to_pylist() == codes[i].tolist()
+    assert table.column("other_id").to_pylist() == codes[j].tolist()
+    assert table.column("ego_kind").to_pylist() == kind[i].tolist()
+    assert table.column("other_kind").to_pylist() == kind[j].tolist()
+    assert np.array_equal(np.concatenate(seen), conflict_angles_deg(heading[i], heading[j]))
