@@ -62,15 +62,3 @@ def score_frames(frames: Sequence[Frame], config: EngineConfig | None = None) ->
     scores = score_frame(frame, config, pairs=pairs)
     pair_bounds = np.searchsorted(pairs.i, bounds).astype(np.int64)
     return ScoredSteps(tuple(frames), scores, bounds, pair_bounds)
-
-
-def score_frames_later(frames: Sequence[Frame], config: EngineConfig | None = None):
-    """:func:`score_frames` with the measure kernels held back: returns the batch and
-    the kernels' calls. The pairs and everything around the kernels are made now; the
-    measures' columns hold their values once ``risknet.fast.run_calls(calls)`` has run,
-    on any thread (the kernels release the GIL), and must not be read before."""
-    from risknet.fast import measure_kernels_held
-
-    with measure_kernels_held() as calls:
-        batch = score_frames(frames, config)
-    return batch, calls

@@ -20,9 +20,6 @@ module cannot be built, by numba's JIT (``risknet.compiled``).
 from __future__ import annotations
 
 import math
-import threading
-from collections.abc import Callable
-from contextlib import contextmanager
 
 import numpy as np
 
@@ -365,38 +362,6 @@ def forecast_kernel(
 # -- glue: Frame + pairs + parameters -> columns ---------------------------------
 
 
-_held = threading.local()  # .calls: the measure kernels' calls held back on this thread
-
-
-@contextmanager
-def measure_kernels_held():
-    """Within it, the measure kernels are not run on this thread: each call (the kernel
-    and its arguments, its output arrays allocated but not filled) is added to the list
-    it yields, for :func:`run_calls` to run later, on any thread. Only the measures'
-    columns wait for them; the pairs (the grid) and everything else are made at once."""
-    calls: list = []
-    outer = getattr(_held, "calls", None)
-    _held.calls = calls
-    try:
-        yield calls
-    finally:
-        _held.calls = outer
-
-
-def run_calls(calls: list) -> None:
-    """Run held kernel calls in order (the kernels release the GIL while they run)."""
-    for kernel, args in calls:
-        kernel(*args)
-
-
-def _call(kernel: Callable, *args) -> None:
-    calls = getattr(_held, "calls", None)
-    if calls is None:
-        kernel(*args)
-    else:
-        calls.append((kernel, args))
-
-
 def _out(n: int, count: int) -> list[np.ndarray]:
     return [np.empty(n, dtype=np.float32) for _ in range(count)]
 
@@ -452,8 +417,8 @@ def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
         factor = np.where(speeding, 1.0 + params.speeding_gain * (frame.speed / limit - 1.0), 1.0)
     other_gain = _by_kind("k", params, type(params).k_table)[kind] * factor
     out = _out(pairs.size, 5)
-    _call(
-        field_kernel, i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
+    field_kernel(
+        i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
         frame.speed, frame.mass, other_gain, lane_code,
         params.wave_speed_mps, params.beta, params.angle == "bearing",
         params.lane_boundary_factor, params.min_distance_m, *out,
@@ -465,7 +430,7 @@ def field_columns(frame, pairs, params) -> dict[str, np.ndarray]:
 def lane_columns(frame, pairs, lead) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
     out = _out(pairs.size, 3)
-    _call(lane_kernel, i, j, lead.index, lead.gap, frame.speed, *out)
+    lane_kernel(i, j, lead.index, lead.gap, frame.speed, *out)
     return dict(zip(("ttc", "thw", "drac"), out, strict=True))
 
 
@@ -473,8 +438,8 @@ def ttc2d_columns(frame, pairs) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
     cos_h, sin_h, half_diag, _ = _per_agent(frame)
     (out,) = _out(pairs.size, 1)
-    _call(ttc2d_kernel, i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
-          frame.length, frame.width, half_diag, out)  # fmt: skip
+    ttc2d_kernel(i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h, frame.length,
+                 frame.width, half_diag, out)  # fmt: skip
     return {"ttc_2d": out}
 
 
@@ -512,8 +477,8 @@ def rss_columns(frame, pairs, p) -> dict[str, np.ndarray]:
     (rho_ego, rho_other, acc, inv_2bmin, inv_2bmax, inv_2bmin_correct, lat_acc, inv_2lat_b,
      ego_lat_disp) = _by_kind("rss", p, _rss_tables)[:, kind]  # fmt: skip
     out = _out(pairs.size, 4)
-    _call(
-        rss_kernel, i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
+    rss_kernel(
+        i, j, frame.x, frame.y, frame.vx, frame.vy, cos_h, sin_h,
         frame.speed, frame.length, frame.width, rho_ego, rho_other, acc,
         inv_2bmin, inv_2bmax, inv_2bmin_correct,
         lat_acc, inv_2lat_b, ego_lat_disp, p.lat_fluctuation_margin, *out,
@@ -530,9 +495,9 @@ def drf_columns(frame, pairs, p) -> dict[str, np.ndarray]:
     i, j = _idx(pairs)
     cos_h, sin_h, half_diag, kind = _per_agent(frame)
     (out,) = _out(pairs.size, 1)
-    _call(drf_kernel, i, j, frame.x, frame.y, cos_h, sin_h, frame.speed, frame.length,
-          frame.width, half_diag, kind, _by_kind("drf", p, _drf_costs), p.p, p.t_la_s, p.c_m,
-          p.m, p.min_lookahead_m, out)  # fmt: skip
+    drf_kernel(i, j, frame.x, frame.y, cos_h, sin_h, frame.speed, frame.length, frame.width,
+               half_diag, kind, _by_kind("drf", p, _drf_costs), p.p, p.t_la_s, p.c_m, p.m,
+               p.min_lookahead_m, out)  # fmt: skip
     return {"drf": out}
 
 

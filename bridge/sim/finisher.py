@@ -11,22 +11,9 @@ import collections
 import threading
 import time as wallclock
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from bridge.sim.session import StepState
 from risknet.frame import PairScores
-
-
-@dataclass(frozen=True)
-class Unfinished:
-    """What ``finish_many`` may hand back when part of a batch's work goes on elsewhere
-    (the measure kernels on a second thread, ``bridge.sim.run``): ``finish()`` does the
-    rest (waiting for that work if need be), ``ready()`` says whether it would not wait.
-    The finisher calls ``finish`` on the thread that submits, before it finishes any
-    later step, and as soon as ``ready`` at a later submit."""
-
-    ready: Callable[[], bool]
-    finish: Callable[[], None]
 
 
 class StepFinisher:
@@ -54,9 +41,7 @@ class StepFinisher:
     over the steps (docs/performance.md). Inline, a step waits for at most
     ``BATCH_STEPS`` steps or ``BATCH_AGENTS`` agents, and at most ``BATCH_WAIT_S``
     of wall time (live subscribers and paced runs see every step soon); in the
-    background the second thread takes the steps queued when it turns to them. An
-    inline ``finish_many`` may return an :class:`Unfinished`, whose rest is done at a
-    later submit, once it is ready, and before any later step.
+    background the second thread takes the steps queued when it turns to them.
 
     Once a step fails the finisher stays failed: no later step is finished,
     whether it was queued before the failure or submitted after it (a sink never
@@ -86,7 +71,6 @@ class StepFinisher:
         self._finish = finish
         self._finish_many = finish_many
         self._held: list[StepState] = []  # inline steps waiting for finish_many
-        self._unfinished: Unfinished | None = None  # the last inline batch's rest
         self._held_agents = 0
         self._held_since = 0.0
         self._error: BaseException | None = None  # the first failure; never cleared
@@ -118,9 +102,7 @@ class StepFinisher:
                     if len(items) == 1:
                         self._finish(*items[0])
                     else:
-                        rest = self._finish_many([state for state, _ in items])
-                        if rest is not None:
-                            rest.finish()
+                        self._finish_many([state for state, _ in items])
                 except BaseException as exc:
                     self._fail(exc)
             with self._changed:
@@ -184,7 +166,6 @@ class StepFinisher:
         self._sumo_cpu_s = smooth
         if self._inline and smooth > self.BACKGROUND_ABOVE_S:
             self._finish_held()  # before any later step: order is kept
-            self._finish_rest()
             self._inline = False
         elif not self._inline and smooth < self.INLINE_BELOW_S:
             self._drain()  # the queued steps first: order is kept
@@ -196,21 +177,18 @@ class StepFinisher:
             self._choose(sumo_cpu_s)  # may wait for the queued steps: raise after it
         self._raise()
         if self._inline:
-            if self._unfinished is not None and self._unfinished.ready():
-                self._finish_rest()
             if self._finish_many is not None and scores is None:
                 self._hold(state)
                 return
             self._finish_held()  # any held step first: order is kept
-            self._finish_rest()
             self._inline_call(self._finish, state, scores)
             return
         self.background_steps += 1
         self._put((state, scores), state.frame.n)
 
-    def _inline_call(self, fn: Callable, *args):
+    def _inline_call(self, fn: Callable, *args) -> None:
         try:
-            return fn(*args)
+            fn(*args)
         except BaseException as exc:
             self._fail(exc)
             self._error_raised = True
@@ -229,20 +207,13 @@ class StepFinisher:
             self._finish_held()
 
     def _finish_held(self) -> None:
-        """The held steps (any earlier batch's rest first)."""
-        self._finish_rest()
         held, self._held, self._held_agents = self._held, [], 0
         if not held or self.failed.is_set():
             return
         if len(held) == 1:
             self._inline_call(self._finish, held[0], None)
         else:
-            self._unfinished = self._inline_call(self._finish_many, held)
-
-    def _finish_rest(self) -> None:
-        rest, self._unfinished = self._unfinished, None
-        if rest is not None and not self.failed.is_set():
-            self._inline_call(rest.finish)
+            self._inline_call(self._finish_many, held)
 
     def close(self, raise_error: bool = True) -> None:
         """Wait until every submitted step is finished or dropped (idempotent); raise
@@ -250,7 +221,6 @@ class StepFinisher:
         held_error = None
         try:
             self._finish_held()  # raised now, so no later submit raises it again
-            self._finish_rest()
         except BaseException as exc:
             held_error = exc
         if self._thread is not None:

@@ -11,7 +11,6 @@ import contextlib
 import json
 import secrets
 import shutil
-import threading
 import time as wallclock
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,13 +24,13 @@ import numpy as np
 import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
 from bridge.sim.allocator import GIVE_BACK_GROWTH, give_back_freed_heap
-from bridge.sim.finisher import StepFinisher, Unfinished
+from bridge.sim.finisher import StepFinisher
 from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
 from bridge.store.layout import INPUTS_DIR
 from bridge.store.runs import RunRecord, upsert_run
 from bridge.store.sinks import ParquetSink, Sink
-from risknet.engine import score_frame, score_frames, score_frames_later
+from risknet.engine import score_frame, score_frames
 from risknet.frame import AgentKind, PairScores, ScoredSteps
 
 
@@ -423,8 +422,6 @@ class _Run:
             finish_many=self._finish_steps if batched else None,
         )
         self.session.on_fatal.append(self._on_sumo_failure)
-        self.stepping_thread = threading.get_ident()
-        self.kernels = None  # the thread for a batch's measure kernels, once one needs it
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:
         t0 = wallclock.perf_counter()
@@ -444,43 +441,11 @@ class _Run:
         if self.on_step is not None:
             self.on_step(state.frame.time, state.frame.n, scores.pairs.size)
 
-    def _finish_steps(self, states: Sequence[StepState]) -> Unfinished | None:
-        """Several consecutive steps, none scored yet, when no hook needs the scores.
-
-        On the stepping thread (the finisher works inline: a small scene) the measure
-        kernels go to a second thread, which computes them while SUMO steps, and the
-        finisher records the steps later (:class:`~bridge.sim.finisher.Unfinished`):
-        the kernels were a third of a default intersection step's finishing, and
-        they run there without the GIL, so they do not hold up SUMO or its reading."""
+    def _finish_steps(self, states: Sequence[StepState]) -> None:
+        """Several consecutive steps, none scored yet, when no hook needs the scores."""
         t0 = wallclock.perf_counter()
-        frames = [state.frame for state in states]
-        if threading.get_ident() == self.stepping_thread:
-            from risknet.fast import run_calls  # loaded by the scoring just before
-
-            batch, calls = score_frames_later(frames, self.spec.engine)
-            done = self._kernel_thread().submit(run_calls, calls)
-            self.tally.phase["engine"] += wallclock.perf_counter() - t0
-
-            def finish() -> None:
-                t1 = wallclock.perf_counter()
-                done.result()  # re-raises a kernel's failure here
-                self.tally.phase["engine"] += wallclock.perf_counter() - t1
-                self._record_steps(states, batch)
-
-            return Unfinished(ready=done.done, finish=finish)
-        batch = score_frames(frames, self.spec.engine)
+        batch = score_frames([state.frame for state in states], self.spec.engine)
         self.tally.phase["engine"] += wallclock.perf_counter() - t0
-        self._record_steps(states, batch)
-        return None
-
-    def _kernel_thread(self):
-        if self.kernels is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.kernels = ThreadPoolExecutor(max_workers=1, thread_name_prefix="risknet-kernels")
-        return self.kernels
-
-    def _record_steps(self, states: Sequence[StepState], batch: ScoredSteps) -> None:
         self.tally.record(states, batch, self.sinks)
         if self.on_step is not None:
             for k, state in enumerate(states):
@@ -546,8 +511,6 @@ class _Run:
         session, tally, record = self.session, self.tally, self.record
         sim_time = session.last_time
         t1 = wallclock.perf_counter()
-        if self.kernels is not None:
-            self.kernels.shutdown(wait=True)  # the finisher has waited for its calls
         for hook in self.hooks:
             hook.close(self.status)
         for sink in self.sinks:

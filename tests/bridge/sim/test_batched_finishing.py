@@ -139,85 +139,6 @@ def test_a_failed_batch_stops_every_later_step(clock):
     assert calls == []
 
 
-def _unfinished_batches():
-    """A ``finish_many`` whose batches end on another thread's signal: ``release[k]``
-    lets batch k's rest finish; ``recorded`` is what the rests recorded, in order."""
-    recorded, release = [], []
-
-    def many(states):
-        gate = threading.Event()
-        release.append(gate)
-        return finisher_module.Unfinished(
-            ready=gate.is_set, finish=lambda: recorded.append([s.k for s in states])
-        )
-
-    return recorded, release, many
-
-
-def test_a_batch_left_unfinished_is_finished_once_ready_and_before_later_steps(clock):
-    recorded, release, many = _unfinished_batches()
-    one_calls = []
-    finisher = StepFinisher(lambda state, scores: one_calls.append(state.k), background=False,
-                            finish_many=many)  # fmt: skip
-    for k in range(34):
-        finisher.submit(_step(k), None, SHORT)
-    assert len(release) == 1 and recorded == []  # batch 0 started, its rest not ready
-    release[0].set()
-    finisher.submit(_step(34), None, SHORT)  # ready now: finished at this submit
-    assert recorded == [list(range(32))]
-    for k in range(35, 64):
-        finisher.submit(_step(k), None, SHORT)
-    assert len(release) == 2 and recorded == [list(range(32))]
-    for k in range(64, 96):  # batch 2 starts: batch 1's rest first, waiting for it
-        finisher.submit(_step(k), None, SHORT)
-    assert recorded == [list(range(32)), list(range(32, 64))]
-    clock.now += 1.0  # a step alone, scored: batch 2's rest goes first
-    finisher.submit(_step(96), object(), SHORT)
-    assert recorded[-1] == list(range(64, 96)) and one_calls == [96]
-    finisher.submit(_step(97), None, SHORT)
-    finisher.submit(_step(98), None, SHORT)
-    finisher.close()  # the last batch and its rest
-    assert recorded[-1] == [97, 98]
-
-
-def test_an_unfinished_batch_that_fails_stops_every_later_step(clock):
-    started = []
-
-    def many(states):
-        started.append(states[0].k)
-
-        def finish():
-            raise ValueError("kernel failed (test)")
-
-        return finisher_module.Unfinished(ready=lambda: True, finish=finish)
-
-    finisher = StepFinisher(lambda state, scores: None, background=False, finish_many=many)
-    with pytest.raises(ValueError, match="kernel failed"):
-        for k in range(40):
-            finisher.submit(_step(k), None, SHORT)
-    assert k == 32  # the rest of batch 0 raised at the next submit
-    with pytest.raises(ValueError, match="kernel failed"):
-        finisher.submit(_step(41), None, SHORT)
-    finisher.close()
-    assert started == [0]  # no later batch was started
-
-
-def test_a_background_batch_is_finished_on_the_second_thread():
-    recorded, release, many = _unfinished_batches()
-
-    def wrapped(states):
-        rest = many(states)
-        release[-1].set()
-        return rest
-
-    finisher = StepFinisher(lambda state, scores: recorded.append([state.k]), background=True,
-                            finish_many=wrapped)  # fmt: skip
-    for k in range(40):
-        finisher.submit(_step(k), None, LONG)
-    finisher.close()
-    assert [k for call in recorded for k in call] == list(range(40))
-
-
 def test_a_run_writes_the_same_whether_its_steps_are_finished_together_or_alone(
     tmp_path, monkeypatch
 ):
@@ -228,16 +149,13 @@ def test_a_run_writes_the_same_whether_its_steps_are_finished_together_or_alone(
     from bridge.sim.spec import RunSpec
 
     sizes = []
+    score_frames = run_module.score_frames
 
-    def counted(score):  # inline, the run scores with its kernels on a second thread
-        def call(frames, config):
-            sizes.append(len(frames))
-            return score(frames, config)
+    def counted(frames, config):
+        sizes.append(len(frames))
+        return score_frames(frames, config)
 
-        return call
-
-    for name in ("score_frames", "score_frames_later"):
-        monkeypatch.setattr(run_module, name, counted(getattr(run_module, name)))
+    monkeypatch.setattr(run_module, "score_frames", counted)
     summaries = {}
     for name, batch in (("together", StepFinisher.BATCH_STEPS), ("alone", 1)):
         monkeypatch.setattr(StepFinisher, "BATCH_STEPS", batch)
