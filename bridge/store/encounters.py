@@ -273,16 +273,20 @@ def conflict_angles_deg(heading_a: np.ndarray, heading_b: np.ndarray) -> np.ndar
     return out
 
 
+@KERNELS.kernel(inline="always")
+def _angle_deg(a, b):
+    """The angle [deg, 0..180] between headings a and b [rad]; NaN stays NaN."""
+    full = 2.0 * math.pi
+    turn = abs(a - b) % full
+    other = full - turn
+    return (turn if turn <= other else other) * (180.0 / math.pi)
+
+
 @KERNELS.kernel("void(float64[:], float64[:], float64[:])")
 def _conflict_angles(heading_a, heading_b, out):
-    """One pass for what numpy did in six (the sink finds an angle for every pair row,
-    26,000 a batch at the default intersection)."""
-    full = 2.0 * math.pi
-    to_deg = 180.0 / math.pi
+    """One pass for what numpy did in six."""
     for k in range(out.shape[0]):
-        turn = abs(heading_a[k] - heading_b[k]) % full
-        other = full - turn
-        out[k] = (turn if turn <= other else other) * to_deg  # NaN stays NaN
+        out[k] = _angle_deg(heading_a[k], heading_b[k])
 
 
 def pair_conflict_angles_deg(i: np.ndarray, j: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -303,12 +307,9 @@ def pair_conflict_angles_deg(i: np.ndarray, j: np.ndarray, heading: np.ndarray) 
 
 @KERNELS.kernel("void(int32[:], int32[:], float64[:], float64[:])")
 def _pair_conflict_angles(i, j, heading, out):
-    full = 2.0 * math.pi
-    to_deg = 180.0 / math.pi
+    """The angle of every pair row, 26,000 a batch at the default intersection."""
     for k in range(out.shape[0]):
-        turn = abs(heading[i[k]] - heading[j[k]]) % full
-        other = full - turn
-        out[k] = (turn if turn <= other else other) * to_deg  # as _conflict_angles
+        out[k] = _angle_deg(heading[i[k]], heading[j[k]])
 
 
 def classify_conflict_angles(angle_deg: np.ndarray) -> np.ndarray:
