@@ -403,11 +403,13 @@ class ParquetSink:
             pair_rows = (batch.per_row(steps, "pairs"), batch.per_row(times, "pairs"))
             agent_bounds, pair_bounds = batch.agent_bounds, batch.pair_bounds
         agents, id_codes = coded_agents_columns(scores, self._ids, self._lanes, agent_rows)
+        # the agents' int32 kinds as coded for their table (both only read them); taken
+        # before the append, which may hand the dict to the writer's thread
+        pair_agents = PairAgents(scores.pairs.i, scores.pairs.j, id_codes, agents["kind"],
+                                 scores.frame.heading)  # fmt: skip
         self.writers["agents"].append(agents, agent_bounds)
         pairs = pairs_columns(scores, strings=False, rows=pair_rows)
-        frame = scores.frame
-        pairs[PairAgents.KEY] = PairAgents(scores.pairs.i, scores.pairs.j, id_codes,
-                                           frame.kind.astype(np.int32), frame.heading)  # fmt: skip
+        pairs[PairAgents.KEY] = pair_agents
         self.writers["pairs"].append(pairs, pair_bounds)
         for state in states:
             if state.collisions:
