@@ -184,9 +184,11 @@ def _families(quick: bool) -> dict:
 
     # 300 s simulated: a small scene's bare run of 60 s lasts ~0.5 s, about what the
     # full run's start-up (kernel loading) takes, so start-up would weigh as much as
-    # the steps (docs/performance.md, "Small scenes")
+    # the steps (docs/performance.md, "Small scenes"). Five alternating pairs: a small
+    # scene's pair takes seconds, and the median of five sets aside two runs that a
+    # busy spell of the shared host slowed (three let one such run decide)
     return {
-        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 3),
+        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 5),
         **first_step_s(repeats=3),
     }
 
@@ -196,8 +198,10 @@ def _city(quick: bool) -> dict:
 
     # SUMO itself steps 5,000 vehicles in ~0.25 s on the 2-core machine, so a 60 s
     # run takes minutes: the quick bench runs 20 s (its added-us figures are then
-    # start-up heavy; the >= 60 s ones are the full bench's)
-    out = city_at_scale(duration=20.0 if quick else 60.0, repeats=1 if quick else 2)
+    # start-up heavy; the >= 60 s ones are the full bench's). Three repeats, not two:
+    # the median of two is their mean, and one run slowed by the shared host halved
+    # the figure (docs/performance.md, "The bench after the changes")
+    out = city_at_scale(duration=20.0 if quick else 60.0, repeats=1 if quick else 3)
     if not quick:
         out.update(city_at_scale(duration=20.0, repeats=1, params=CITY_10K, prefix="city_10k"))
     return out
