@@ -21,7 +21,9 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--step-length", type=float, metavar="DT", help="replay every DT s (default: every frame)"
     )
-    p.add_argument("--out", default="risknet-replay", help="dataset root folder")
+    p.add_argument(
+        "--out", default="risknet-replay", help="dataset root folder (default risknet-replay)"
+    )
     p.add_argument("--run-id", help="run id (default: replay-FORMAT-rNN-time-stamp)")
     p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="engine parameter")
@@ -70,6 +72,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.recordings.errors import RecordingError
     from bridge.recordings.recording import frame_stride
     from bridge.recordings.replay import ReplaySpec, new_replay_id
+    from bridge.store.layout import check_run_id
 
     if args.compare and args.format != "highd":
         raise UserError("--compare needs --format highd (only highD has its own thw/ttc)")
@@ -83,6 +86,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     out = Path(args.out)
     check_writable_dir(out)
+    if args.run_id:
+        try:
+            check_run_id(args.run_id)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     spec = ReplaySpec(
         recording=recording,
         out=out,

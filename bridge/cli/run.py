@@ -124,6 +124,8 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
             raise UserError(str(exc)) from None
         except SumoError as exc:
             raise UserError(str(exc)) from None
+        except FileExistsError as exc:  # its --run-id stored meanwhile (checked up front)
+            raise UserError(str(exc)) from None
 
 
 def _print_summary(console, summaries) -> None:
@@ -247,7 +249,16 @@ def _print_profile(console, summaries) -> None:
 
 def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
+    from bridge.store.layout import stored_run
+
     check_writable_dir(Path(args.out))
+    for spec in specs:  # before any of them runs: a demo's third must not fail late
+        found = stored_run(spec.out, spec.run_id)
+        if found is not None:
+            raise UserError(
+                f"run {spec.run_id} already has data under {found}; "
+                "choose another --run-id or another --out"
+            )
     forecast_hooks = _forecast_hooks(args, specs)
     bus, live_options = open_live(args)
     live_sinks: list = []  # the ZenohSinks the factory makes, for their figures
@@ -323,7 +334,7 @@ def add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         "--param",
         action="append",
         metavar="KEY=VALUE",
-        help="scenario parameter (see 'risknet scenarios'); repeatable",
+        help="scenario parameter (see 'risknet scenarios'); repeatable; run only",
     )
     p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
     p.add_argument(

@@ -14,6 +14,7 @@ ahead of it in its corridor (:func:`corridor_leaders`), per frame.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -81,6 +82,8 @@ def frame_stride(recording: Recording, step_length: float | None) -> int:
     """Frames per replayed step: 1, or ``step_length`` x frameRate when that is whole."""
     if step_length is None:
         return 1
+    if not (math.isfinite(step_length) and step_length > 0):
+        raise RecordingError(f"--step-length {step_length:g}: must be a positive number of seconds")
     ratio = step_length * recording.frame_rate
     stride = int(round(ratio))
     if stride < 1 or abs(ratio - stride) > 1e-6:

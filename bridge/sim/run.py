@@ -27,7 +27,7 @@ from bridge.sim.allocator import GIVE_BACK_GROWTH, give_back_freed_heap
 from bridge.sim.finisher import StepFinisher
 from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
-from bridge.store.layout import INPUTS_DIR
+from bridge.store.layout import INPUTS_DIR, stored_run
 from bridge.store.runs import RunRecord, upsert_run
 from bridge.store.sinks import ParquetSink, Sink
 from risknet.engine import score_frame, score_frames
@@ -346,8 +346,13 @@ class _Run:
         self.hook_factories = hooks
         self.run_id = spec.run_id or new_run_id(spec.scenario, spec.seed)
         self.root = Path(spec.out)
+        # Refused before anything is written: building the inputs would replace the
+        # stored run's demand and append to its SUMO log.
+        found = stored_run(self.root, self.run_id)
+        if found is not None:
+            raise FileExistsError(f"run {self.run_id} already has data under {found}")
         self.inputs = self.root / INPUTS_DIR / self.run_id
-        self.inputs.mkdir(parents=True, exist_ok=True)
+        self.inputs.mkdir(parents=True)
         self.built = sumo_scenarios.build(
             spec.scenario, self.params, spec.seed, spec.duration, self.inputs
         )

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridge.store.layout import DEFAULT_FLUSH_STEPS
+from bridge.store.layout import DEFAULT_FLUSH_STEPS, check_run_id
 
 if TYPE_CHECKING:
     from risknet.config import EngineConfig
@@ -75,6 +75,8 @@ class RunSpec:
             raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.run_id is not None:
+            check_run_id(self.run_id)
         if self.forecast is not None:
             if self.forecast not in FORECAST_MODELS:
                 raise ValueError(

@@ -14,6 +14,7 @@ pyarrow.dataset skips dot files, DuckDB's and polars' ``**/*.parquet`` globs ski
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,6 +28,38 @@ DEFAULT_FLUSH_STEPS = 200
 
 RUNS_FILE = "runs.parquet"
 INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs skip it
+
+
+# A run id names a folder (``run=R``, ``_inputs/R``) and a Zenoh key chunk
+# (``risknet/R/...``): no separators, wildcards or ``=``, and not hidden.
+_RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def check_run_id(run_id: str) -> str:
+    """``run_id`` if it can name a run, else ValueError with the rule."""
+    if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id):
+        raise ValueError(
+            f"run id {run_id!r}: use 1-128 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return run_id
+
+
+def stored_run(root: str | Path, run_id: str) -> Path | None:
+    """What the dataset at ``root`` already holds of ``run_id`` (its inputs, or its
+    partition in any table under any scenario), or None: a new run under that id
+    would overwrite it."""
+    root = Path(root)
+    inputs = root / INPUTS_DIR / run_id
+    if inputs.exists():
+        return inputs
+    if not root.is_dir():
+        return None
+    for table in sorted(root.iterdir()):
+        if table.is_dir() and not table.name.startswith((".", "_")):
+            for found in sorted(table.glob(f"scenario=*/run={run_id}")):
+                return found
+    return None
 
 
 def partition_dir(root: str | Path, table: str, scenario: str, run_id: str) -> Path:

@@ -21,6 +21,9 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--duration", "1e9"], "expected simulated seconds in (0, 86400]"),
         (["run", "highway", "--step-length", "0"], "step length"),
         (["run", "highway", "--seed", "x"], "--seed"),
+        (["run", "highway", "--run-id", "a/b"], "run id 'a/b': use 1-128 letters"),
+        (["run", "highway", "--run-id", "r*"], "run id 'r*'"),
+        (["run", "highway", "--run-id", ".hidden"], "run id '.hidden'"),
         (["run"], "scenario"),
         (["bogus"], "invalid choice"),
     ],
@@ -37,6 +40,38 @@ def test_bad_input(tmp_path, args, message):
     assert len(lines) == 1, proc.stderr
     assert message in lines[0] and lines[0].startswith("risknet: error:")
     assert not out.exists()
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_run_id_already_stored_is_refused_and_the_run_kept(tmp_path):
+    out = tmp_path / "out"
+    risknet("run", "intersection", "--duration", "1", "--run-id", "r1", "--no-zenoh",
+            "--no-progress", "--out", out)  # fmt: skip
+    before = _files(out)
+    assert any(p.parts[:2] == ("_inputs", "r1") for p in before)
+    # another family, same id: its inputs and runs row would replace the stored run's
+    proc = risknet("run", "highway", "--duration", "1", "--run-id", "r1", "--no-zenoh",
+                   "--out", out, check=False)  # fmt: skip
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "run r1 already has data under" in proc.stderr
+    assert _files(out) == before
+
+
+def test_the_library_refuses_a_stored_run_id_before_writing(tmp_path):
+    from bridge.sim.run import execute_run
+    from bridge.sim.spec import RunSpec
+
+    inputs = tmp_path / "_inputs" / "r1"
+    inputs.mkdir(parents=True)
+    (inputs / "routes.rou.xml").write_text("<routes/>")
+    spec = RunSpec("intersection", duration=1.0, out=tmp_path, run_id="r1")
+    with pytest.raises(FileExistsError, match="run r1 already has data under"):
+        execute_run(spec)  # refused before SUMO starts: safe in this process
+    assert [p.name for p in tmp_path.rglob("*")] == ["_inputs", "r1", "routes.rou.xml"]
+    assert (inputs / "routes.rou.xml").read_text() == "<routes/>"
 
 
 def test_unwritable_out(tmp_path):

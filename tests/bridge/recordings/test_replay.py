@@ -195,6 +195,9 @@ def test_the_highd_reader_names_the_file_and_line_of_what_it_refuses(tmp_path, c
         (["--format", "nope"], "invalid choice: 'nope'"),
         (["--format", "highd", "--recording", "3"], "no recording 3 (it holds 01)"),
         (["--format", "highd", "--step-length", "0.03"], "not a whole number of frames"),
+        (["--format", "highd", "--step-length", "nan"], "must be a positive number of seconds"),
+        (["--format", "highd", "--step-length", "inf"], "must be a positive number of seconds"),
+        (["--format", "highd", "--run-id", "a b"], "run id 'a b': use 1-128 letters"),
         (["--format", "highd", "--from", "100"], "no frame between --from 100"),
     ],
 )
