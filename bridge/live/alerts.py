@@ -44,8 +44,10 @@ class AlertRule:
     def parse(cls, text: str, columns: Iterable[str] | None = None) -> AlertRule:
         """``MEASURE>LEVEL[:CLEAR]`` or ``MEASURE<LEVEL[:CLEAR]``, e.g. ``field>20000:10000``.
 
-        Without ``CLEAR`` the alert clears at half the level (``>``) or at
-        1.5 times it (``<``).
+        Without ``CLEAR`` the alert clears half the level's size back on the safe
+        side: at half a positive level (``>``) or 1.5 times it (``<``); at 1.5 times
+        a negative level (``>``) or half of it (``<``), e.g. ``rss_lon_margin<-0.5``
+        clears above -0.25.
         """
         from risknet.measures import COLUMNS
 
@@ -64,8 +66,8 @@ class AlertRule:
         except ValueError:
             raise ZenohConfigError(f"--alert {text!r}: levels must be numbers") from None
         higher = op.startswith(">")
-        if clear_value is None:
-            clear_value = threshold * 0.5 if higher else threshold * 1.5
+        if clear_value is None:  # half the level's size back on the safe side, any sign
+            clear_value = threshold - 0.5 * abs(threshold) * (1 if higher else -1)
         if not (math.isfinite(threshold) and math.isfinite(clear_value)):
             raise ZenohConfigError(f"--alert {text!r}: levels must be finite")
         if (higher and clear_value > threshold) or (not higher and clear_value < threshold):
@@ -125,7 +127,8 @@ class AlertTracker:
         self.rules = list(rules)
         self.run_id = run_id
         self.max_active = max_active
-        self.active: dict[str, dict[int, _Active]] = {r.column: {} for r in self.rules}
+        # by rule, not by measure: two rules on one measure (two levels) each keep theirs
+        self.active: list[dict[int, _Active]] = [{} for _ in self.rules]
         self._ids = Vocabulary()  # stable codes of the agent ids (pair keys are built from them)
         self._next_id = 1
         self.raised = 0
@@ -134,7 +137,7 @@ class AlertTracker:
 
     @property
     def open_alerts(self) -> int:
-        return sum(len(a) for a in self.active.values())
+        return sum(len(a) for a in self.active)
 
     def update(self, scores: PairScores) -> list[dict]:
         """One step's messages: the alerts it raises and clears."""
@@ -152,22 +155,19 @@ class AlertTracker:
         ``bounds[k]:bounds[k + 1]``, their agents in ``scores.frame``); ``frames[k]``
         is step k's own frame (its step, time and agents)."""
         hot = {
-            rule.column: self._hot_pairs(rule, scores, bounds)
-            for rule in self.rules
+            n: self._hot_pairs(rule, scores, bounds)
+            for n, rule in enumerate(self.rules)
             if rule.column in scores.measures
         }
         out = []
         for k, frame in enumerate(frames):
             messages: list[dict] = []
             present: set | None = None  # step k's agent ids, once a clear needs them
-            for rule in self.rules:
-                if rule.column not in hot:
-                    continue
-                keys, rows, values, at = hot[rule.column]
+            for n, (keys, rows, values, at) in hot.items():
                 lo, hi = int(at[k]), int(at[k + 1])
-                if lo == hi and not self.active[rule.column]:
+                if lo == hi and not self.active[n]:
                     continue
-                present = self._advance(rule, keys[lo:hi], rows[lo:hi], values[lo:hi], scores,
+                present = self._advance(n, keys[lo:hi], rows[lo:hi], values[lo:hi], scores,
                                         frame, present, messages)  # fmt: skip
             out.append(messages)
         return out
@@ -195,12 +195,12 @@ class AlertTracker:
         at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
         return keys[pick], rows[pick], hot_values[pick], at
 
-    def _advance(self, rule, keys, rows, hot_values, scores, frame, present, messages):
-        """One step of ``rule``'s hysteresis: its hot pairs (``keys``, their ``rows``
+    def _advance(self, n, keys, rows, hot_values, scores, frame, present, messages):
+        """One step of rule ``n``'s hysteresis: its hot pairs (``keys``, their ``rows``
         in ``scores`` and values) against the alerts open; messages appended. Returns
         the step's agent ids if a clear needed them (``present``, made once a step)."""
+        rule, active = self.rules[n], self.active[n]
         higher = rule.higher_is_riskier
-        active = self.active[rule.column]
         if active:
             open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
             still = _member(open_keys, keys)
@@ -284,8 +284,7 @@ class AlertTracker:
     def finish(self, frame) -> list[dict]:
         """Clear every alert still open when the run ends."""
         out = []
-        for rule in self.rules:
-            active = self.active[rule.column]
+        for rule, active in zip(self.rules, self.active, strict=True):
             for k, state in list(active.items()):
                 out.append(self._cleared(rule, state, frame, None, k, "run ended"))
             active.clear()

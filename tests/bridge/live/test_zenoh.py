@@ -147,9 +147,47 @@ def test_alerts_of_steps_handed_over_together_are_those_of_one_at_a_time(sizes, 
     assert sum(not messages for messages in expected) > 30  # steps with nothing to say
 
 
+def test_two_rules_on_one_measure_each_keep_their_own_alerts():
+    """Two levels of ``field``: together they raise and clear what each raises and
+    clears alone (the open alerts were once kept per measure, so the second rule's
+    hot pairs replaced the first's)."""
+    values = [0, 25000, 60000, 40000, 15000, 30000, 5000, 70000, 0]
+    low, high = AlertRule.parse("field>20000:10000"), AlertRule.parse("field>50000:35000")
+
+    def events(rules):
+        tracker = AlertTracker(rules, run_id="r")
+        got = [m for step, v in enumerate(values, 1) for m in tracker.update(_scores(step, v))]
+        return [(m["rule"], m["step"], m["event"]) for m in got], tracker
+
+    alone_low, _ = events([low])
+    alone_high, _ = events([high])
+    both, tracker = events([low, high])
+    assert alone_low == [
+        ("field>20000:10000", 2, "raised"),
+        ("field>20000:10000", 7, "cleared"),
+        ("field>20000:10000", 8, "raised"),
+        ("field>20000:10000", 9, "cleared"),
+    ]
+    assert alone_high == [
+        ("field>50000:35000", 3, "raised"),
+        ("field>50000:35000", 5, "cleared"),
+        ("field>50000:35000", 8, "raised"),
+        ("field>50000:35000", 9, "cleared"),
+    ]
+    assert sorted(both, key=lambda e: (e[1], e[0])) == sorted(
+        alone_low + alone_high, key=lambda e: (e[1], e[0])
+    )
+    assert tracker.open_alerts == 0 and tracker.raised == 4 and tracker.cleared == 4
+
+
 def test_alert_rules_parse_and_refuse():
     rule = AlertRule.parse("ttc<1.5", columns=["ttc"])
     assert not rule.higher_is_riskier and rule.clear == pytest.approx(2.25)
+    # a negative level (a signed margin): the default clear is on the safe side too
+    margin = AlertRule.parse("rss_lon_margin<-0.5")
+    assert not margin.higher_is_riskier and margin.clear == pytest.approx(-0.25)
+    assert AlertRule.parse("rss_lon_margin>-2").clear == pytest.approx(-3.0)
+    assert AlertRule.parse("field>0").clear == 0.0
     assert AlertRule.parse("field>=100:50").clear == 50
     for bad in ("field", "field>x", "bogus>1", "field>10:20", "field>inf"):
         with pytest.raises(ZenohConfigError):
