@@ -60,6 +60,14 @@ def check_writable_dir(path: Path) -> None:
         raise UserError(f"--out {path}: cannot write in {existing} ({exc.strerror})") from None
 
 
+def check_writable_file(path: Path, option: str = "--out") -> None:
+    """Refuse an output file that could not be written (a folder of that name, or a
+    folder above it that cannot be created or written), before the work that makes it."""
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a folder; give a file name")
+    check_writable_dir(path.parent)
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer > 0 (also used by the campaign command)."""
     try:

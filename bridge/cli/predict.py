@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from bridge.cli.common import EXIT_USAGE, make_console
+from bridge.cli.common import EXIT_USAGE, UserError, check_writable_file, make_console
 
 
 def _error(message: str) -> int:
@@ -70,6 +70,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _error(str(exc))
     if not Path(args.data, "agents").is_dir():
         return _error(f"--data {args.data}: no agents/ folder (expected a risknet dataset root)")
+    try:  # before the training, not after it: the model would be lost
+        check_writable_file(Path(args.out))
+    except UserError as exc:
+        return _error(str(exc))
     cfg = TrainConfig(
         epochs=args.epochs,
         seed=args.seed,

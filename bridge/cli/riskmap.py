@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridge.cli.common import UserError
+from bridge.cli.common import UserError, check_writable_file
 from bridge.sim.spec import FORECAST_MODELS, ForecastError
 
 if TYPE_CHECKING:  # numpy is imported where it is used: the parser stays light
@@ -41,8 +41,10 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
     if not args.cell > 0:
         raise UserError(f"--cell expects a positive size in m, got {args.cell}")
     out = Path(args.out or "riskmap.png")
-    if not args.json and not out.parent.is_dir():
-        raise UserError(f"--out {out}: {out.parent} is not a folder")
+    if not args.json:
+        if not out.parent.is_dir():
+            raise UserError(f"--out {out}: {out.parent} is not a folder")
+        check_writable_file(out)
     try:
         m = moment(args.data, args.run, args.time, args.forecast_model, args.forecast_checkpoint)
         ego = m.ego_row(args.ego)

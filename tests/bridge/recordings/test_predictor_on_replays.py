@@ -53,3 +53,12 @@ def test_train_refuses_a_negative_calibration_stage(tmp_path, capsys):
         "risknet: error: --calibration-batches -1: must be 0 or more"
     ]
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_train_refuses_an_unwritable_checkpoint_before_training(tmp_path, capsys):
+    (tmp_path / "agents").mkdir()  # a dataset root as far as the checks go
+    for out, message in ((tmp_path, "is a folder"), ("/proc/risknet/m.pt", "cannot write")):
+        args = build_parser().parse_args(["train", "--data", str(tmp_path), "--out", str(out)])
+        assert args.func(args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err

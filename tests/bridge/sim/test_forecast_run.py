@@ -1,6 +1,7 @@
 """Risk forecasting in a real run: the columns, the forecasts table, the topic, riskmap."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
@@ -107,6 +108,12 @@ def test_riskmap_recomputes_the_forecast_and_integrates_to_r_i(tmp_path):
     risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
             "--out", figure)  # fmt: skip
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # an --out that cannot be written: one line, exit 2, before the forecast
+    for bad, message in ((tmp_path, "is a folder"), (Path("/proc/map.png"), "cannot write")):
+        proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
+                       "--out", bad, check=False)  # fmt: skip
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+        assert message in proc.stderr, proc.stderr
 
 
 @pytest.mark.parametrize(
@@ -162,7 +169,6 @@ def test_the_demo_loads_the_learned_predictor_once(tmp_path, monkeypatch):
 def test_the_run_row_names_the_checkpoint_by_its_hash(tmp_path):
     import hashlib
     import shutil
-    from pathlib import Path
 
     from risknet.predict import checkpoint
 
