@@ -407,8 +407,10 @@ class _Run:
             self.sinks.extend(factory(context) for factory in sink_factories)
             self.hooks.extend(factory(context) for factory in self.hook_factories)
         except BaseException:
-            for sink in self.sinks:
-                sink.close("failed")
+            # what was made before the failure (extend keeps the items made so far)
+            for closer in (*self.hooks, *self.sinks):
+                with contextlib.suppress(Exception):  # the start's own error is the one to see
+                    closer.close("failed")
             self.session.close()
             raise
         upsert_run(self.root, self.record)
@@ -516,13 +518,25 @@ class _Run:
         session, tally, record = self.session, self.tally, self.record
         sim_time = session.last_time
         t1 = wallclock.perf_counter()
-        for hook in self.hooks:
-            hook.close(self.status)
-        for sink in self.sinks:
-            sink.close(self.status)
-        if self.status == "completed":
-            # PET needs whole trajectories: computed once the run's agents are on disk.
-            record.encounters = self.parquet.write_encounters()
+        # Every hook and sink is closed and the run's row written even if one of them
+        # fails (a full disk): the others' last rows are kept and the row does not stay
+        # "running". The failure is raised afterwards unless the run failed already.
+        failure = None
+        for closer in (*self.hooks, *self.sinks):
+            try:
+                closer.close(self.status)
+            except Exception as exc:
+                failure = failure or exc
+        if self.status == "completed" and failure is None:
+            try:  # PET needs whole trajectories: computed once the run's agents are on disk.
+                record.encounters = self.parquet.write_encounters()
+            except Exception as exc:
+                failure = exc
+        raise_failure = failure is not None and self.status == "completed"
+        if raise_failure:
+            self.status, self.error = "failed", f"{type(failure).__name__}: {failure}"
+        elif failure is not None:  # the run's own error stays the one raised
+            self.error = f"{self.error}; then, closing: {type(failure).__name__}: {failure}"
         tally.phase["finish"] = wallclock.perf_counter() - t1
         tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         if session.releases_gil:
@@ -546,6 +560,8 @@ class _Run:
         record.teleports = session.teleports
         record.max_field = tally.max_field
         upsert_run(self.root, record)
+        if raise_failure:
+            raise failure
         return by_kind
 
     def _summary(self, by_kind: dict[str, int]) -> RunSummary:

@@ -426,8 +426,18 @@ class ParquetSink:
         if self._closed:
             return
         self._closed = True
-        try:
-            for writer in self.writers.values():
+        # Every table gets its last rows and its part renamed even if another's write
+        # failed (the writer re-raises a failure at the next drain, of any table); the
+        # first failure is raised once all are closed.
+        failure = None
+        for writer in self.writers.values():
+            try:
                 writer.close()
-        finally:
+            except Exception as exc:
+                failure = failure or exc
+        try:
             self._executor.shutdown()
+        except Exception as exc:
+            failure = failure or exc
+        if failure is not None:
+            raise failure

@@ -1,0 +1,72 @@
+"""A run whose wrap-up fails (a full disk when a hook or sink closes) still closes
+everything else and writes its row as failed; a failed table write still lets the
+other tables finish."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from helpers import read_table
+
+from bridge.store.sinks import BackgroundWriter, PartWriter
+
+
+@pytest.mark.sumo
+def test_a_hook_that_fails_to_close_leaves_the_data_and_a_failed_row(tmp_path):
+    out = tmp_path / "d"
+    code = f"""
+from bridge.sim.run import execute_run
+from bridge.sim.spec import RunSpec
+
+class FullDisk:  # closes first: hooks close before the sinks
+    lockstep = needs_scores = False
+    def before_step(self, session, step): pass
+    def after_step(self, state, scores): pass
+    def close(self, status): raise OSError(28, "No space left on device")
+
+spec = RunSpec("intersection", duration=3.0, out={str(out)!r}, run_id="full")
+try:
+    execute_run(spec, hooks=[lambda context: FullDisk()])
+except OSError as exc:
+    print("raised", exc.strerror)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "raised No space left on device"
+    (row,) = pq.read_table(out / "runs.parquet").to_pylist()
+    assert row["status"] == "failed" and "No space left on device" in row["error"]
+    assert row["steps"] == 30
+    # the sinks closed after the hook's failure: every part renamed, every step there
+    assert not [p for p in out.rglob("*.tmp")]
+    agents = read_table(out, "agents")
+    assert agents.num_rows == row["agent_steps"] > 0
+    assert max(agents.column("step").to_pylist()) == 30
+    assert read_table(out, "pairs").num_rows == row["pairs_scored"] > 0
+
+
+def test_a_failed_write_of_one_table_still_closes_the_others(tmp_path):
+    schema = pa.schema([("step", pa.int32()), ("value", pa.float32())])
+    executor = BackgroundWriter()
+    good = PartWriter(tmp_path / "good", schema, flush_steps=2, executor=executor)
+    bad = PartWriter(tmp_path / "bad", schema, flush_steps=2, executor=executor)
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    bad._write_group = full_disk
+    from bridge.store.sinks import ParquetSink
+
+    sink = ParquetSink.__new__(ParquetSink)  # its close alone, over these two writers
+    sink._closed, sink.writers, sink._executor = False, {"bad": bad, "good": good}, executor
+    for writer, steps in ((good, 5), (bad, 2)):  # bad's one group fails on the writer
+        for step in range(steps):
+            writer.append({"step": np.full(3, step, np.int32), "value": np.ones(3, np.float32)})
+    with pytest.raises(OSError, match="No space left"):
+        sink.close()
+    (part,) = good.files
+    assert pq.read_table(part).column("step").to_pylist() == [s for s in range(5) for _ in range(3)]
+    assert not list(tmp_path.rglob("*.tmp"))
