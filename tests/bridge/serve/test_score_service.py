@@ -95,15 +95,19 @@ def test_a_hand_computed_pair_and_the_table_contract(service):
     table = service.score(three_cars())
     assert table.schema.metadata[b"risknet.table"] == b"pairs"
     pairs = {(r["ego_id"], r["other_id"]): r for r in table.to_pylist()}
-    # a (30 m/s) 20 m behind b (20 m/s), both 1500 kg cars, head-on bearing (th = 0):
-    # E = 1/2 * 1500*1500/3000 * 10^2 = 37500 J; the field divides by r and the
-    # Doppler-like weight (v0 + 30)/(v0 - 20) with the default v0: only its parts checked
+    # a (30 m/s) 20 m behind b (20 m/s), both 1500 kg cars, b dead ahead (bearing 0):
+    # E = 1/2 * 1500*1500/3000 * 10^2 = 37500 J; alpha_lon = (v0 + 30)/(v0 - 20) with
+    # the default v0 = 100 m/s: 1.625; alpha_lat = exp(0) = 1; F = 1.625 * 37500 / 20
     ab = pairs[("a", "b")]
     assert ab["energy"] == pytest.approx(37500.0, rel=1e-6)
-    assert ab["distance"] > 0
-    assert ab["field"] == pytest.approx(
-        ab["alpha_lon"] * ab["alpha_lat"] * ab["energy"] / ab["distance"], rel=1e-5
-    )
+    assert ab["distance"] == pytest.approx(20.0, rel=1e-6)
+    assert ab["alpha_lon"] == pytest.approx(1.625, rel=1e-6)
+    assert ab["alpha_lat"] == pytest.approx(1.0, rel=1e-6)
+    assert ab["field"] == pytest.approx(3046.875, rel=1e-6)
+    # b -> a: a is behind (bearing pi): alpha_lon = (100 - 20)/(100 + 30) = 8/13
+    ba = pairs[("b", "a")]
+    assert ba["alpha_lon"] == pytest.approx(8 / 13, rel=1e-6)
+    assert ba["field"] == pytest.approx(8 / 13 * 37500.0 / 20.0, rel=1e-6)
 
 
 @pytest.mark.parametrize(
