@@ -83,7 +83,8 @@ def test_pairs_that_are_not_followers_get_nan_lane_measures(frame_factory):
     m = pair_scores(frame)
     assert np.all(np.isnan(m["ttc"])) and np.all(np.isnan(m["thw"]))
     assert np.all(np.isnan(m["drac"]))
-    assert np.all(np.isfinite(m["ttc_2d"]) | np.isinf(m["ttc_2d"]))
+    # side by side, 3.5 m apart and parallel: the boxes (1.8 m wide) never touch
+    assert np.all(np.isposinf(m["ttc_2d"]))
 
 
 def test_overlapping_boxes_have_zero_ttc_2d(frame_factory):

@@ -92,6 +92,7 @@ def test_one_frame_is_its_own_scores():
     _assert_same(batch, [score_frame(frame)])
 
 
+@pytest.mark.sumo
 def test_frames_of_a_real_junction(tmp_path):
     """A SUMO intersection with pedestrians and cyclists, 20 s, in batches of 1 to 32."""
     import sumo_scenarios

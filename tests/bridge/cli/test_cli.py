@@ -46,6 +46,7 @@ def _files(root):
     return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.sumo
 def test_a_run_id_already_stored_is_refused_and_the_run_kept(tmp_path):
     out = tmp_path / "out"
     risknet("run", "intersection", "--duration", "1", "--run-id", "r1", "--no-zenoh",

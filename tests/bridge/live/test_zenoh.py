@@ -265,8 +265,13 @@ def test_sink_publishes_answers_queries_and_holds_a_token():
 
 def test_latency_benchmark_runs():
     result = latency(pairs=2000, messages=10, rate_hz=50.0, warmup=2)
-    assert 5 <= result["received"] <= 10
-    assert result["handoff_to_decoded_ms"]["p50"] > 0
+    assert 5 <= result["received"] <= 10  # DROP under congestion: a busy machine may lose some
+    handoff, put = result["handoff_to_decoded_ms"], result["put_to_decoded_ms"]
+    # per message, the hand-off comes before the put (encoding lies between), which
+    # comes before the decode: so every percentile keeps that order
+    assert 0 < put["p50"] <= handoff["p50"] and put["p99"] <= handoff["p99"]
+    assert handoff["p50"] <= handoff["p99"] < 10_000
+    assert result["payload_kib"] > 2000 * 16 * 4 / 1024 / 4  # 2,000 rows of 16+ measures
 
 
 # -- real runs ------------------------------------------------------------------------
@@ -437,6 +442,14 @@ def test_no_zenoh_publishes_nothing(tmp_path):
         )  # fmt: skip
         assert not [ln for ln in proc.stdout.splitlines() if ln.startswith("zenoh:")]
         assert sub.recv(timeout=0.5) is None
+        # the control: this subscriber does hear whatever listens on that port
+        with LiveBus.open(listen=[f"tcp/127.0.0.1:{env_port}"]) as bus:
+            heard = None
+            deadline = time.monotonic() + 30
+            while heard is None and time.monotonic() < deadline:
+                bus.session.put("risknet/probe/status", b'{"status": "probe"}')
+                heard = sub.recv(timeout=0.5)
+        assert heard is not None and heard.topic == "status"
 
 
 @pytest.mark.sumo

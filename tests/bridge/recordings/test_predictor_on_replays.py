@@ -40,6 +40,11 @@ def test_train_and_evaluate_on_replayed_highd_recordings(tmp_path):
     assert {"ade", "fde", "apde", "anll", "fnll"} <= set(overall)
     # 4 vehicles at constant speed, seen for 12 s at 5 Hz: every target is a highway one
     assert report["per_family"]["highway"]["model"]["n"] == overall["n"]
+    # constant speed: constant velocity is exact up to the stored precision, and the
+    # baselines are scored on the same targets as the model
+    cv = report["overall"]["constant_velocity"]
+    assert cv["n"] == overall["n"] and cv["ade"] < 0.05 and cv["fde"] < 0.1, cv
+    assert report["overall"]["constant_acceleration"]["ade"] < 0.05
 
 
 def test_train_refuses_a_negative_calibration_stage(tmp_path, capsys):

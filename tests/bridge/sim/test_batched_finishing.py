@@ -139,6 +139,7 @@ def test_a_failed_batch_stops_every_later_step(clock):
     assert calls == []
 
 
+@pytest.mark.sumo
 def test_a_run_writes_the_same_whether_its_steps_are_finished_together_or_alone(
     tmp_path, monkeypatch
 ):

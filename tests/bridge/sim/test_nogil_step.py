@@ -214,13 +214,13 @@ def _step(k: int, agents: int = 100) -> SimpleNamespace:
 def test_the_finisher_keeps_order_and_bounds_the_queue():
     # 100 agents a step and at most 250 queued: while step k is being finished
     # (it stays queued until done), only step k + 1 can be queued beside it.
+    # Step k's finishing waits until the stepping thread has tried to submit k + 2, so
+    # the bound is met each time; what was done when each submit returned shows it held.
     attempted = [threading.Event() for _ in range(12)]
-    returned, done, too_far = [], [], []
+    done, done_when_returned = [], {}
 
     def finish(state, scores):
-        attempted[state.k + 2].wait(10)  # the stepping thread has tried to run ahead
-        if len(returned) > state.k + 2:  # submit(k + 2) returned: it was not held back
-            too_far.append(state.k)
+        assert attempted[state.k + 2].wait(10), "the stepping thread never ran ahead"
         done.append(state.k)
 
     finisher = StepFinisher(finish, background=True, max_agents=250)
@@ -229,7 +229,7 @@ def test_the_finisher_keeps_order_and_bounds_the_queue():
         for k in range(10):
             attempted[k].set()
             finisher.submit(_step(k), None, 2e-3)
-            returned.append(k)
+            done_when_returned[k] = list(done)
         attempted[10].set()
         attempted[11].set()
         finisher.close()
@@ -239,7 +239,9 @@ def test_the_finisher_keeps_order_and_bounds_the_queue():
     thread.join(timeout=30)
     assert not thread.is_alive()
     assert done == list(range(10))
-    assert too_far == []
+    # submit(k) returned only once k - 2 was done: k - 1 and k (200 agents) fill the bound
+    assert all(k - 2 in done_when_returned[k] for k in range(2, 10)), done_when_returned
+    assert done_when_returned[1] == []  # k = 0 and 1 fit beside each other
     # a step wider than the bound still goes (alone); inline finishing needs no thread
     inline = StepFinisher(lambda s, _: done.append(s.k), background=False)
     inline.submit(_step(99, 10**6), None, 2e-3)

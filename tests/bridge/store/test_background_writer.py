@@ -24,19 +24,22 @@ def test_a_lane_waits_only_for_its_own_previous_task():
         # another lane's task queues behind it without blocking the submitter
         writer.submit(ran.append, "b1", lane="pairs")
         # the first lane's next task waits until its previous one has run
+        # (what had run when its submit returned: a1 at least, whenever the thread got there)
         returned = threading.Event()
+        seen_on_return: list[str] = []
 
         def second_of_a():
             writer.submit(ran.append, "a2", lane="agents")
+            seen_on_return.extend(ran)
             returned.set()
 
+        assert ran == []  # b1's submit returned while a1 was still held
         submitter = threading.Thread(target=second_of_a)
         submitter.start()
-        assert not returned.wait(0.2)
-        assert ran == []
         release_a.set()
         assert returned.wait(30)
         submitter.join(30)
+        assert seen_on_return[:1] == ["a1"]
         writer.drain()
         assert ran == ["a1", "b1", "a2"]  # submission order, one thread
     finally:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pandas as pd
@@ -434,9 +435,13 @@ def test_api_predicts_every_agent_of_a_step_in_the_world_frame():
 def test_latency_benchmark_reports_the_200_agent_figure():
     from bridge.benchmarks.predict import predict_latency
 
-    res = predict_latency(repeats=2)
-    assert res["predict_ms_200_agents"] > 0
-    assert res["agents"] == 200
+    t0 = time.perf_counter()
+    res = predict_latency(repeats=3)
+    wall_ms = 1000 * (time.perf_counter() - t0)
+    assert res["agents"] == 200 and res["repeats"] == 3 and res["horizon_steps"] == 25
+    assert 0 < res["predict_ms_min"] <= res["predict_ms_200_agents"] <= res["predict_ms_p90"]
+    # the three timed predictions lie inside the call (with two warm-ups and the load)
+    assert 3 * res["predict_ms_200_agents"] < wall_ms
 
 
 def test_evaluate_json_shape(tiny_root, capsys):
