@@ -12,6 +12,7 @@ from .core import (
     build,
     build_network,
     check_duration,
+    coerce_param,
     default_cache_dir,
     resolve_params,
 )
@@ -29,5 +30,6 @@ __all__ = [
     "build_network",
     "check_duration",
     "default_cache_dir",
+    "coerce_param",
     "resolve_params",
 ]

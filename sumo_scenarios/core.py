@@ -48,6 +48,16 @@ def get_family(family: str) -> ScenarioFamily:
         ) from None
 
 
+def coerce_param(family: str, key: str, value: object) -> object:
+    """One parameter's value parsed and range-checked on its own, without the family's
+    checks across parameters (which need the other values: a sweep checks those per
+    combination). ScenarioError as :func:`resolve_params` raises it."""
+    specs = {p.name: p for p in get_family(family).params}
+    if key not in specs:
+        raise ScenarioError(f"{family}: unknown parameter {key!r}; allowed: {', '.join(specs)}")
+    return specs[key].coerce(family, value)
+
+
 def resolve_params(family: str, overrides: Mapping[str, object] | None) -> dict[str, object]:
     """Defaults merged with overrides; strings like "3", "true", "0.2" are parsed to the
     declared kind. Raises ScenarioError for unknown family, unknown parameter, bad type,

@@ -3,6 +3,7 @@ the runs it plans, each with a deterministic id."""
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import itertools
 import json
@@ -280,7 +281,7 @@ def _seeds(value: object, path: tuple) -> list[int]:
         )
     if any(s < 0 for s in seeds):
         raise _Bad(path, "seeds must be >= 0")
-    dupes = sorted({s for s in seeds if seeds.count(s) > 1})
+    dupes = sorted(s for s, n in collections.Counter(seeds).items() if n > 1)
     if dupes:
         raise _Bad(path, f"seed {dupes[0]} listed twice")
     return seeds
@@ -445,8 +446,8 @@ def _sweep_axes(entry: dict, scenario: str, where: tuple) -> list[tuple[str, lis
             at = (*where, "params", key, *((k,) if isinstance(value, list) else ()))
             if isinstance(v, (list, dict)):
                 raise _Bad(at, f"expected a value (or a list of values), got {_type_name(v)}")
-            try:
-                sumo_scenarios.resolve_params(scenario, {key: v})
+            try:  # the value alone; across parameters, per combination below
+                sumo_scenarios.coerce_param(scenario, key, v)
             except sumo_scenarios.ScenarioError as exc:
                 raise _Bad(at, str(exc)) from None
         axes.append((key, values))

@@ -33,7 +33,7 @@ class RunTask:
 def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> dict:
     """Run one campaign run in this process; never raises (the error is in the result)."""
     from bridge.sim.allocator import retain_freed_heap
-    from bridge.store.runs import this_worker
+    from bridge.store.runs import remove_run, this_worker
 
     for key, value in task.env:
         os.environ[key] = value
@@ -43,6 +43,9 @@ def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> di
     result: dict[str, Any] = {"run_id": spec.run_id, "worker": this_worker()}
     bus = None
     try:
+        # the row first: a redo (--force) that dies before writing its own must not
+        # leave the old 'completed' row over data cleared here
+        remove_run(spec.out, spec.run_id)
         clear_run(spec.out, spec.scenario, spec.run_id)
         sinks: tuple = ()
         if task.zenoh is not None:

@@ -123,6 +123,21 @@ def read_runs(root: str | Path) -> pa.Table:
     return pq.ParquetFile(path).read()
 
 
+def remove_run(root: str | Path, run_id: str) -> bool:
+    """Drop the run's row (True if there was one), before its data is cleared for a
+    redo: a row left ``completed`` over cleared data would be skipped for good."""
+    root = Path(root)
+    if not (root / RUNS_FILE).exists():
+        return False
+    with _locked(root):
+        rows = read_runs(root).to_pylist()
+        kept = [r for r in rows if r["run_id"] != run_id]
+        if len(kept) == len(rows):
+            return False
+        write_parquet_atomic(pa.Table.from_pylist(kept, schema=RUNS_SCHEMA), root / RUNS_FILE)
+    return True
+
+
 def upsert_run(root: str | Path, record: RunRecord) -> None:
     """Insert the run's row, or replace the row with the same run_id."""
     if record.status not in STATUSES:

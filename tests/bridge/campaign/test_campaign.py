@@ -79,6 +79,21 @@ def test_param_lists_sweep_and_ids_follow_the_inputs(tmp_path):
     assert not {r.run_id for r in runs} & {r.run_id for r in other.runs}
 
 
+def test_a_sweep_checks_parameters_together_per_combination(tmp_path):
+    """signal_share = 0.9 is refused beside the default roundabout_share 0.2 (their sum
+    must stay <= 1), but not beside 0.1: values are checked alone, then per combination."""
+    text = (
+        'name = "mix"\nduration = 30\nseeds = [1]\n\n[[matrix]]\nscenario = "city"\n'
+        "params = { signal_share = [0.5, 0.9], roundabout_share = 0.1 }\n"
+    )
+    runs = load_campaign(_write(tmp_path, text)).runs
+    assert sorted(r.params["signal_share"] for r in runs) == [0.5, 0.9]
+    bad = text.replace("roundabout_share = 0.1", "roundabout_share = 0.2")
+    refused = r"matrix\[0\]\.params: city: signal_share \+ roundabout"
+    with pytest.raises(CampaignError, match=refused):
+        load_campaign(_write(tmp_path, bad, "bad.toml"))
+
+
 BAD = [
     # (file text, line, text expected in the message)
     ('name = "x"\nseeds = 1 2\n[[matrix]]\n', 2, "not valid TOML"),
@@ -318,3 +333,39 @@ def test_ray_engine_on_a_local_instance(tmp_path, capsys):
     # resume needs no Ray instance when nothing is left to run
     assert main(["campaign", str(path), "--engine", "ray", "--out", str(root)]) == 0
     assert "nothing to run" in capsys.readouterr().out
+
+
+def test_a_forced_redo_that_fails_before_its_first_row_leaves_no_completed_row(tmp_path):
+    """--force clears a completed run and redoes it; a redo that fails before writing its
+    own row (here a checkpoint that does not load) must not leave the old 'completed'
+    row over the cleared data, or every later resume would skip the run."""
+    root = tmp_path / "data"
+    code = f"""
+from pathlib import Path
+from bridge.campaign.runner import _settle
+from bridge.campaign.workers import RunTask, run_task
+from bridge.sim.run import first_record
+from bridge.sim.spec import RunSpec
+from bridge.store.layout import partition_dir
+from bridge.store.runs import read_runs, upsert_run
+
+root = Path({str(root)!r})
+spec = RunSpec("highway", duration=5.0, out=root, run_id="redo", forecast="learned",
+               forecast_checkpoint=str(root / "missing.pt"))
+upsert_run(root, first_record(spec, "redo", spec.params, spec.events, status="completed"))
+partition_dir(root, "agents", "highway", "redo").mkdir(parents=True)  # its earlier data
+(root / "_inputs" / "redo").mkdir(parents=True)
+task = RunTask(spec)
+result = run_task(task)
+_settle(root, task, result)
+(row,) = read_runs(root).to_pylist()
+left = (root / "agents").exists() and any((root / "agents").rglob("run=redo"))
+print(result["status"], row["status"], left)
+print(row["error"])
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    status, error = done.stdout.strip().splitlines()[-2:]
+    assert status == "failed failed False"
+    assert "missing.pt" in error
