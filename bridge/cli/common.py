@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -47,17 +46,11 @@ def parse_params(items: Sequence[str]) -> dict[str, str]:
 
 def check_writable_dir(path: Path) -> None:
     """Refuse an output folder that cannot be created or written; leaves nothing behind."""
-    existing = path
-    while not existing.exists() and existing.parent != existing:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UserError(f"--out {path}: {existing} exists and is not a folder")
-    try:
-        # A real write, not os.access: root passes access checks on read-only
-        # mounts and pseudo file systems.
-        tempfile.TemporaryDirectory(dir=existing, prefix=".risknet-probe-").cleanup()
-    except OSError as exc:
-        raise UserError(f"--out {path}: cannot write in {existing} ({exc.strerror})") from None
+    from bridge.store.layout import unwritable_dir
+
+    problem = unwritable_dir(path)
+    if problem is not None:
+        raise UserError(f"--out {path}: {problem}")
 
 
 def check_writable_file(path: Path, option: str = "--out") -> None:

@@ -16,6 +16,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from bridge.report.errors import ReportError
+from bridge.store.layout import unwritable_dir
 
 __all__ = ["ReportError", "ReportResult", "build_report"]
 
@@ -101,15 +102,18 @@ def build_report(
     fixed = {(m, v) for m, v in conventional_thresholds(names, overrides).items() if v is not None}
     fixed.add((REFERENCE_MEASURE, REFERENCE_THRESHOLD_S))
     out_dir = Path(out_dir) if out_dir is not None else Path(root) / "report"
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ReportError(f"--out {out_dir}: cannot create it ({exc.strerror})") from None
+    problem = unwritable_dir(out_dir)  # checked now, made once there is something to write
+    if problem is not None:
+        raise ReportError(f"--out {out_dir}: {problem}")
     c = collect(d, chosen, sorted(fixed), progress)
     if not c.traces:
         skipped = sum(c.skipped.values())
         raise ReportError(f"{root}: no event fired in its {len(d.event_runs)} event runs "
                           f"({skipped} skipped)")  # fmt: skip
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReportError(f"--out {out_dir}: cannot create it ({exc.strerror})") from None
     s = summarise(c, overrides)
     figures = _figures(out_dir, s, c)
     from importlib.metadata import PackageNotFoundError, version

@@ -139,9 +139,12 @@ def _event_traces(d: Dataset, run: RunInfo, measures: list[ReportMeasure], out: 
     if events is None or events.num_rows == 0:
         return
     events = events.to_pandas().sort_values("event_index")
-    for kind in events.loc[events.status != "fired", "kind"]:
+    # A fired event whose pair was never seen together once it started (its actor
+    # left at once) has no conflict time, so no window to score: counted as skipped.
+    unscored = (events.status != "fired") | events.conflict_time.isna()
+    for kind in events.loc[unscored, "kind"]:
         out.skipped[kind] = out.skipped.get(kind, 0) + 1
-    fired = events[events.status == "fired"]
+    fired = events[~unscored]
     if fired.empty:
         return
     ids = pa.array(sorted(set(fired.actor) | set(fired.target)), pa.string())

@@ -62,6 +62,25 @@ def stored_run(root: str | Path, run_id: str) -> Path | None:
     return None
 
 
+def unwritable_dir(path: Path) -> str | None:
+    """Why an output folder could not be created or written (None: it can); creates
+    nothing and leaves nothing behind."""
+    import tempfile
+
+    existing = path
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} exists and is not a folder"
+    try:
+        # A real write, not os.access: root passes access checks on read-only
+        # mounts and pseudo file systems.
+        tempfile.TemporaryDirectory(dir=existing, prefix=".risknet-probe-").cleanup()
+    except OSError as exc:
+        return f"cannot write in {existing} ({exc.strerror})"
+    return None
+
+
 def partition_dir(root: str | Path, table: str, scenario: str, run_id: str) -> Path:
     """The hive partition of one run in one table: ROOT/TABLE/scenario=S/run=R."""
     return Path(root) / table / f"scenario={scenario}" / f"run={run_id}"

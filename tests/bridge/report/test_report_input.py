@@ -75,3 +75,26 @@ def test_a_malformed_thresholds_file(dataset, tmp_path, text, message):
 
 def test_a_missing_thresholds_file(dataset, tmp_path):
     assert "No such file" in refused(dataset, "--thresholds", tmp_path / "missing.toml")
+
+
+def test_a_fired_event_never_measured_is_skipped_and_nothing_is_written(dataset):
+    """Its actor left at once: no conflict time, so no window to score (it was a
+    traceback from round(nan)); with no other event the report is refused, and the
+    report folder is not made."""
+    part = dataset / "events" / "scenario=highway" / "run=with-event"
+    part.mkdir(parents=True)
+    row = {"event_id": "e0", "event_index": 0, "kind": "cut_in", "status": "fired",
+           "start_time": 3.0, "conflict_time": None, "end_time": 3.1, "actor": "a",
+           "target": "b", "min_ttc": None}  # fmt: skip
+    types = {"event_index": pa.int32(), "start_time": pa.float64(), "conflict_time": pa.float64(),
+             "end_time": pa.float64(), "min_ttc": pa.float64()}  # fmt: skip
+    schema = pa.schema([(k, types.get(k, pa.string())) for k in row])
+    pq.write_table(pa.Table.from_pylist([row], schema=schema), part / "part-00000.parquet")
+    pairs = pa.schema([("step", pa.int32()), ("time", pa.float64()), ("ego_id", pa.string()),
+                       ("other_id", pa.string()), ("field", pa.float32()),
+                       ("ttc_2d", pa.float32())])  # fmt: skip
+    stored = dataset / "pairs" / "scenario=highway" / "run=with-event" / "part-00000.parquet"
+    pq.write_table(pairs.empty_table(), stored)
+    message = refused(dataset, "--measures", "field", "--no-progress")
+    assert "no event fired in its 1 event runs (1 skipped)" in message
+    assert not (dataset / "report").exists()
