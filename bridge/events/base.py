@@ -6,8 +6,9 @@ Life of an event (``phase``):
              suitable actor/target pair in live traffic (:meth:`Event.select`).
 ``setup``    a pair is chosen (``selected_time``); the event brings it into
              position (e.g. drives the actor alongside the ego). A setup that
-             cannot finish (timeout, a vehicle left) releases the pair and the
-             event goes back to ``pending`` (counted in ``attempts``).
+             cannot finish (timeout, a vehicle left, an error from SUMO) releases
+             the pair and the event goes back to ``pending`` (counted in
+             ``attempts``; after ``max_attempts`` pairs it gives up, skipped).
 ``active``   the manoeuvre runs (``start_time``): the SUMO commands that make
              the conflict happen. Ends when the manoeuvre is complete plus a
              hold time, at a time limit, or when actor or target leaves the
@@ -27,6 +28,7 @@ whether SUMO reported a collision between the two.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -103,6 +105,9 @@ class Event:
     setup_timeout = 15.0  # [s] to bring a chosen pair into position
     max_active = 25.0  # [s] longest manoeuvre
     hold = 3.0  # [s] after the manoeuvre completes, still measured
+    # pairs tried before giving up: a setup that fails at once (an error, not a
+    # timeout) would otherwise try a pair every step, a note each, for the whole run
+    max_attempts = 25
 
     def __init__(self, event_id: str, index: int, spec: EventSpec, ctx: EventContext) -> None:
         self.event_id = event_id
@@ -217,13 +222,7 @@ class Event:
             if verdict is None and t - self.selected_time > self.setup_timeout:
                 verdict = "abort"
             if verdict == "abort":
-                why = f"{missing} left the network" if missing else "setup timed out"
-                self.notes.append(f"attempt {self.attempts} at t={self.selected_time:.1f} s: {why}")
-                self.restore(lib)
-                self.cleanup(lib)
-                self.actor, self.target, self.others = None, None, []
-                self.selected_time = None
-                self.phase = "pending"
+                self.release(lib, f"{missing} left the network" if missing else "setup timed out")
                 return
             if verdict == "start":
                 self.phase = "active"
@@ -242,6 +241,25 @@ class Event:
                 self.finish(lib, t, "collision" if self.collision else "completed")
             elif t - self.start_time >= self.max_active:
                 self.finish(lib, t, "time limit")
+
+    def release(self, lib, why: str, quiet: bool = False) -> None:
+        """Give the chosen pair back (its setup cannot finish) and look for another:
+        the pair's commands withdrawn, ``why`` noted. ``quiet``: withdrawing may fail
+        too (a vehicle gone), as after an error in the setup itself."""
+        self.notes.append(f"attempt {self.attempts} at t={self.selected_time:.1f} s: {why}")
+        for undo in (self.restore, self.cleanup):
+            if quiet:
+                with contextlib.suppress(Exception):
+                    undo(lib)
+            else:
+                undo(lib)
+        self.actor, self.target, self.others = None, None, []
+        self.selected_time = None
+        self.phase = "pending"
+        if self.attempts >= self.max_attempts:
+            self.phase = "done"
+            # (end_of_run adds the notes, one per attempt)
+            self.skip_reason = f"gave up after {self.attempts} pairs could not be set up"
 
     def _missing(self, view: View) -> str | None:
         if self.actor is not None and self.actor not in view:

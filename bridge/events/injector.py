@@ -125,9 +125,12 @@ class EventInjector:
             try:
                 ev.before_step(lib, self.view, t)
             except Exception as exc:  # a vehicle vanished between our checks and the call
-                if ev.phase in ("setup", "active"):
+                first_line = (str(exc).splitlines() or [""])[0][:120]
+                if ev.phase == "setup":  # as a setup that cannot finish: try another pair
+                    ev.release(lib, f"{type(exc).__name__}: {first_line}", quiet=True)
+                elif ev.phase == "active":
                     ev.notes.append(f"t={t:.1f} s: {type(exc).__name__}: {exc}")
-                    ev.finish(lib, t, "aborted: " + str(exc).splitlines()[0][:120])
+                    ev.finish(lib, t, "aborted: " + first_line)
                 else:
                     raise
 

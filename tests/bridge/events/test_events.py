@@ -300,3 +300,53 @@ def test_vehicle_leaving_mid_event_is_handled(tmp_path):
     seen = agents.loc[agents["agent_id"] == row["target"], "time"]
     assert 0 < seen.max() <= row["end_time"] + 1e-9  # gone from the frames after it
     assert agents["time"].max() >= 29.0  # and the run went on to its end
+
+
+FLAKY_SETUP = """
+import json, sys
+from pathlib import Path
+from bridge.events import event_hook, resolve_events
+from bridge.sim.run import execute_run
+from bridge.sim.spec import RunSpec
+
+events = event_hook(resolve_events("highway", {"lanes": 3}, ["cut_in"]))
+
+class Breaker:  # the event's first setup call raises, as SUMO does for a vanished vehicle
+    lockstep, needs_scores, calls = True, False, 0
+    def before_step(self, session, step):
+        (ev,) = events.injector.events
+        if step == 0:
+            real = ev.setup
+            def flaky(lib, view, t):
+                Breaker.calls += 1
+                if Breaker.calls == 1:
+                    raise RuntimeError("vehicle vanished (test)")
+                return real(lib, view, t)
+            ev.setup = flaky
+    def after_step(self, state, scores):
+        return None
+    def close(self, status):
+        pass
+
+spec = RunSpec("highway", seed=1, duration=40, out=Path(sys.argv[1]))
+summary = execute_run(spec, hooks=[events, lambda context: Breaker()])
+print(json.dumps({"status": summary.status, "setup_calls": Breaker.calls}))
+"""
+
+
+@pytest.mark.sumo
+def test_an_error_in_a_setup_releases_the_pair_and_the_event_tries_another(tmp_path):
+    """An error while a chosen pair is set up releases it, as a timed-out setup does: the
+    event fires with a later pair and its ground truth stays its own (it once went to
+    done with no end time, unretried, and owned its pair's collisions to the run's end)."""
+    script = tmp_path / "flaky.py"
+    script.write_text(FLAKY_SETUP)
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "data")],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["status"] == "completed" and out["setup_calls"] > 1
+    (row,) = _events(tmp_path / "data").to_dict("records")
+    assert row["status"] == "fired" and row["attempts"] >= 2
+    assert "RuntimeError: vehicle vanished (test)" in row["notes"]
+    assert row["start_time"] >= row["selected_time"] and row["end_time"] >= row["start_time"]
