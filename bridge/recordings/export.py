@@ -20,8 +20,20 @@ def export_run(root, run_id: str, fmt: str, out, recording: int = 1) -> list[Pat
     Everything is checked before the first file is written."""
     if fmt not in EXPORT_FORMATS:
         raise RecordingError(f"unknown format {fmt!r}; expected one of {', '.join(EXPORT_FORMATS)}")
+    if fmt != "ssam" and not (isinstance(recording, int) and 1 <= recording <= 99):
+        raise RecordingError(f"--recording {recording}: expected a number from 1 to 99 (NN)")
     run = read_stored_run(root, run_id)
     out = Path(out)
+    # an earlier export is not replaced: pick another number or folder
+    if fmt == "ssam":
+        taken = [out / f"{run_id}.trj"] if (out / f"{run_id}.trj").exists() else []
+    else:
+        taken = sorted((out / "data").glob(f"{recording:02d}_*")) if (out / "data").is_dir() else []
+    if taken:
+        raise RecordingError(
+            f"{taken[0]} exists already: export into another --out"
+            + ("" if fmt == "ssam" else " or with another --recording")
+        )
     if fmt == "highd":
         if run.scenario not in HIGHD_SCENARIOS:
             raise RecordingError(

@@ -281,3 +281,17 @@ def test_a_replayed_highd_run_exports_back_to_highd(tmp_path):
     assert again["xVelocity"].to_numpy() == pytest.approx(original["xVelocity"].to_numpy())
     # and highD's ttc, dhw over the closing speed, where the pair closes in
     assert again["ttc"].to_numpy() == pytest.approx(original["ttc"].to_numpy())
+    # a second export of recording 01 into that folder would replace it: refused
+    first = {p.name: p.read_bytes() for p in (tmp_path / "x" / "data").iterdir()}
+    for args, message in (
+        (["--format", "highd"], "01_highway.png exists already"),
+        (["--format", "ind", "--recording", "100"], "from 1 to 99"),
+    ):
+        result = risknet("export", str(data), "--run", "r1", *args, "--out", str(tmp_path / "x"),
+                         check=False)  # fmt: skip
+        assert result.returncode == 2 and message in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in (tmp_path / "x" / "data").iterdir()} == first
+    risknet("export", str(data), "--run", "r1", "--format", "highd", "--recording", 2,
+            "--out", str(tmp_path / "x"))  # fmt: skip
+    assert (tmp_path / "x" / "data" / "02_tracks.csv").exists()
