@@ -128,7 +128,12 @@ def default_workers() -> int:
 
 def plan(campaign: Campaign, root: Path, force: bool = False) -> tuple[list, list]:
     """(runs to do, run ids skipped because they completed before)."""
-    rows = _row_status(root) if (root / "runs.parquet").exists() else {}
+    import pyarrow as pa
+
+    try:
+        rows = _row_status(root) if (root / "runs.parquet").exists() else {}
+    except (OSError, pa.ArrowException) as exc:  # nothing is run over a dataset we cannot read
+        raise CampaignError(f"{root / 'runs.parquet'}: cannot read it ({exc})") from None
     todo, skipped = [], []
     for run in campaign.runs:
         row = rows.get(run.run_id)

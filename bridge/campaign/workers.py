@@ -109,6 +109,22 @@ def _worker_main(conn) -> None:  # the loop of a spawned local worker process
             sys.exit(1)
 
 
+def check_ray_address(address: str) -> None:
+    """Refuse a Ray address (``HOST:PORT`` or ``ray://HOST:PORT``) where nothing listens:
+    ray.init retries such an address for minutes before it gives up."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or address == "auto":
+        return  # "auto" and other forms: Ray's own lookup
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as exc:
+        raise CampaignError(
+            f"--address {address}: no Ray cluster reachable there ({exc.strerror or exc})"
+        ) from None
+
+
 def _death_reason(pid: int | None, exitcode: int | None) -> str:
     if exitcode is not None and exitcode < 0:
         try:
@@ -277,6 +293,7 @@ def run_ray(
     if started_here:
         options: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
         if address:
+            check_ray_address(address)
             ray.init(address=address, **options)
         else:
             os.environ.setdefault("RAY_AUTH_MODE", "disabled")

@@ -131,9 +131,9 @@ def _params_label(run, defaults: Mapping) -> str:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     import sumo_scenarios
-    from bridge.campaign.runner import default_workers, plan, run_campaign
+    from bridge.campaign.runner import default_workers, run_campaign
     from bridge.campaign.spec import CampaignError, load_campaign
-    from bridge.campaign.workers import ray_available
+    from bridge.campaign.workers import check_ray_address, ray_available
 
     if args.address and args.engine != "ray":
         raise UserError("--address is for --engine ray")
@@ -146,7 +146,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     root = Path(args.out or campaign.out or DEFAULT_OUT)
     out = make_console(sys.stdout)
     if args.dry_run:
-        todo, skipped = plan(campaign, root, args.force) if root.is_dir() else (campaign.runs, [])
+        todo, skipped = _plan(campaign, root, args.force)
         todo_ids = {r.run_id for r in todo}
         from rich.table import Table
 
@@ -171,7 +171,12 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     check_writable_dir(root)
     if args.engine == "ray" and not ray_available():
         raise UserError("--engine ray needs Ray: pip install 'risknet[ray]' (or pip install ray)")
-    todo, skipped = plan(campaign, root, args.force) if root.is_dir() else (campaign.runs, [])
+    if args.engine == "ray" and args.address:
+        try:  # before the plan is printed and the output folder touched
+            check_ray_address(args.address)
+        except CampaignError as exc:
+            raise UserError(str(exc)) from None
+    todo, skipped = _plan(campaign, root, args.force)
     where = "local" if args.engine == "local" else f"Ray at {args.address or 'a local instance'}"
     workers = args.workers or campaign.workers
     if workers is None and not args.address:
@@ -201,6 +206,18 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     print_summary(out, result)
     return 1 if result.failed else 0
+
+
+def _plan(campaign, root: Path, force: bool):
+    from bridge.campaign.runner import plan
+    from bridge.campaign.spec import CampaignError
+
+    if not root.is_dir():
+        return campaign.runs, []
+    try:
+        return plan(campaign, root, force)
+    except CampaignError as exc:
+        raise UserError(str(exc)) from None
 
 
 def _with_router(campaign, connect: list[str]):

@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -170,6 +171,16 @@ def test_missing_file_and_bad_options_exit_2(tmp_path, capsys):
     assert main(["campaign", str(EXAMPLE), "--workers", "0"]) == 2
     assert main(["campaign", str(EXAMPLE), "--address", "auto"]) == 2
     assert "--engine ray" in capsys.readouterr().err
+    # a Ray address where nothing listens: refused at once (ray.init retries for minutes)
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    out = tmp_path / "ray-out"
+    args = ["campaign", str(EXAMPLE), "--engine", "ray", "--address", f"127.0.0.1:{port}"]
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no Ray cluster reachable there" in err[0], err
+    assert not out.exists()
 
 
 # -- real runs ----------------------------------------------------------------------------
@@ -369,3 +380,16 @@ print(row["error"])
     status, error = done.stdout.strip().splitlines()[-2:]
     assert status == "failed failed False"
     assert "missing.pt" in error
+
+
+def test_an_unreadable_runs_file_is_one_line_and_nothing_runs(tmp_path, capsys):
+    path = _write(tmp_path, FOUR_RUNS)
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "runs.parquet").write_bytes(b"not parquet")
+    for extra in ([], ["--dry-run"]):
+        assert main(["campaign", str(path), "--out", str(root), "--no-progress", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "runs.parquet: cannot read it" in err[0], err
+    assert sorted(p.name for p in root.iterdir()) == ["runs.parquet"]
+    assert (root / "runs.parquet").read_bytes() == b"not parquet"
