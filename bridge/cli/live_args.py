@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
+from bridge.cli.common import positive_seconds
 from bridge.live.options import (
     DEFAULT_ALERTS,
     DEFAULT_BUDGET,
@@ -136,7 +137,7 @@ def add_subscribe_arguments(p) -> None:
     )
     p.add_argument(
         "--timeout",
-        type=float,
+        type=positive_seconds,
         default=None,
         metavar="S",
         help="exit after S seconds (exit code 1 if no run was reached by then)",

@@ -411,6 +411,8 @@ def test_bad_live_options_are_user_errors(tmp_path, capsys):
         ["run", "highway", "--zenoh-budget", "0"],
         ["run", "highway", "--zenoh-config", str(tmp_path / "missing.json5")],
         ["subscribe", "--top", "0"],
+        ["subscribe", "--timeout", "nan"],  # would never expire
+        ["subscribe", "--timeout", "-1"],
         ["subscribe", "risknet/a//b"],
         ["subscribe", "--connect", "tcp/999.1.1.1:1"],  # no such address
         ["subscribe", "--connect", "tcp/127.0.0.1:70000"],
