@@ -30,20 +30,19 @@ CITY_10K = {"size": 16, "block_length": 200.0, "demand": 10000, "pedestrians": F
 
 
 def ratio_by_family(duration: float, repeats: int, families=FAMILIES) -> dict:
-    """Full over bare vehicle-steps/s per family at its defaults (medians of
-    ``repeats`` alternating pairs), and each repeat's own ratio."""
+    """Full over bare vehicle-steps/s per family at its defaults (the median of
+    ``repeats`` alternating pairs' own ratios), and each repeat's ratio."""
     ratios, per_repeat, memory, vehicles = {}, {}, {}, {}
     for family in families:
         runs: dict[str, list[dict]] = {"bare": [], "full": []}
         for _ in range(repeats):
             for mode in ("bare", "full"):  # alternate, so drift hits both alike
                 runs[mode].append(measure(mode, family, {}, 1, duration))
-        rate = {m: statistics.median(r["vehicle_steps_per_s"] for r in runs[m]) for m in runs}
-        ratios[family] = round(rate["full"] / rate["bare"], 3)
-        per_repeat[family] = [
-            round(f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"], 3)
-            for b, f in zip(runs["bare"], runs["full"], strict=True)
-        ]
+        # paired, as bridge.benchmarks.sumo.compare: the median of each pair's own ratio
+        paired = [f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"]
+                  for b, f in zip(runs["bare"], runs["full"], strict=True)]  # fmt: skip
+        ratios[family] = round(statistics.median(paired), 3)
+        per_repeat[family] = [round(r, 3) for r in paired]
         memory[family] = {m: round(max(r["peak_rss_mb"] for r in runs[m]), 1) for m in runs}
         last = runs["bare"][-1]
         vehicles[family] = round(last["agent_steps"] / max(last["steps"], 1), 1)

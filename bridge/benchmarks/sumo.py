@@ -179,13 +179,14 @@ def compare(
         **{f"{m}_peak_rss_mb": round(memory[m], 1) for m in modes},
     }
     if "full" in modes and "bare" in modes:
-        out["e2e_ratio_vs_bare"] = round(rate["full"] / rate["bare"], 3)
-        # each repeat's own ratio (its bare and full ran back to back): the spread
-        # shows how much of a difference the shared machine's noise can make
-        out["e2e_ratio_per_repeat"] = [
-            round(f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"], 3)
-            for b, f in zip(runs["bare"], runs["full"], strict=True)
-        ]
+        # Paired: each repeat's modes ran back to back, so a repeat's own ratio sees one
+        # state of the shared machine; the median of those sets aside a repeat that a
+        # slow spell hit. A ratio of the modes' medians mixes runs minutes apart: with
+        # the 5,000-vehicle city's repeats at 0.571, 0.85 and 0.84 it read 0.729.
+        per_repeat = [f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"]
+                      for b, f in zip(runs["bare"], runs["full"], strict=True)]  # fmt: skip
+        out["e2e_ratio_vs_bare"] = round(statistics.median(per_repeat), 3)
+        out["e2e_ratio_per_repeat"] = [round(r, 3) for r in per_repeat]
         out["pairs_per_step"] = round(runs["full"][-1]["pairs"] / runs["full"][-1]["steps"], 1)
     if "full" in modes and "ssm" in modes:
         out["ssm_speedup"] = round(rate["full"] / rate["ssm"], 3)
@@ -195,9 +196,13 @@ def compare(
     # What each adds to bare stepping, per vehicle-step: ssm_speedup is bounded by
     # SSM's own slowdown (full / ssm <= bare / ssm), so it cannot show by itself
     # whether risknet costs less than SSM does; these two figures can.
+    # Paired as the ratio is: each repeat's own difference, then the median.
     for mode in ("ssm", "full"):
         if mode in modes and "bare" in modes:
-            extra = 1e6 * (1.0 / rate[mode] - 1.0 / rate["bare"])
+            extra = statistics.median(
+                1e6 * (1.0 / m["vehicle_steps_per_s"] - 1.0 / b["vehicle_steps_per_s"])
+                for b, m in zip(runs["bare"], runs[mode], strict=True)
+            )
             out[f"{mode}_added_us_per_vehicle_step"] = round(extra, 2)
     if "full" in modes and "ssm" in modes and "bare" in modes:
         ssm_us = out["ssm_added_us_per_vehicle_step"]
