@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from risknet.config import ConfigError, EngineConfig, config_from_dict, with_overrides
-from risknet.field import FieldParams, environment_factor, interaction_field
+from risknet.field import FieldParams, interaction_field
 from risknet.frame import AgentKind, Frame, PairIndex
 from risknet.probabilistic import (
     EGO_MOTIONS,
@@ -81,7 +81,16 @@ def reference_forecast_risk(frame, pairs, fc, p: FieldParams, fp: ForecastParams
         heading = math.atan2(vy, vx) if speed >= fp.min_speed_mps else frame.heading[a]
         return fc.prob[row[a], mode], (mx, my, vx, vy, speed, heading)
 
-    env = environment_factor(frame, pairs, p)
+    def c_j(i, j):  # eq. (2)'s C_j, written here: speeding of j, then the lane boundary
+        limit, c = frame.speed_limit[j], 1.0
+        if math.isfinite(limit) and limit > 0:
+            c += p.speeding_gain * max(0.0, frame.speed[j] / limit - 1.0)
+        lane_i, lane_j = frame.lane[i], frame.lane[j]
+        if lane_i and lane_j and lane_i != lane_j:
+            c *= p.lane_boundary_factor
+        return c
+
+    env = [c_j(int(a), int(b)) for a, b in zip(pairs.i, pairs.j, strict=True)]
     risk = np.full(pairs.size, np.nan)
     for k in range(pairs.size):
         i, j = int(pairs.i[k]), int(pairs.j[k])

@@ -453,9 +453,18 @@ def test_evaluate_json_shape(tiny_root, capsys):
     out = json.loads(capsys.readouterr().out)
     for key in ("overall", "per_family", "event_windows"):
         assert key in out
+    overall = out["overall"]
+    n = overall["model"]["n"]
+    assert n > 0 and "highway" in out["per_family"]
     for name in ("model", "constant_velocity", "constant_acceleration"):
-        row = out["overall"][name]
-        for k in ("ade", "fde", "apde", "anll", "fnll", "miss_rate", "min_ade", "min_fde",
-                  "in_1sigma", "in_2sigma"):  # fmt: skip
-            assert k in row
-    assert "highway" in out["per_family"]
+        row = overall[name]
+        assert row["n"] == n  # every method on the same targets
+        # best of the modes is no worse than the most probable mode
+        assert 0 <= row["min_ade"] <= row["ade"] and 0 <= row["min_fde"] <= row["fde"]
+        assert 0 <= row["miss_rate"] <= 1 and 0 <= row["in_1sigma"] <= row["in_2sigma"] <= 1
+        assert all(math.isfinite(row[k]) for k in ("apde", "anll", "fnll"))
+    for name in ("constant_velocity", "constant_acceleration"):  # one mode each
+        assert overall[name]["min_ade"] == overall[name]["ade"]
+    # the synthetic cars accelerate: constant acceleration beats constant velocity
+    ca, cv = overall["constant_acceleration"], overall["constant_velocity"]
+    assert ca["ade"] < cv["ade"] and ca["fde"] < cv["fde"]
