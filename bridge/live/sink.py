@@ -112,7 +112,11 @@ class ZenohSink:
             default_alert_rules() if alerts is None else alerts, run_id=run_id
         )
         self.status_period_s = status_period_s
-        self._declare_publishers()
+        # What is declared on the session, undeclared by close (or below, if a later
+        # declaration fails: the session outlives the sink, a campaign's runs share it).
+        self._publishers: dict = {}
+        self._listeners: list = []
+        self._queryable = self._token = self._thread = None
         # Hand-off to the publisher thread.
         self._cond = threading.Condition()
         self._steps: collections.deque[_Step] = collections.deque()
@@ -145,12 +149,18 @@ class ZenohSink:
         self._closed = False
         # fields merged into every status message (the real-time pacer's figures)
         self.status_extra: dict = {}
-        self._queryable = session.declare_queryable(
-            key(run_id, "state/**"), self._on_query, complete=True
-        )
-        self._thread = threading.Thread(target=self._work, name=f"zenoh-{run_id}", daemon=True)
-        self._thread.start()
-        self._token = session.liveliness().declare_token(key(run_id, "alive"))
+        try:
+            self._declare_publishers()
+            self._queryable = session.declare_queryable(
+                key(run_id, "state/**"), self._on_query, complete=True
+            )
+            self._thread = threading.Thread(target=self._work, name=f"zenoh-{run_id}", daemon=True)
+            self._thread.start()
+            self._token = session.liveliness().declare_token(key(run_id, "alive"))
+        except BaseException:
+            self._closed = True
+            self._release()
+            raise
 
     def _declare_publishers(self) -> None:
         """One publisher per topic (DROP under congestion), and a matching listener on
@@ -164,14 +174,11 @@ class ZenohSink:
             ("alerts", as_json),
             ("status", as_json),
         )
-        self._publishers = {
-            topic: self.session.declare_publisher(
+        for topic, enc in topics:  # one at a time: a failure leaves the made ones listed
+            self._publishers[topic] = self.session.declare_publisher(
                 key(self.run_id, topic), encoding=enc, congestion_control=drop
             )
-            for topic, enc in topics
-        }
         self._matching = {}
-        self._listeners = []
         for topic in TABLE_TOPICS:
             publisher = self._publishers[topic]
             self._matching[topic] = _matching(publisher)
@@ -447,16 +454,27 @@ class ZenohSink:
                 self._cond.notify()
             self._thread.join(timeout=10.0)
         finally:
-            for entity in (self._queryable, *self._listeners, *self._publishers.values()):
-                with contextlib.suppress(Exception):
-                    entity.undeclare()
-            # The token goes last: when it disappears, everything has been sent.
-            with contextlib.suppress(Exception):
-                self._token.undeclare()
+            self._release()
             if self.stats_dir is not None:  # the sink's own figures, one JSON file per run
                 with contextlib.suppress(OSError):
                     self.stats_dir.mkdir(parents=True, exist_ok=True)
                     (self.stats_dir / f"{self.run_id}.json").write_text(json.dumps(self.stats()))
+
+    def _release(self) -> None:
+        """Stop the publisher thread if it still runs, and undeclare what was declared."""
+        if self._thread is not None and self._thread.is_alive():
+            with self._cond:
+                self._stop = True
+                self._cond.notify()
+            self._thread.join(timeout=10.0)
+        for entity in (self._queryable, *self._listeners, *self._publishers.values()):
+            if entity is not None:
+                with contextlib.suppress(Exception):
+                    entity.undeclare()
+        # The token goes last: when it disappears, everything has been sent.
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
 
     def stats(self) -> dict:
         """What the sink did: counts, drops and its own cost (stepping thread and publisher)."""

@@ -263,6 +263,50 @@ def test_sink_publishes_answers_queries_and_holds_a_token():
     assert all(m.latency_s is not None and m.latency_s >= -0.01 for m in got if m.is_table)
 
 
+def test_a_sink_that_fails_to_start_undeclares_what_it_declared_and_stops_its_thread():
+    """The token's declaration fails (the last step): the publishers, listeners and
+    queryable made before it are undeclared and the publisher thread ends, since the
+    session outlives the sink (a campaign's runs share one)."""
+    import threading
+
+    undeclared = []
+
+    class Recorded:  # a real Zenoh entity that notes its undeclare
+        def __init__(self, name, entity):
+            self.name, self.entity = name, entity
+
+        def __getattr__(self, attr):
+            return getattr(self.entity, attr)
+
+        def declare_matching_listener(self, callback):
+            return Recorded("listener", self.entity.declare_matching_listener(callback))
+
+        def undeclare(self):
+            undeclared.append(self.name)
+            self.entity.undeclare()
+
+    class NoLiveliness:  # the real session, but the token cannot be declared
+        def __init__(self, session):
+            self.session = session
+
+        def declare_publisher(self, key, **kw):
+            return Recorded("publisher", self.session.declare_publisher(key, **kw))
+
+        def declare_queryable(self, key, handler, **kw):
+            return Recorded("queryable", self.session.declare_queryable(key, handler, **kw))
+
+        def liveliness(self):
+            raise RuntimeError("liveliness refused (test)")
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with LiveBus.open(listen=[endpoint]) as bus:
+        with pytest.raises(RuntimeError, match="liveliness refused"):
+            ZenohSink(NoLiveliness(bus.session), "fails", budget=None)
+        assert not [t for t in threading.enumerate() if t.name == "zenoh-fails"]
+        kinds = {name: undeclared.count(name) for name in set(undeclared)}
+        assert kinds["queryable"] == 1 and kinds["publisher"] >= 4 and kinds["listener"] >= 2
+
+
 def test_latency_benchmark_runs():
     result = latency(pairs=2000, messages=10, rate_hz=50.0, warmup=2)
     assert 5 <= result["received"] <= 10  # DROP under congestion: a busy machine may lose some
