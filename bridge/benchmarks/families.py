@@ -2,8 +2,8 @@
 
 - :func:`ratio_by_family`: each family at its defaults, ``risknet run`` (all
   measures, Parquet, Zenoh) against bare libsumo stepping of the same scenario,
-  seed and length, fresh processes, alternating, medians
-  (``e2e_ratio_by_family``);
+  seed and length, fresh processes, alternating, the median of each pair's own
+  ratio (``e2e_ratio_by_family``);
 - :func:`city_at_scale`: the city with thousands of road users at once: bare,
   SSM and full (``city_vehicles_per_step``, ``city_step_ms_full``,
   ``city_step_ms_bare``, what each adds per vehicle-step, memory);

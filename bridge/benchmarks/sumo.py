@@ -1,7 +1,9 @@
 """The whole service against SUMO itself: bare stepping, SUMO's SSM device, and risknet.
 
 Three modes of the same scenario, demand, seed and length, each in a fresh
-process (libsumo holds one simulation per process), alternating, medians:
+process (libsumo holds one simulation per process), alternating; a figure that
+compares two modes is the median of each repeat's own (the repeat's runs were
+back to back):
 
 - ``bare``: the libsumo session alone: the same subscriptions and Frame
   building as a risknet run, nothing else (the ceiling of any co-simulation);
@@ -161,7 +163,8 @@ def compare(
     repeats: int = 2,
     modes=("bare", "ssm", "full"),
 ) -> dict:
-    """Alternate the modes ``repeats`` times; medians of vehicle-steps/s and their ratios."""
+    """Alternate the modes ``repeats`` times: medians of vehicle-steps/s, and the ratios
+    and added costs paired (each repeat's own, then the median)."""
     params = HIGHWAY_400 if params is None and family == "highway" else (params or {})
     runs: dict[str, list[dict]] = {m: [] for m in modes}
     for _ in range(repeats):

@@ -57,9 +57,13 @@ def check_writable_dir(path: Path) -> None:
 def check_writable_file(path: Path, option: str = "--out") -> None:
     """Refuse an output file that could not be written (a folder of that name, or a
     folder above it that cannot be created or written), before the work that makes it."""
+    from bridge.store.layout import unwritable_dir
+
     if path.is_dir():
         raise UserError(f"{option} {path}: is a folder; give a file name")
-    check_writable_dir(path.parent)
+    problem = unwritable_dir(path.parent)
+    if problem is not None:
+        raise UserError(f"{option} {path}: {problem}")
 
 
 def positive_seconds(text: str) -> float:

@@ -249,7 +249,7 @@ def _print_profile(console, summaries) -> None:
 
 def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
-    from bridge.store.layout import stored_run
+    from bridge.store.runs import stored_run
 
     check_writable_dir(Path(args.out))
     for spec in specs:  # before any of them runs: a demo's third must not fail late

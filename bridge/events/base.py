@@ -253,6 +253,7 @@ class Event:
                     undo(lib)
             else:
                 undo(lib)
+        self._saved.clear()  # a restore cut short must not replay these on the next pair
         self.actor, self.target, self.others = None, None, []
         self.selected_time = None
         self.phase = "pending"

@@ -159,7 +159,7 @@ class ZenohSink:
             self._token = session.liveliness().declare_token(key(run_id, "alive"))
         except BaseException:
             self._closed = True
-            self._release()
+            self._release(join=True)
             raise
 
     def _declare_publishers(self) -> None:
@@ -454,19 +454,21 @@ class ZenohSink:
                 self._cond.notify()
             self._thread.join(timeout=10.0)
         finally:
-            self._release()
+            self._release(join=False)  # joined above, or close failed before it: not again
             if self.stats_dir is not None:  # the sink's own figures, one JSON file per run
                 with contextlib.suppress(OSError):
                     self.stats_dir.mkdir(parents=True, exist_ok=True)
                     (self.stats_dir / f"{self.run_id}.json").write_text(json.dumps(self.stats()))
 
-    def _release(self) -> None:
-        """Stop the publisher thread if it still runs, and undeclare what was declared."""
+    def _release(self, join: bool) -> None:
+        """Tell the publisher thread to stop (waiting for it with ``join``), and undeclare
+        what was declared."""
         if self._thread is not None and self._thread.is_alive():
             with self._cond:
                 self._stop = True
                 self._cond.notify()
-            self._thread.join(timeout=10.0)
+            if join:
+                self._thread.join(timeout=10.0)
         for entity in (self._queryable, *self._listeners, *self._publishers.values()):
             if entity is not None:
                 with contextlib.suppress(Exception):

@@ -27,7 +27,7 @@ from bridge.recordings.highd import read_highd
 from bridge.recordings.recording import Recording, frame_stride, frames
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 from bridge.store.runs import RunRecord, upsert_run
-from bridge.store.sinks import ParquetSink, Sink
+from bridge.store.sinks import ParquetSink, Sink, close_all, failure_text
 from risknet.config import EngineConfig
 from risknet.engine import score_frame
 from risknet.frame import AgentKind, Frame
@@ -157,13 +157,23 @@ def replay(
         error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
-        for sink in all_sinks:
-            sink.close(status)
-        if status == "completed":
-            record.encounters = parquet.write_encounters()
+        # as a run wraps up (bridge.sim.run): every sink closed, the row always written
+        completed = status == "completed"
+        failure = close_all(all_sinks, status)
+        if completed and failure is None:
+            try:
+                record.encounters = parquet.write_encounters()
+            except Exception as exc:
+                failure = exc
+        if failure is not None and completed:
+            status, error = "failed", failure_text(failure)
+        elif failure is not None:
+            error = f"{error}; then, closing: {failure_text(failure)}"
         tally.finish(record, status, error, wallclock.perf_counter() - started)
         _count_agents(record, spec, first.time, tally.last_time)
         upsert_run(spec.out, record)
+        if completed and failure is not None:  # no other error is on its way out here
+            raise failure
     return record
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
-import shutil
 import time as wallclock
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,11 +24,11 @@ import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
 from bridge.sim.allocator import GIVE_BACK_GROWTH, give_back_freed_heap
 from bridge.sim.finisher import StepFinisher
-from bridge.sim.session import StepState, SumoError, SumoSession, build_sumo_command
+from bridge.sim.session import StepState, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
-from bridge.store.layout import INPUTS_DIR, stored_run
-from bridge.store.runs import RunRecord, upsert_run
-from bridge.store.sinks import ParquetSink, Sink
+from bridge.store.layout import INPUTS_DIR, clear_run
+from bridge.store.runs import RunRecord, stored_run, upsert_run
+from bridge.store.sinks import ParquetSink, Sink, close_all, failure_text
 from risknet.engine import score_frame, score_frames
 from risknet.frame import AgentKind, PairScores, ScoredSteps
 
@@ -353,9 +352,13 @@ class _Run:
             raise FileExistsError(f"run {self.run_id} already has data under {found}")
         self.inputs = self.root / INPUTS_DIR / self.run_id
         self.inputs.mkdir(parents=True)
-        self.built = sumo_scenarios.build(
-            spec.scenario, self.params, spec.seed, spec.duration, self.inputs
-        )
+        try:
+            self.built = sumo_scenarios.build(
+                spec.scenario, self.params, spec.seed, spec.duration, self.inputs
+            )
+        except BaseException:  # (a netconvert error, Ctrl-C) the id stays free to retry
+            self._leave_nothing()
+            raise
         self.started = wallclock.perf_counter()
         self.record = first_record(spec, self.run_id, self.params, events)
         self.record.net_hash = self.built.net_hash
@@ -363,6 +366,15 @@ class _Run:
         self.record.sumo_version = _version("eclipse-sumo")
         self.record.risknet_version = _version("risknet")
         self.status, self.error = "failed", None
+
+    def _leave_nothing(self) -> None:
+        """A start that failed before the run's row was written leaves nothing under its
+        id (its inputs, the sinks' empty parts, folders it made), so the same id can be
+        tried again; everything there is this attempt's, as a stored id is refused."""
+        clear_run(self.root, self.spec.scenario, self.run_id)
+        for folder in (self.root / INPUTS_DIR, self.root):
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
 
     def start(self, sink_factories: Sequence[SinkFactory]) -> None:
         """Start SUMO, then the sinks and hooks; the run's first row is written last."""
@@ -382,12 +394,8 @@ class _Run:
         )
         try:
             self.session.start()
-        except SumoError:
-            # A refused start leaves nothing behind: no inputs, no empty folders.
-            shutil.rmtree(self.inputs, ignore_errors=True)
-            for folder in (self.root / INPUTS_DIR, self.root):
-                with contextlib.suppress(OSError):
-                    folder.rmdir()
+        except BaseException:
+            self._leave_nothing()
             raise
         context = RunContext(
             run_id=self.run_id, spec=spec, params=self.params, built=built, root=self.root
@@ -407,11 +415,11 @@ class _Run:
             self.sinks.extend(factory(context) for factory in sink_factories)
             self.hooks.extend(factory(context) for factory in self.hook_factories)
         except BaseException:
-            # what was made before the failure (extend keeps the items made so far)
-            for closer in (*self.hooks, *self.sinks):
-                with contextlib.suppress(Exception):  # the start's own error is the one to see
-                    closer.close("failed")
+            # what was made before the failure (extend keeps the items made so far); the
+            # start's own error is the one to see
+            close_all((*self.hooks, *self.sinks), "failed")
             self.session.close()
+            self._leave_nothing()
             raise
         upsert_run(self.root, self.record)
         self.tally = _Tally(self.sinks)
@@ -521,22 +529,18 @@ class _Run:
         # Every hook and sink is closed and the run's row written even if one of them
         # fails (a full disk): the others' last rows are kept and the row does not stay
         # "running". The failure is raised afterwards unless the run failed already.
-        failure = None
-        for closer in (*self.hooks, *self.sinks):
-            try:
-                closer.close(self.status)
-            except Exception as exc:
-                failure = failure or exc
-        if self.status == "completed" and failure is None:
+        completed = self.status == "completed"
+        failure = close_all((*self.hooks, *self.sinks), self.status)
+        if completed and failure is None:
             try:  # PET needs whole trajectories: computed once the run's agents are on disk.
                 record.encounters = self.parquet.write_encounters()
             except Exception as exc:
                 failure = exc
-        raise_failure = failure is not None and self.status == "completed"
-        if raise_failure:
-            self.status, self.error = "failed", f"{type(failure).__name__}: {failure}"
+        if failure is not None and completed:
+            self.status, self.error = "failed", failure_text(failure)
         elif failure is not None:  # the run's own error stays the one raised
-            self.error = f"{self.error}; then, closing: {type(failure).__name__}: {failure}"
+            self.error = f"{self.error}; then, closing: {failure_text(failure)}"
+        raise_failure = completed and failure is not None
         tally.phase["finish"] = wallclock.perf_counter() - t1
         tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         if session.releases_gil:

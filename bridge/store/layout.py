@@ -45,23 +45,6 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
-def stored_run(root: str | Path, run_id: str) -> Path | None:
-    """What the dataset at ``root`` already holds of ``run_id`` (its inputs, or its
-    partition in any table under any scenario), or None: a new run under that id
-    would overwrite it."""
-    root = Path(root)
-    inputs = root / INPUTS_DIR / run_id
-    if inputs.exists():
-        return inputs
-    if not root.is_dir():
-        return None
-    for table in sorted(root.iterdir()):
-        if table.is_dir() and not table.name.startswith((".", "_")):
-            for found in sorted(table.glob(f"scenario=*/run={run_id}")):
-                return found
-    return None
-
-
 def unwritable_dir(path: Path) -> str | None:
     """Why an output folder could not be created or written (None: it can); creates
     nothing and leaves nothing behind."""

@@ -20,7 +20,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bridge.store.layout import RUNS_FILE, write_parquet_atomic
+from bridge.store.layout import INPUTS_DIR, RUNS_FILE, write_parquet_atomic
 
 STATUSES = ("running", "completed", "failed", "interrupted")
 
@@ -121,6 +121,30 @@ def read_runs(root: str | Path) -> pa.Table:
     # one file: ParquetFile, not read_table, which would load pyarrow.dataset into a
     # run's process (bridge.store.pyarrow_setup)
     return pq.ParquetFile(path).read()
+
+
+def stored_run(root: str | Path, run_id: str) -> Path | None:
+    """What the dataset at ``root`` already holds of ``run_id`` (its row in
+    ``runs.parquet``, its inputs, or its partition in any table under any scenario),
+    or None: a new run under that id would overwrite it."""
+    root = Path(root)
+    inputs = root / INPUTS_DIR / run_id
+    if inputs.exists():
+        return inputs
+    if not root.is_dir():
+        return None
+    if (root / RUNS_FILE).is_file():
+        try:
+            ids = read_runs(root).column("run_id").to_pylist()
+        except (OSError, pa.ArrowException):  # unreadable: the run meets it when it writes
+            ids = []
+        if run_id in ids:
+            return root / RUNS_FILE
+    for table in sorted(root.iterdir()):
+        if table.is_dir() and not table.name.startswith((".", "_")):
+            for found in sorted(table.glob(f"scenario=*/run={run_id}")):
+                return found
+    return None
 
 
 def remove_run(root: str | Path, run_id: str) -> bool:

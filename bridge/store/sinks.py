@@ -72,6 +72,23 @@ class Sink(Protocol):
     def close(self, status: str) -> None: ...
 
 
+def close_all(closers, status: str) -> Exception | None:
+    """Close every hook or sink in ``closers`` with ``status``, even when one fails (a
+    full disk): the ones after a failure hear "failed", so a subscriber is not told
+    "completed" of a run whose row will say failed. The first failure, or None."""
+    failure = None
+    for closer in closers:
+        try:
+            closer.close(status if failure is None else "failed")
+        except Exception as exc:
+            failure = failure or exc
+    return failure
+
+
+def failure_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
 class BackgroundWriter:
     """One thread that runs a sink's Parquet work (Arrow conversion, compression, renames).
 
@@ -188,6 +205,7 @@ class PartWriter:
         self._groups_in_part = 0
         self.rows_written = 0
         self.files: list[Path] = []
+        self._close_submitted = False
 
     def _paths(self) -> tuple[Path, Path]:
         name = f"part-{self._part:05d}.parquet"
@@ -228,9 +246,11 @@ class PartWriter:
         if not self._buffer:
             return
         chunks, steps = self._buffer, self._buffered_steps
-        self._buffer, self._buffered_rows, self._buffered_steps = [], 0, 0
-        # The dictionaries are snapshotted here: the vocabularies keep growing.
+        # The dictionaries are snapshotted here: the vocabularies keep growing. The
+        # buffer is emptied once the group is handed over: a submit that raises
+        # another table's failure leaves it here for the next flush.
         self.executor.submit(self._write_group, chunks, steps, self.dictionaries(), lane=self)
+        self._buffer, self._buffered_rows, self._buffered_steps = [], 0, 0
 
     def _write_group(self, chunks, steps: int, dictionaries) -> None:
         if self.on_group is not None:
@@ -278,9 +298,18 @@ class PartWriter:
             self.files.append(final)
 
     def close(self) -> None:
+        """Write what is buffered and finish the part. Safe to call again after it
+        raised (a failure of any table's earlier write): nothing is written twice."""
         self.flush()
-        self.executor.submit(self._close_now, lane=self)
+        if not self._close_submitted:
+            self.executor.submit(self._close_now, lane=self)
+            self._close_submitted = True
         self.executor.drain()
+
+
+#: tries of a table's close: more than the failures the writer can hold (one task per
+#: table waits at a time, plus its close)
+_CLOSE_TRIES = 2 * len(TABLES) + 2
 
 
 @dataclass(frozen=True)
@@ -431,10 +460,14 @@ class ParquetSink:
         # first failure is raised once all are closed.
         failure = None
         for writer in self.writers.values():
-            try:
-                writer.close()
-            except Exception as exc:
-                failure = failure or exc
+            # A failure raised here may be another table's, collected at this table's
+            # submit or drain: each one is raised once, so trying again goes on.
+            for _ in range(_CLOSE_TRIES):
+                try:
+                    writer.close()
+                    break
+                except Exception as exc:
+                    failure = failure or exc
         try:
             self._executor.shutdown()
         except Exception as exc:

@@ -24,7 +24,7 @@ def test_compare_takes_the_median_of_each_repeats_own_ratio_and_difference(monke
     monkeypatch.setattr(sumo, "measure", _canned(rates))
     out = sumo.compare("intersection", {}, 1, 10.0, 0.1, 3, ("bare", "ssm", "full"))
     assert out["e2e_ratio_per_repeat"] == [0.3, 0.85, 0.84]
-    assert out["e2e_ratio_vs_bare"] == 0.84  # the ratio of the medians would be 0.5
+    assert out["e2e_ratio_vs_bare"] == 0.84  # the ratio of the medians: 420 / 1000
     # added us per vehicle-step, per repeat: 1e6 (1/mode - 1/bare)
     full = sorted([1e6 * (1 / 300 - 1 / 1000), 1e6 * (1 / 850 - 1 / 1000),
                    1e6 * (1 / 420 - 1 / 500)])  # fmt: skip

@@ -295,3 +295,26 @@ def test_a_replayed_highd_run_exports_back_to_highd(tmp_path):
     risknet("export", str(data), "--run", "r1", "--format", "highd", "--recording", 2,
             "--out", str(tmp_path / "x"))  # fmt: skip
     assert (tmp_path / "x" / "data" / "02_tracks.csv").exists()
+
+
+def test_a_sink_that_fails_to_close_leaves_a_failed_row_and_the_data(tmp_path):
+    """As a run does: the other sinks close, the row says failed with the reason (it
+    stayed 'running'), and the failure is raised afterwards."""
+    from bridge.recordings.replay import ReplaySpec, replay
+
+    class FullDisk:
+        def write(self, state, scores):
+            pass
+
+        def close(self, status):
+            raise OSError(28, "No space left on device")
+
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=5, count=2))
+    out = tmp_path / "data"
+    spec = ReplaySpec(recording=read_highd(tmp_path / "rec")[0], out=out, run_id="r1")
+    with pytest.raises(OSError, match="No space left"):
+        replay(spec, sinks=[lambda run_id, scenario: FullDisk()])
+    (row,) = pq.read_table(out / "runs.parquet").to_pylist()
+    assert row["status"] == "failed" and "No space left on device" in row["error"]
+    assert read_table(out, "agents").num_rows == row["agent_steps"] > 0
+    assert not list(out.rglob("*.tmp"))

@@ -27,16 +27,25 @@ class FullDisk:  # closes first: hooks close before the sinks
     def after_step(self, state, scores): pass
     def close(self, status): raise OSError(28, "No space left on device")
 
+class Told:  # closes after it: hears that the run failed
+    lockstep = needs_scores = False
+    def before_step(self, session, step): pass
+    def after_step(self, state, scores): pass
+    def close(self, status): print("told", status)
+
 spec = RunSpec("intersection", duration=3.0, out={str(out)!r}, run_id="full")
 try:
-    execute_run(spec, hooks=[lambda context: FullDisk()])
+    execute_run(spec, hooks=[lambda context: FullDisk(), lambda context: Told()])
 except OSError as exc:
     print("raised", exc.strerror)
 """
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "raised No space left on device"
+    assert done.stdout.strip().splitlines()[-2:] == [
+        "told failed",
+        "raised No space left on device",
+    ]
     (row,) = pq.read_table(out / "runs.parquet").to_pylist()
     assert row["status"] == "failed" and "No space left on device" in row["error"]
     assert row["steps"] == 30
@@ -48,25 +57,72 @@ except OSError as exc:
     assert read_table(out, "pairs").num_rows == row["pairs_scored"] > 0
 
 
-def test_a_failed_write_of_one_table_still_closes_the_others(tmp_path):
+@pytest.mark.parametrize("bad_first", [True, False])
+def test_a_failed_write_of_one_table_still_closes_the_others(tmp_path, bad_first):
+    """Whichever table's close meets the failure (the writer raises it at the next
+    submit or drain of any table), every other table writes its last rows."""
+    import threading
+
+    from bridge.store.sinks import ParquetSink
+
     schema = pa.schema([("step", pa.int32()), ("value", pa.float32())])
     executor = BackgroundWriter()
-    good = PartWriter(tmp_path / "good", schema, flush_steps=2, executor=executor)
+    good = PartWriter(tmp_path / "good", schema, flush_steps=100, executor=executor)
     bad = PartWriter(tmp_path / "bad", schema, flush_steps=2, executor=executor)
+    failing = threading.Event()
 
     def full_disk(*args):
+        assert failing.wait(30)
         raise OSError(28, "No space left on device")
 
     bad._write_group = full_disk
-    from bridge.store.sinks import ParquetSink
-
     sink = ParquetSink.__new__(ParquetSink)  # its close alone, over these two writers
-    sink._closed, sink.writers, sink._executor = False, {"bad": bad, "good": good}, executor
-    for writer, steps in ((good, 5), (bad, 2)):  # bad's one group fails on the writer
+    order = {"bad": bad, "good": good} if bad_first else {"good": good, "bad": bad}
+    sink._closed, sink.writers, sink._executor = False, order, executor
+    for writer, steps in ((bad, 2), (good, 5)):  # bad's group goes to the writer; good's waits
         for step in range(steps):
             writer.append({"step": np.full(3, step, np.int32), "value": np.ones(3, np.float32)})
+    failing.set()
+    executor._pool.submit(lambda: None).result()  # bad's write has failed by now
     with pytest.raises(OSError, match="No space left"):
         sink.close()
     (part,) = good.files
     assert pq.read_table(part).column("step").to_pylist() == [s for s in range(5) for _ in range(3)]
     assert not list(tmp_path.rglob("*.tmp"))
+
+
+@pytest.mark.sumo
+def test_a_start_that_fails_leaves_nothing_and_the_id_can_be_tried_again(tmp_path):
+    """A sink that cannot be made (after SUMO and the Parquet sink started): the run's
+    inputs and the sinks' empty parts go, so the same --run-id is not refused later."""
+    out = tmp_path / "d"
+    code = f"""
+import sys
+from bridge.sim.run import execute_run
+from bridge.sim.spec import RunSpec
+
+def broken(context):
+    raise ConnectionError("no such endpoint (test)")
+
+spec = RunSpec("intersection", duration=2.0, out={str(out)!r}, run_id="again")
+if sys.argv[1] == "fail":
+    try:
+        execute_run(spec, sinks=[broken])
+    except ConnectionError as exc:
+        print("raised", exc)
+else:
+    print(execute_run(spec).status)
+"""
+
+    def python(arg):
+        done = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True,
+                              timeout=300)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip().splitlines()[-1]
+
+    assert python("fail") == "raised no such endpoint (test)"
+    left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
+    assert left == []
+    assert python("run") == "completed"
+    (row,) = pq.read_table(out / "runs.parquet").to_pylist()
+    assert row["run_id"] == "again" and row["status"] == "completed"

@@ -25,10 +25,11 @@ def test_a_lane_waits_only_for_its_own_previous_task():
         writer.submit(ran.append, "b1", lane="pairs")
         # the first lane's next task waits until its previous one has run
         # (what had run when its submit returned: a1 at least, whenever the thread got there)
-        returned = threading.Event()
+        submitting, returned = threading.Event(), threading.Event()
         seen_on_return: list[str] = []
 
         def second_of_a():
+            submitting.set()
             writer.submit(ran.append, "a2", lane="agents")
             seen_on_return.extend(ran)
             returned.set()
@@ -36,6 +37,10 @@ def test_a_lane_waits_only_for_its_own_previous_task():
         assert ran == []  # b1's submit returned while a1 was still held
         submitter = threading.Thread(target=second_of_a)
         submitter.start()
+        assert submitting.wait(30)
+        # a1 is still held: a submit that did not wait would return now, with a1 not run
+        # (a slow machine can only make this pass late, never fail wrongly)
+        assert not returned.wait(0.2)
         release_a.set()
         assert returned.wait(30)
         submitter.join(30)
