@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import city, highway, intersection, roundabout
-from ._types import ParamSpec, ScenarioError, ScenarioFamily
+from ._types import ScenarioError, ScenarioFamily
 from .netbuild import ensure_net
 
 FAMILIES: dict[str, ScenarioFamily] = {
@@ -63,12 +63,9 @@ def resolve_params(family: str, overrides: Mapping[str, object] | None) -> dict[
     declared kind. Raises ScenarioError for unknown family, unknown parameter, bad type,
     out of range."""
     fam = get_family(family)
-    specs: dict[str, ParamSpec] = {p.name: p for p in fam.params}
     out: dict[str, object] = {p.name: p.default for p in fam.params}
     for key, value in (overrides or {}).items():
-        if key not in specs:
-            raise ScenarioError(f"{family}: unknown parameter {key!r}; allowed: {', '.join(specs)}")
-        out[key] = specs[key].coerce(family, value)
+        out[key] = coerce_param(family, key, value)
     fam.check(out)
     return out
 
