@@ -72,7 +72,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.recordings.errors import RecordingError
     from bridge.recordings.recording import frame_stride
     from bridge.recordings.replay import ReplaySpec, new_replay_id
-    from bridge.store.layout import check_run_id
 
     if args.compare and args.format != "highd":
         raise UserError("--compare needs --format highd (only highD has its own thw/ttc)")
@@ -86,22 +85,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     out = Path(args.out)
     check_writable_dir(out)
-    if args.run_id:
-        try:
-            check_run_id(args.run_id)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-    spec = ReplaySpec(
-        recording=recording,
-        out=out,
-        run_id=args.run_id or new_replay_id(recording),
-        engine=engine,
-        start_s=args.start,
-        end_s=args.end,
-        step_length=args.step_length,
-        realtime=args.realtime,
-        flush_steps=args.flush_steps,
-    )
+    try:
+        spec = ReplaySpec(
+            recording=recording,
+            out=out,
+            run_id=args.run_id or new_replay_id(recording),
+            engine=engine,
+            start_s=args.start,
+            end_s=args.end,
+            step_length=args.step_length,
+            realtime=args.realtime,
+            flush_steps=args.flush_steps,
+        )
+    except ValueError as exc:  # a --run-id that cannot name a run
+        raise UserError(str(exc)) from None
     bus, options = open_live(args)
     try:
         record = _replay_with_progress(spec, bus, options, args.no_progress)

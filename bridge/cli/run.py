@@ -124,7 +124,7 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
             raise UserError(str(exc)) from None
         except SumoError as exc:
             raise UserError(str(exc)) from None
-        except FileExistsError as exc:  # its --run-id stored meanwhile (checked up front)
+        except FileExistsError as exc:  # its --run-id stored since the check in _run_all
             raise UserError(str(exc)) from None
 
 
@@ -252,7 +252,9 @@ def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     from bridge.store.runs import stored_run
 
     check_writable_dir(Path(args.out))
-    for spec in specs:  # before any of them runs: a demo's third must not fail late
+    # a --run-id the dataset holds, before Zenoh opens and the header prints (the run
+    # itself refuses it too, for callers of execute_run)
+    for spec in specs:
         found = stored_run(spec.out, spec.run_id)
         if found is not None:
             raise UserError(

@@ -25,9 +25,9 @@ from bridge.recordings.drone import read_drone
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.highd import read_highd
 from bridge.recordings.recording import Recording, frame_stride, frames
-from bridge.store.layout import DEFAULT_FLUSH_STEPS
+from bridge.store.layout import DEFAULT_FLUSH_STEPS, check_run_id
 from bridge.store.runs import RunRecord, upsert_run
-from bridge.store.sinks import ParquetSink, Sink, close_all, failure_text
+from bridge.store.sinks import ParquetSink, Sink, close_run, failure_text
 from risknet.config import EngineConfig
 from risknet.engine import score_frame
 from risknet.frame import AgentKind, Frame
@@ -53,6 +53,9 @@ class ReplaySpec:
     step_length: float | None = None  # None: every frame
     realtime: bool = False
     flush_steps: int = DEFAULT_FLUSH_STEPS
+
+    def __post_init__(self) -> None:
+        check_run_id(self.run_id)  # as RunSpec does: a folder and a Zenoh key chunk
 
     @property
     def scenario(self) -> str:
@@ -154,25 +157,17 @@ def replay(
         status, error = "interrupted", "interrupted by the user"
         raise
     except BaseException as exc:
-        error = f"{type(exc).__name__}: {exc}"
+        error = failure_text(exc)
         raise
     finally:
         # as a run wraps up (bridge.sim.run): every sink closed, the row always written
-        completed = status == "completed"
-        failure = close_all(all_sinks, status)
-        if completed and failure is None:
-            try:
-                record.encounters = parquet.write_encounters()
-            except Exception as exc:
-                failure = exc
-        if failure is not None and completed:
-            status, error = "failed", failure_text(failure)
-        elif failure is not None:
-            error = f"{error}; then, closing: {failure_text(failure)}"
+        status, error, encounters, failure = close_run(all_sinks, parquet, status, error)
+        if encounters is not None:
+            record.encounters = encounters
         tally.finish(record, status, error, wallclock.perf_counter() - started)
         _count_agents(record, spec, first.time, tally.last_time)
         upsert_run(spec.out, record)
-        if completed and failure is not None:  # no other error is on its way out here
+        if failure is not None:  # only for a run that had completed: nothing else is raised
             raise failure
     return record
 

@@ -28,7 +28,7 @@ from bridge.sim.session import StepState, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
 from bridge.store.layout import INPUTS_DIR, clear_run
 from bridge.store.runs import RunRecord, stored_run, upsert_run
-from bridge.store.sinks import ParquetSink, Sink, close_all, failure_text
+from bridge.store.sinks import ParquetSink, Sink, close_all, close_run, failure_text
 from risknet.engine import score_frame, score_frames
 from risknet.frame import AgentKind, PairScores, ScoredSteps
 
@@ -507,7 +507,7 @@ class _Run:
             self.status, self.error = "interrupted", "interrupted by the user"
             raise
         except BaseException as exc:
-            self.error = f"{type(exc).__name__}: {exc}"
+            self.error = failure_text(exc)
             raise
         finally:
             # a step scored but not handed on (a failed query, an interruption) is
@@ -527,20 +527,12 @@ class _Run:
         sim_time = session.last_time
         t1 = wallclock.perf_counter()
         # Every hook and sink is closed and the run's row written even if one of them
-        # fails (a full disk): the others' last rows are kept and the row does not stay
-        # "running". The failure is raised afterwards unless the run failed already.
-        completed = self.status == "completed"
-        failure = close_all((*self.hooks, *self.sinks), self.status)
-        if completed and failure is None:
-            try:  # PET needs whole trajectories: computed once the run's agents are on disk.
-                record.encounters = self.parquet.write_encounters()
-            except Exception as exc:
-                failure = exc
-        if failure is not None and completed:
-            self.status, self.error = "failed", failure_text(failure)
-        elif failure is not None:  # the run's own error stays the one raised
-            self.error = f"{self.error}; then, closing: {failure_text(failure)}"
-        raise_failure = completed and failure is not None
+        # fails: the others' last rows are kept and the row does not stay "running".
+        self.status, self.error, encounters, failure = close_run(
+            (*self.hooks, *self.sinks), self.parquet, self.status, self.error
+        )
+        if encounters is not None:
+            record.encounters = encounters
         tally.phase["finish"] = wallclock.perf_counter() - t1
         tally.phase.update(sumo=session.sumo_time_s, state=session.state_time_s)
         if session.releases_gil:
@@ -564,7 +556,7 @@ class _Run:
         record.teleports = session.teleports
         record.max_field = tally.max_field
         upsert_run(self.root, record)
-        if raise_failure:
+        if failure is not None:
             raise failure
         return by_kind
 

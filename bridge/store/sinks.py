@@ -89,6 +89,29 @@ def failure_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def close_run(
+    closers, parquet: ParquetSink, status: str, error: str | None
+) -> tuple[str, str | None, int | None, Exception | None]:
+    """A run's (or replay's) wrap-up: every hook and sink closed even when one fails (a
+    full disk), then, for a completed run, the encounters table. Returns the run's
+    status and error afterwards, the encounters written (None if not), and the failure
+    to raise once the row is written: only when the run had completed, since otherwise
+    its own error is on its way out (the failure is added to that error's text)."""
+    completed = status == "completed"
+    failure = close_all(closers, status)
+    encounters = None
+    if completed and failure is None:
+        try:  # PET needs whole trajectories: computed once the run's agents are on disk.
+            encounters = parquet.write_encounters()
+        except Exception as exc:
+            failure = exc
+    if failure is None:
+        return status, error, encounters, None
+    if completed:
+        return "failed", failure_text(failure), None, failure
+    return status, f"{error}; then, closing: {failure_text(failure)}", None, None
+
+
 class BackgroundWriter:
     """One thread that runs a sink's Parquet work (Arrow conversion, compression, renames).
 
