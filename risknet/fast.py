@@ -111,6 +111,11 @@ def lane_kernel(i, j, leader, gap, speed, out_ttc, out_thw, out_drac):
         g = max(gap[f], 0.0)
         v_f = speed[f]
         closing = v_f - speed[lead]
+        if math.isnan(g):  # a leader without a known gap (a client's frame): no measure
+            out_ttc[p] = _NAN
+            out_thw[p] = _NAN
+            out_drac[p] = _NAN
+            continue
         if closing > 0.0:
             out_ttc[p] = g / closing
             out_drac[p] = closing * closing / (2.0 * g) if g > 0.0 else _INF
@@ -300,7 +305,7 @@ def drf_kernel(
                 across = -s * dx + c * dy
                 sigma = m_slope * along + c_m
                 q = (across * across) / (2.0 * sigma * sigma)
-                if q > 32.0:  # exp(-32) ~ 1e-14: nothing a float32 result can hold
+                if q > 32.0:  # exp(-32) ~ 1e-14 of the height: below anything worth storing
                     continue
                 height = p_par * (along - d_la) ** 2
                 total += height * math.exp(-q)
@@ -678,7 +683,9 @@ def _grid_index(x, y, cos_h, sin_h, is_road, radius, use_cut, cos_opposing, cuto
     """Cells of ``radius``, agents sorted by cell, then the pairs: (i, j) as int32;
     only pairs within one ``group`` (see ``_cells``)."""
     n = x.shape[0]
-    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius, group)
+    # cells a little wider than the radius, as in nearest_neighbours: rounding in the
+    # cell index must never put two agents exactly ``radius`` apart two cells apart
+    cell_x, cell_y, order, sorted_keys, ny = _cells(x, y, radius * (1.0 + 1e-6) + 1e-9, group)
     small_lo, small_hi = _small_groups(group, n)
     # the candidates' attributes in cell order: a cell's agents are read one after the
     # other instead of gathered through ``order``

@@ -89,17 +89,17 @@ del _measure
 
 RISK_FORECAST = Column(
     "risk_forecast",
-    "N/kg",
+    "N/kg",  # the default unit mass; N with forecast mass = "reduced"
     True,
     "expected RiskNet field over the forecast horizon, R_ij of eq. (29) "
-    "(risknet.probabilistic); null on steps without a forecast",
+    "(risknet.probabilistic; N with forecast mass = reduced); null on steps without a forecast",
 )
 RISK_FORECAST_CLOSING = Column(
     "risk_forecast_closing",
-    "N/kg",
+    "N/kg",  # as risk_forecast
     True,
     "the forecast risk with the closing component of the relative velocity only "
-    "(risknet.probabilistic); null on steps without a forecast",
+    "(risknet.probabilistic; N with forecast mass = reduced); null on steps without a forecast",
 )
 #: Columns that are not computed by ``score_frame`` at every step but added to a
 #: step's scores by the run's forecast (``bridge.sim.forecast``); they follow the

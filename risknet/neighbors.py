@@ -6,8 +6,9 @@ The paper leaves I_ij open. Here a pair interacts when:
    grows with N x neighbours, not N^2), and
 2. it is not an *opposing separated* pair: two road vehicles (anything but
    pedestrians) heading in nearly opposite directions (more than
-   ``opposing_angle_deg`` apart) whose lateral offset, measured across each
-   one's own heading, exceeds ``opposing_lateral_cutoff_m`` for both. On a
+   ``opposing_angle_deg`` apart) whose lateral offset, measured across the
+   bisector of their headings (one offset per pair), exceeds
+   ``opposing_lateral_cutoff_m``. On a
    highD-like motorway this removes the oncoming carriageway behind the
    median, whose 60 m/s closing speed would otherwise dominate every ranking
    without any physical possibility of contact; oncoming traffic in the

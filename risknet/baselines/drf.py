@@ -42,7 +42,8 @@ def _default_cost() -> dict[str, float]:
 @dataclass(frozen=True)
 class DRFParams:
     p: float = 0.0064
-    """[1/m] steepness of the parabolic height over the look-ahead."""
+    """[1/m^2] steepness of the parabolic height over the look-ahead (a dimensionless
+    height, so the field summed over the other's box is in m^2)."""
     t_la_s: float = 3.5
     """[s] look-ahead time."""
     c_m: float = 0.5

@@ -42,6 +42,10 @@ def lane_measures(frame: Frame, pairs: PairIndex, config=None) -> dict[str, np.n
                 np.where(gap > 0, closing**2 / (2.0 * np.where(gap > 0, gap, 1.0)), np.inf),
                 0.0,
             )
+            # a leader without a known gap (a client's frame): no measure, as for TTC
+            unknown = np.isnan(gap)
+            for column in (ttc, thw, drac):
+                column[np.flatnonzero(m)[unknown]] = np.nan
     return {"ttc": ttc, "thw": thw, "drac": drac}
 
 

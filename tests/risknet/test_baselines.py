@@ -66,6 +66,19 @@ def test_leader_given_by_the_frame_wins_over_lane_order():
     assert lead.index.tolist() == [1, -1]
 
 
+@pytest.mark.parametrize("follower_speed", [15.0, 5.0])  # closing, and falling back
+@pytest.mark.parametrize("reference", [True, False])
+def test_a_leader_whose_gap_is_unknown_gets_no_lane_measure(follower_speed, reference):
+    # a client's frame may name the leader without its gap: TTC, THW and DRAC are
+    # unknown, not infinite (an inf DRAC would fire a `drac>3` alert with no data)
+    frame = following(follower_speed=follower_speed, leader_id=["l", ""],
+                      leader_gap=[np.nan, np.nan])  # fmt: skip
+    pairs = PairIndex(np.array([0, 1], dtype=np.int32), np.array([1, 0], dtype=np.int32))
+    m = score_frame(frame, EngineConfig(), pairs=pairs, reference=reference).measures
+    for name in ("ttc", "thw", "drac"):
+        assert np.isnan(m[name]).all(), (name, m[name])
+
+
 def test_pair_that_never_meets():
     m = pair_scores(following(follower_speed=10.0, leader_speed=15.0))
     assert np.all(np.isinf(m["ttc"])) and np.all(m["ttc"] > 0)

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -63,6 +65,29 @@ def test_equals_brute_force(seed, cutoff, n, size):
         # sorted by (i, j): the pairs table's row order is deterministic
         key = pairs.i.astype(np.int64) * frame.n + pairs.j
         assert np.all(np.diff(key) > 0)
+
+
+def test_a_pair_exactly_one_radius_apart_is_found_by_the_grid_too():
+    # Above SMALL_GROUP agents the compiled search looks in cells of the radius. Here
+    # floor() puts a and b, exactly 100 m apart, two cells apart in cells of exactly
+    # 100 m; the reference (distance <= radius) keeps the pair, so the grid must.
+    n = 73
+    x = np.full(n, 1000.0)
+    y = 5000.0 + 500.0 * np.arange(n)  # the others: far from a and b, and each other
+    x[0], y[0] = -77.38363937861686, 50.0  # the lowest x: the cells' origin
+    a, b = 1, 2
+    x[a], y[a] = 22.616360621383123, 0.0
+    x[b], y[b] = 122.61636062138312, 0.0
+    assert math.hypot(x[b] - x[a], y[b] - y[a]) == 100.0
+    frame = Frame.from_kinematics(step=0, time=0.0, agent_id=[f"a{k}" for k in range(n)],
+                                  kind=np.zeros(n, dtype=np.int8), x=x, y=y,
+                                  heading=np.zeros(n), speed=np.zeros(n),
+                                  length=np.full(n, 4.5), width=np.full(n, 1.8))  # fmt: skip
+    p = NeighborParams(radius_m=100.0, opposing_lateral_cutoff_m=None)
+    for reference in (True, False):
+        pairs = interacting_pairs(frame, p, reference=reference)
+        got = set(zip(pairs.i.tolist(), pairs.j.tolist(), strict=True))
+        assert got == {(a, b), (b, a)}, reference
 
 
 def test_oncoming_carriageway_is_excluded_but_adjacent_oncoming_lane_kept(frame_factory):
