@@ -9,11 +9,13 @@ on the training split: ``[families + 1, 2, H, 2, 2]``, target frame), ``card``.
 from __future__ import annotations
 
 import json
+import math
 from importlib import resources
 from pathlib import Path
 
 import torch
 
+from risknet.predict.dataset import DT, FAMILY_NAMES, HORIZON
 from risknet.predict.model import ModelConfig, Predictor
 
 FORMAT = "risknet-predictor"
@@ -73,5 +75,33 @@ def load(path: str | Path | None = None) -> tuple[Predictor, torch.Tensor, dict]
         raise CheckpointError(
             f"{path}: damaged predictor checkpoint ({type(exc).__name__})"
         ) from None
+    problem = _mismatch(cfg, baseline_cov, card)
+    if problem:
+        raise CheckpointError(f"{path}: {problem}")
     model.eval()
     return model, baseline_cov, card
+
+
+def _mismatch(cfg: ModelConfig, baseline_cov, card) -> str | None:
+    """What makes a checkpoint that loaded unusable here, or None. The data, the run's
+    forecast and the evaluation all work on DT steps over HORIZON; a checkpoint made
+    for other ones would fail at the first forecast step, or label its times wrongly."""
+    if cfg.horizon != HORIZON or not math.isclose(cfg.dt, DT):
+        return (
+            f"made for {cfg.horizon} steps of {cfg.dt:g} s, this risknet forecasts "
+            f"{HORIZON} steps of {DT:g} s"
+        )
+    if not (math.isfinite(cfg.cov_scale) and cfg.cov_scale > 0):
+        return f"cov_scale {cfg.cov_scale!r} is not a positive number"
+    shape = (len(FAMILY_NAMES) + 1, 2, HORIZON, 2, 2)
+    if (
+        not isinstance(baseline_cov, torch.Tensor)
+        or tuple(baseline_cov.shape) != shape
+        or not baseline_cov.is_floating_point()
+        or not bool(torch.isfinite(baseline_cov).all())
+    ):
+        got = tuple(baseline_cov.shape) if isinstance(baseline_cov, torch.Tensor) else "none"
+        return f"baseline covariances of shape {got}, expected finite ones of shape {shape}"
+    if not isinstance(card, dict) or not isinstance(card.get("training", {}), dict):
+        return "its card is not a JSON object with a 'training' object"
+    return None

@@ -395,6 +395,47 @@ def test_damaged_or_foreign_checkpoint_is_one_line_exit_2(tmp_path, tiny_root, c
         assert err.startswith("risknet: error:") and "\n" not in err
 
 
+def _altered_checkpoint(tmp_path, name, change):
+    blob = torch.load(checkpoint.shipped_path(), map_location="cpu", weights_only=True)
+    change(blob)
+    path = tmp_path / f"{name}.pt"
+    torch.save(blob, path)
+    return path
+
+
+ALTERATIONS = {
+    # a checkpoint that loads but does not fit: it would fail at the first forecast
+    # step (another horizon), label its times wrongly (another dt), or turn every
+    # covariance negative definite while the determinants stay positive
+    "horizon": lambda b: b["config"].update(horizon=20),
+    "dt": lambda b: b["config"].update(dt=0.1),
+    "cov_scale": lambda b: b["config"].update(cov_scale=-1.0),
+    "baseline_shape": lambda b: b.update(baseline_cov=torch.zeros(3)),
+    "baseline_nan": lambda b: b["baseline_cov"].fill_(float("nan")),
+    "card_list": lambda b: b.update(card="[]"),
+    "card_training": lambda b: b.update(card='{"training": "x"}'),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ALTERATIONS))
+def test_checkpoint_that_does_not_fit_is_refused_in_one_line(name, tmp_path, tiny_root, capsys):
+    from bridge.cli import main
+
+    path = _altered_checkpoint(tmp_path, name, ALTERATIONS[name])
+    with pytest.raises(checkpoint.CheckpointError, match=str(path.name)):
+        checkpoint.load(path)
+    assert main(["evaluate", "--model", str(path), "--data", str(tiny_root)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("risknet: error:") and "\n" not in err
+
+
+def test_the_unaltered_copy_loads(tmp_path):
+    # the control of the test above: its round trip through torch.save changes nothing
+    path = _altered_checkpoint(tmp_path, "same", lambda b: None)
+    model, cov, card = checkpoint.load(path)
+    assert model.cfg == checkpoint.load()[0].cfg and card["test"]["seeds"] == "15-17"
+
+
 # -- the shipped checkpoint ------------------------------------------------------------
 def test_shipped_checkpoint_beats_constant_velocity_on_the_fixed_test_set():
     from risknet.predict.evaluate import predict_scenes, tables
