@@ -5,8 +5,8 @@
 1. the data: ``risknet campaign tools/predictor-campaign.toml`` (skipped when the
    dataset root already holds the campaign's runs; ``--no-campaign`` never runs it);
 2. training: ``risknet.predict.train`` with the configuration below (seeds 1-12,
-   validation 13-14, two threads, seed 0, 10 epochs and the calibration stage; 39 min
-   on the 2-core machine);
+   validation 13-14, two threads, seed 0, 10 epochs and the calibration stage; half an
+   hour or more on the 2-core machine, see docs/performance.md);
 3. the held-out evaluation on seeds 15-17 (never seen in training or selection);
 4. writes ``risknet/predict/checkpoints/predictor.pt`` and ``predictor.json``
    (the card: campaign, seeds, epochs, wall time, test metrics).

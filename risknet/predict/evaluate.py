@@ -164,7 +164,7 @@ def targets_check(result: dict) -> dict:
 def evaluate_dataset(model_path, data_dir, seeds: str | None = None, batch_targets: int = 512):
     """Load, predict and tabulate; returns ``(result, card, runs)``."""
     from risknet.predict import checkpoint
-    from risknet.predict.dataset import load_scenes, parse_seeds
+    from risknet.predict.dataset import list_runs, load_scenes, parse_seeds
 
     torch.set_num_threads(1)
     model, baseline_cov, card = checkpoint.load(model_path)
@@ -172,6 +172,12 @@ def evaluate_dataset(model_path, data_dir, seeds: str | None = None, batch_targe
     seen = set()
     for key in ("train_seeds", "val_seeds"):
         seen |= parse_seeds(card.get("training", {}).get(key)) or set()
+    # and the seeds of the runs it names (a card trained on "every run but the
+    # validation seeds" has no training seed list)
+    data = card.get("data", {})
+    trained = set(data.get("train_runs", []) if isinstance(data, dict) else [])
+    trained |= set(data.get("val_runs", []) if isinstance(data, dict) else [])
+    seen |= {r["seed"] for r in list_runs(data_dir) if r["run_id"] in trained}
     scenes, runs = load_scenes(data_dir, chosen, exclude_seeds=None if chosen else seen)
     if scenes.n_targets == 0:
         raise ValueError(f"{data_dir}: no evaluation samples (held-out seeds: none found)")

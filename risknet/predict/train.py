@@ -194,14 +194,23 @@ def subset_validation(val_set: SceneSet, max_targets: int, rng) -> SceneSet:
 
 
 def load_training_data(data_dir, cfg: TrainConfig, rng, on_load=None) -> TrainingData:
-    """The scenes of ``cfg.train_seeds`` and ``cfg.val_seeds`` (which must not overlap)."""
+    """The scenes of ``cfg.train_seeds`` and ``cfg.val_seeds`` (which must not overlap);
+    no training seeds: every run but the validation ones."""
     train_seeds, val_seeds = parse_seeds(cfg.train_seeds), parse_seeds(cfg.val_seeds)
-    if train_seeds and val_seeds and train_seeds & val_seeds:
+    # No seed list means every run, so an empty validation list would validate (choose
+    # the epoch, calibrate) on the training runs themselves.
+    if val_seeds is None:
+        raise ValueError("no validation seeds: the best epoch and the calibration are chosen "
+                         "on runs held out of training (e.g. --val-seeds 13-14)")  # fmt: skip
+    if train_seeds and train_seeds & val_seeds:
         raise ValueError("train and validation seeds overlap")
-    train_set, train_runs = load_scenes(data_dir, train_seeds, event_stride=1, progress=on_load)
+    train_set, train_runs = load_scenes(data_dir, train_seeds, exclude_seeds=val_seeds,
+                                        event_stride=1, progress=on_load)  # fmt: skip
     val_set, val_runs = load_scenes(data_dir, val_seeds, event_stride=None, progress=on_load)
     if train_set.n_targets == 0:
-        raise ValueError(f"{data_dir}: no training samples for seeds {cfg.train_seeds}")
+        raise ValueError(f"{data_dir}: no training samples for seeds {cfg.train_seeds or 'all'}")
+    if val_set.n_targets == 0:  # found now, not after the first epoch
+        raise ValueError(f"{data_dir}: no validation samples for seeds {cfg.val_seeds}")
     val_set = subset_validation(val_set, cfg.max_val_targets, rng)
     return TrainingData(train_set, val_set, train_runs, val_runs)
 
@@ -321,7 +330,9 @@ def fit_epochs(
             on_epoch(report)
         # select on the mixture NLL once the NLL phase runs with the final floors
         score = val["anll"] if (phase == "nll" and tight) or epoch == cfg.epochs - 1 else math.inf
-        if score < best[0] or best[1] is None:
+        # until a selectable epoch has run (a deadline may stop training before one),
+        # the latest epoch is kept, as the docstring says
+        if score < best[0] or best[0] == math.inf:
             best = (score, _snapshot(model), epoch + 1)
         if stopped_early:
             break
@@ -343,7 +354,7 @@ def training_card(
     """The model card the checkpoint carries: configuration, data, history, calibration."""
     return {
         "model": "MTP-GO-style graph GRU encoder, attention decoder, double-integrator EKF",
-        "config": cfg.model.to_dict(),
+        "config": model.cfg.to_dict(),  # the checkpoint's: cov_scale as calibrated
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "training": {
             **{k: v for k, v in asdict(cfg).items() if k != "model"},

@@ -317,6 +317,10 @@ def test_short_training_reduces_the_loss_and_is_deterministic(tiny_root, tmp_pat
     assert again["calibration"]["stage"] == stage
     model, baseline_cov, card2 = checkpoint.load(tmp_path / "a.pt")
     assert card2["training"]["train_seeds"] == "1"
+    # the same weights, and the card describes the checkpoint's model (as calibrated)
+    weights_b = checkpoint.load(tmp_path / "b.pt")[0].state_dict()
+    assert all(torch.equal(v, weights_b[k]) for k, v in model.state_dict().items())
+    assert card2["config"] == model.cfg.to_dict()
     assert baseline_cov.shape == (4, 2, HORIZON, 2, 2)
     # the loose EKF floors were for the first epochs only: the checkpoint keeps the
     # model's own, and the covariance scale fitted on the validation seeds
@@ -326,6 +330,48 @@ def test_short_training_reduces_the_loss_and_is_deterministic(tiny_root, tmp_pat
     )
     assert model.cfg.cov_scale == card2["calibration"]["cov_scale"]
     assert 0.1 <= model.cfg.cov_scale <= 10.0
+
+
+def test_a_deadline_before_any_selectable_epoch_keeps_the_last_epoch(tiny_root, monkeypatch):
+    from risknet.predict import train as training
+
+    # 4 epochs, only the last 2 selectable (tight floors); the deadline passes in epoch 2
+    cfg = training.TrainConfig(epochs=4, warmup=0.0, batch_targets=64, train_seeds="1",
+                               val_seeds="2", model=TINY, calibration_batches=0)  # fmt: skip
+    rng = np.random.default_rng(0)
+    data = training.load_training_data(tiny_root, cfg, rng)
+    per_epoch = sum(1 for _ in training.iter_batches(data.train_set, cfg.batch_targets))
+    monkeypatch.setattr(training.Schedule, "expired", lambda self: self.step >= per_epoch + 1)
+    torch.manual_seed(0)
+    model = Predictor(TINY)
+    fit = training.fit_epochs(model, data, training.fit_baseline_covariance(data.train_set),
+                              cfg, rng, deadline=0.0)  # fmt: skip
+    assert fit.stopped_early and len(fit.history) == 2
+    assert fit.best_epoch == 2  # the last one run, not the first
+
+
+def test_seed_lists_never_let_training_runs_into_validation_or_evaluation(tiny_root, tmp_path):
+    from risknet.predict.evaluate import evaluate_dataset
+    from risknet.predict.train import TrainConfig, load_training_data, train
+
+    rng = np.random.default_rng(0)
+    # no validation seeds would mean "every run", the training runs too: refused
+    with pytest.raises(ValueError, match="validation seeds"):
+        load_training_data(tiny_root, TrainConfig(train_seeds="1", val_seeds=""), rng)
+    # no training seeds: every run but the validation ones
+    data = load_training_data(tiny_root, TrainConfig(train_seeds="", val_seeds="2"), rng)
+    assert [r["seed"] for r in data.train_runs] == [1]
+    assert [r["seed"] for r in data.val_runs] == [2]
+    # validation seeds without runs: found before training
+    with pytest.raises(ValueError, match="no validation samples"):
+        load_training_data(tiny_root, TrainConfig(train_seeds="1", val_seeds="7"), rng)
+    # a model trained that way has seen both seeds of this dataset: nothing is left
+    # to evaluate on (the card's runs count as seen, not only its seed lists)
+    cfg = TrainConfig(epochs=1, warmup=0.0, batch_targets=64, train_seeds="", val_seeds="2",
+                      model=TINY, calibration_batches=0)  # fmt: skip
+    train(tiny_root, tmp_path / "all.pt", cfg)
+    with pytest.raises(ValueError, match="no evaluation samples"):
+        evaluate_dataset(tmp_path / "all.pt", tiny_root)
 
 
 def test_covariance_scale_brings_a_known_gaussian_to_nominal():
