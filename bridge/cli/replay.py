@@ -72,6 +72,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.recordings.errors import RecordingError
     from bridge.recordings.recording import frame_stride
     from bridge.recordings.replay import ReplaySpec, new_replay_id
+    from bridge.store.runs import RunsFileError
 
     if args.compare and args.format != "highd":
         raise UserError("--compare needs --format highd (only highD has its own thw/ttc)")
@@ -102,8 +103,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     bus, options = open_live(args)
     try:
         record = _replay_with_progress(spec, bus, options, args.no_progress)
-    except (RecordingError, FileExistsError) as exc:  # the latter: --run-id of a stored run
-        raise UserError(str(exc)) from None
+    except (RecordingError, FileExistsError, RunsFileError) as exc:  # a stored --run-id,
+        raise UserError(str(exc)) from None  # a runs.parquet that cannot be read
     finally:
         if bus is not None:
             bus.close()

@@ -102,6 +102,7 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
     from bridge.sim.run import execute_run
     from bridge.sim.session import SumoError
     from bridge.sim.spec import ForecastError
+    from bridge.store.runs import RunsFileError
 
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -124,7 +125,7 @@ def _run_with_progress(spec, console, show_progress: bool, sinks=(), hooks=()):
             raise UserError(str(exc)) from None
         except SumoError as exc:
             raise UserError(str(exc)) from None
-        except FileExistsError as exc:  # its --run-id stored since the check in _run_all
+        except (FileExistsError, RunsFileError) as exc:  # changed since the check in _run_all
             raise UserError(str(exc)) from None
 
 
@@ -249,13 +250,16 @@ def _print_profile(console, summaries) -> None:
 
 def _run_all(args: argparse.Namespace, specs, header: str) -> int:
     """Run the specs one after the other with one Zenoh session, then print the summary."""
-    from bridge.store.runs import stored_run
+    from bridge.store.runs import RunsFileError, stored_run
 
     check_writable_dir(Path(args.out))
     # a --run-id the dataset holds, before Zenoh opens and the header prints (the run
     # itself refuses it too, for callers of execute_run)
     for spec in specs:
-        found = stored_run(spec.out, spec.run_id)
+        try:
+            found = stored_run(spec.out, spec.run_id)
+        except RunsFileError as exc:
+            raise UserError(str(exc)) from None
         if found is not None:
             raise UserError(
                 f"run {spec.run_id} already has data under {found}; "

@@ -26,7 +26,7 @@ from bridge.recordings.errors import RecordingError
 from bridge.recordings.highd import read_highd
 from bridge.recordings.recording import Recording, frame_stride, frames
 from bridge.store.layout import DEFAULT_FLUSH_STEPS, check_run_id
-from bridge.store.runs import RunRecord, upsert_run
+from bridge.store.runs import RunRecord, stored_run, upsert_run
 from bridge.store.sinks import ParquetSink, Sink, close_run, failure_text
 from risknet.config import EngineConfig
 from risknet.engine import score_frame
@@ -133,6 +133,11 @@ def replay(
             f"--from {spec.start_s} and --to {spec.end_s}"
         )
     record = _first_record(spec, step_length, first)
+    # as a run: an id the dataset holds under any scenario is refused before anything
+    # is written (its runs.parquet row would be replaced)
+    found = stored_run(spec.out, spec.run_id)
+    if found is not None:
+        raise FileExistsError(f"run {spec.run_id} already has data under {found}")
     started = wallclock.perf_counter()
     parquet = ParquetSink(spec.out, spec.scenario, spec.run_id, step_length, spec.flush_steps)
     all_sinks: list[Sink] = [parquet]

@@ -12,7 +12,7 @@ import pyarrow.dataset as ds
 
 from bridge.recordings.errors import RecordingError
 from bridge.store.layout import partition_dir
-from bridge.store.runs import read_runs
+from bridge.store.runs import RunsFileError, readable_runs
 
 AGENT_COLUMNS = (
     "step", "time", "agent_id", "kind", "x", "y", "vx", "vy", "heading", "speed", "accel",
@@ -32,7 +32,10 @@ class StoredRun:
 
 def read_stored_run(root: str | Path, run_id: str) -> StoredRun:
     root = Path(root)
-    runs = read_runs(root).to_pylist()
+    try:
+        runs = readable_runs(root).to_pylist()
+    except RunsFileError as exc:
+        raise RecordingError(str(exc)) from None
     if not runs:
         raise RecordingError(f"{root}: no runs.parquet (expected a risknet dataset root)")
     row = next((r for r in runs if r["run_id"] == run_id), None)

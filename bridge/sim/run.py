@@ -414,14 +414,15 @@ class _Run:
             self.sinks.append(self.parquet)
             self.sinks.extend(factory(context) for factory in sink_factories)
             self.hooks.extend(factory(context) for factory in self.hook_factories)
+            upsert_run(self.root, self.record)
         except BaseException:
             # what was made before the failure (extend keeps the items made so far); the
-            # start's own error is the one to see
+            # start's own error is the one to see. SUMO is closed too: while it is open
+            # the process's stderr goes to its log, and the error would end up there.
             close_all((*self.hooks, *self.sinks), "failed")
             self.session.close()
             self._leave_nothing()
             raise
-        upsert_run(self.root, self.record)
         self.tally = _Tally(self.sinks)
         # With SUMO's step off the GIL, a second thread finishes each step (scores it
         # unless a hook needs the scores before the next step, then the sinks and the

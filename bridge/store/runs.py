@@ -114,6 +114,11 @@ def _locked(root: Path):
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+class RunsFileError(ValueError):
+    """A ``runs.parquet`` that cannot be read (one line): every run and replay writes
+    its row there, so none starts on such a dataset."""
+
+
 def read_runs(root: str | Path) -> pa.Table:
     path = Path(root) / RUNS_FILE
     if not path.exists():
@@ -123,10 +128,20 @@ def read_runs(root: str | Path) -> pa.Table:
     return pq.ParquetFile(path).read()
 
 
+def readable_runs(root: str | Path) -> pa.Table:
+    """:func:`read_runs`, a file that cannot be read raised as :class:`RunsFileError`."""
+    try:
+        return read_runs(root)
+    except (OSError, pa.ArrowException) as exc:
+        path = Path(root) / RUNS_FILE
+        raise RunsFileError(f"{path}: cannot read it ({' '.join(str(exc).split())})") from None
+
+
 def stored_run(root: str | Path, run_id: str) -> Path | None:
     """What the dataset at ``root`` already holds of ``run_id`` (its row in
     ``runs.parquet``, its inputs, or its partition in any table under any scenario),
-    or None: a new run under that id would overwrite it."""
+    or None: a new run under that id would overwrite it. A ``runs.parquet`` that
+    cannot be read raises :class:`RunsFileError`: the run could not write its row."""
     root = Path(root)
     inputs = root / INPUTS_DIR / run_id
     if inputs.exists():
@@ -134,11 +149,7 @@ def stored_run(root: str | Path, run_id: str) -> Path | None:
     if not root.is_dir():
         return None
     if (root / RUNS_FILE).is_file():
-        try:
-            ids = read_runs(root).column("run_id").to_pylist()
-        except (OSError, pa.ArrowException):  # unreadable: the run meets it when it writes
-            ids = []
-        if run_id in ids:
+        if run_id in readable_runs(root).column("run_id").to_pylist():
             return root / RUNS_FILE
     for table in sorted(root.iterdir()):
         if table.is_dir() and not table.name.startswith((".", "_")):

@@ -1,6 +1,7 @@
 """Bad input: one line on stderr, exit code 2, nothing written."""
 
 import re
+from pathlib import Path
 
 import pytest
 from helpers import risknet
@@ -59,6 +60,18 @@ def test_a_run_id_already_stored_is_refused_and_the_run_kept(tmp_path):
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
     assert "run r1 already has data under" in proc.stderr
     assert _files(out) == before
+
+
+def test_a_runs_file_that_cannot_be_read_is_refused_before_anything_is_written(tmp_path):
+    # the run would fail at its first row, with SUMO started and its inputs built
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "runs.parquet").write_bytes(b"not parquet")
+    proc = risknet("run", "intersection", "--duration", "1", "--no-zenoh", "--out", out,
+                   check=False)  # fmt: skip
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "runs.parquet: cannot read it" in proc.stderr
+    assert _files(out) == {Path("runs.parquet"): b"not parquet"}
 
 
 def test_the_library_refuses_a_stored_run_id_before_writing(tmp_path):

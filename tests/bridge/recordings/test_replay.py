@@ -224,6 +224,44 @@ def test_a_run_id_already_in_the_dataset_is_refused_and_the_run_kept(tmp_path):
     assert pq.read_table(out / "runs.parquet").to_pylist() == before
 
 
+def test_a_run_id_stored_under_another_scenario_is_refused_and_its_row_kept(tmp_path):
+    # the same id replayed from another format: the Parquet sink's own check sees only
+    # its scenario's partitions, and the run's runs.parquet row would be replaced
+    write_highd(tmp_path / "hd", highd_vehicles(n_frames=3, count=2))
+    write_ind(tmp_path / "ind", n_frames=10)
+    out = tmp_path / "out"
+    common = ["--out", str(out), "--run-id", "x", "--no-zenoh", "--no-progress"]
+    args = build_parser().parse_args(["replay", str(tmp_path / "hd"), "--format", "highd",
+                                      *common])  # fmt: skip
+    assert args.func(args) == 0
+    before = pq.read_table(out / "runs.parquet").to_pylist()
+    args = build_parser().parse_args(["replay", str(tmp_path / "ind"), "--format", "ind",
+                                      *common])  # fmt: skip
+    with pytest.raises(UserError, match="run x already has data under"):
+        args.func(args)
+    assert pq.read_table(out / "runs.parquet").to_pylist() == before
+    assert not list(out.glob("*/scenario=replay-ind"))
+
+
+def test_a_runs_file_that_cannot_be_read_is_refused_and_left_as_it_is(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=3, count=2))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "runs.parquet").write_bytes(b"not parquet")
+    result = risknet("replay", str(tmp_path / "rec"), "--format", "highd", "--out", str(out),
+                     "--no-zenoh", "--no-progress", check=False)  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith("risknet: error:") and "runs.parquet: cannot read it" in (
+        result.stderr
+    )
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["runs.parquet"]  # no partition made
+    assert (out / "runs.parquet").read_bytes() == b"not parquet"
+    result = risknet("export", str(out), "--run", "x", "--format", "highd", "--out",
+                     str(tmp_path / "e"), check=False)  # fmt: skip
+    assert result.returncode == 2 and "runs.parquet: cannot read it" in result.stderr
+
+
 def test_a_folder_without_recordings_is_refused(tmp_path):
     (tmp_path / "empty").mkdir()
     result = risknet("replay", str(tmp_path / "empty"), "--format", "ind", "--out",

@@ -126,3 +126,31 @@ else:
     assert python("run") == "completed"
     (row,) = pq.read_table(out / "runs.parquet").to_pylist()
     assert row["run_id"] == "again" and row["status"] == "completed"
+
+
+@pytest.mark.sumo
+def test_a_first_row_that_cannot_be_written_closes_sumo_and_leaves_nothing(tmp_path):
+    """The run's first row is written after SUMO started (a full disk, a runs.parquet
+    spoiled since the check): SUMO is closed, so the error reaches the real stderr and
+    not SUMO's log, and the run's inputs and empty parts go."""
+    out = tmp_path / "d"
+    code = f"""
+import sys
+import bridge.sim.run as run
+from bridge.sim.spec import RunSpec
+
+def full(root, record):
+    raise OSError("No space left on device (test)")
+
+run.upsert_run = full
+try:
+    run.execute_run(RunSpec("intersection", duration=2.0, out={str(out)!r}, run_id="r"))
+except OSError as exc:
+    print("raised", exc, file=sys.stderr)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "raised No space left on device (test)" in done.stderr
+    left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
+    assert left == []
