@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from bridge.recordings.drone import TRACKS_COLUMNS, TRACKS_META_COLUMNS
-from bridge.recordings.stored import StoredRun, track_numbers
+from bridge.recordings.stored import StoredRun, frame_numbers, track_numbers
 from bridge.recordings.writing import write_recording
 
 RECORDING_META_COLUMNS = (
@@ -30,7 +30,7 @@ RECORDING_META_COLUMNS = (
 def drone_tables(run: StoredRun, recording: int) -> dict[str, pd.DataFrame]:
     a = run.agents
     track = track_numbers(a, first=0)
-    frame = a["step"].to_numpy(dtype=np.int64)
+    frame = frame_numbers(run)
     heading = a["heading"].to_numpy()
     accel, speed = a["accel"].to_numpy(), a["speed"].to_numpy()
     initial = pd.Series(frame).groupby(track).transform("min").to_numpy()

@@ -29,7 +29,7 @@ from bridge.recordings.highd import (
     dhw_beyond_gap,
 )
 from bridge.recordings.recording import find_rows
-from bridge.recordings.stored import StoredRun, track_numbers
+from bridge.recordings.stored import StoredRun, frame_numbers, track_numbers
 from bridge.recordings.writing import write_recording
 
 LANE_HALF_WIDTH_M = 1.75  # for the lane markings of a carriageway with one lane
@@ -50,14 +50,15 @@ def segment(run: StoredRun) -> tuple[float, float, float, float]:
 def highd_tables(run: StoredRun, recording: int) -> dict[str, pd.DataFrame]:
     x0, x1, y0, y1 = segment(run)
     a = run.agents
-    a = a[(a.x >= x0) & (a.x <= x1) & (a.y >= y0) & (a.y <= y1)].reset_index(drop=True)
+    mask = ((a.x >= x0) & (a.x <= x1) & (a.y >= y0) & (a.y <= y1)).to_numpy()
+    a = a[mask].reset_index(drop=True)
     track = track_numbers(a, first=1)
     direction_of = _directions(a, track)
     direction = direction_of[track]
     lane_id = _lane_ids(a)
     length, width = a["length"].to_numpy(), a["width"].to_numpy()
     xc, yc = a["x"].to_numpy() - x0, y1 - a["y"].to_numpy()  # y down, from the top
-    frame = a["step"].to_numpy(dtype=np.int64)
+    frame = frame_numbers(run)[mask]
     cols = {
         "frame": frame,
         "id": track,

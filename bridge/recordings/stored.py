@@ -72,6 +72,14 @@ def read_stored_run(root: str | Path, run_id: str) -> StoredRun:
     )
 
 
+def frame_numbers(run: StoredRun) -> np.ndarray:
+    """Each agent row's frame at the export's rate of 1 / step length: the run's time
+    over its step. A SUMO run's steps are those already; a replay keeps the source's
+    frame numbers as steps (5, 10, ... of a 25 Hz recording replayed at 0.2 s), which
+    at 5 Hz would put every row five times later."""
+    return np.rint(run.agents["time"].to_numpy() / run.step_length_s).astype(np.int64)
+
+
 def track_numbers(agents: pd.DataFrame, first: int) -> np.ndarray:
     """Integer track ids ``first, first+1, ...`` in order of first appearance (then id)."""
     ids = agents["agent_id"].to_numpy(dtype=str)

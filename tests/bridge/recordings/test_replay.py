@@ -335,6 +335,60 @@ def test_a_replayed_highd_run_exports_back_to_highd(tmp_path):
     assert (tmp_path / "x" / "data" / "02_tracks.csv").exists()
 
 
+def test_an_export_that_fails_midway_leaves_no_half_recording(tmp_path):
+    # a full disk or a file in the way at the third file: the two written before it
+    # would be left, and every retry refused ("01_tracks.csv exists already")
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=5, count=2))
+    data = tmp_path / "data"
+    _replay_here(tmp_path / "rec", data, "r1")
+    out = tmp_path / "x"
+    blocker = out / "data" / ".01_recordingMeta.csv.tmp"
+    blocker.mkdir(parents=True)
+    (blocker / "keep").write_text("x")
+    result = risknet("export", str(data), "--run", "r1", "--format", "ind", "--out", str(out),
+                     check=False)  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "01_recordingMeta.csv: cannot write it" in result.stderr
+    assert sorted(p.name for p in (out / "data").iterdir()) == [blocker.name]
+    # a folder in the way of the data folder itself: one line too
+    (tmp_path / "y").mkdir()
+    (tmp_path / "y" / "data").write_text("a file")
+    result = risknet("export", str(data), "--run", "r1", "--format", "ind", "--out",
+                     str(tmp_path / "y"), check=False)  # fmt: skip
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
+    # once the way is clear the same export goes through
+    (blocker / "keep").unlink()
+    blocker.rmdir()
+    risknet("export", str(data), "--run", "r1", "--format", "ind", "--out", str(out))
+    assert len(list((out / "data").glob("01_*"))) == 5
+
+
+def test_a_strided_replay_exports_at_its_own_times(tmp_path):
+    """A 25 Hz recording replayed at 0.2 s keeps the source's frame numbers (5, 10, ...)
+    as steps; exported at 5 Hz it must keep its times, not run five times slower."""
+    from bridge.recordings.export import export_run
+    from bridge.recordings.replay import ReplaySpec, replay
+
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=30, count=2))
+    data = tmp_path / "data"
+    replay(ReplaySpec(recording=read_highd(tmp_path / "rec")[0], out=data, run_id="s5",
+                      step_length=0.2))  # fmt: skip
+    strided = read_table(data, "agents").to_pandas()
+    assert strided["step"].min() > 1  # the source's frame numbers, not 0, 1, ...
+    for fmt, read in (("highd", read_highd), ("ind", lambda p: (read_drone(p, "ind"),))):
+        out = tmp_path / fmt
+        export_run(data, "s5", fmt, out, 1)
+        rec = read(out)[0]
+        assert rec.frame_rate == pytest.approx(5.0)
+        again = tmp_path / f"again-{fmt}"
+        replay(ReplaySpec(recording=rec, out=again, run_id="back"))
+        back = read_table(again, "agents").to_pandas()
+        assert sorted(back["time"].round(6).unique()) == sorted(
+            strided["time"].round(6).unique()
+        ), fmt
+
+
 def test_a_sink_that_fails_to_close_leaves_a_failed_row_and_the_data(tmp_path):
     """As a run does: the other sinks close, the row says failed with the reason (it
     stayed 'running'), and the failure is raised afterwards."""
