@@ -28,6 +28,7 @@ SUFFIXES = {
     "recordingMeta": "_recordingMeta.csv",
 }
 _NAME = re.compile(r"^(\d+)_(tracks|tracksMeta|recordingMeta)\.csv$")
+MAX_WHOLE = 2**53  # the largest id or frame number read (see _numbers)
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,10 @@ def _folder_and_wanted(path: Path, recording: int | None) -> tuple[Path, int | N
         return path.parent, named
     if not path.is_dir():
         raise RecordingError(f"{path}: no such file or folder")
-    if (path / "data").is_dir():
+    # data/ as the datasets ship it, unless the files lie in the folder itself
+    if (path / "data").is_dir() and (
+        any((path / "data").glob("*_tracks.csv")) or not any(path.glob("*_tracks.csv"))
+    ):
         return path / "data", recording
     return path, recording
 
@@ -141,7 +145,31 @@ def _numbers(path: Path, table: pd.DataFrame, name: str, whole: bool) -> np.ndar
                 f"{path}, line {row + 2}: column {name!r} is not a whole number: "
                 f"{str(column.iloc[row])!r}"
             )
+        # ids and frames index arrays and build int64 keys: one below -1 (the drone
+        # datasets' "none"), or past 2^53 (where a float64 no longer holds every whole
+        # number), would wrap or collide silently
+        outside = np.flatnonzero((values < -1) | (values > MAX_WHOLE))
+        if outside.size:
+            row = int(outside[0])
+            raise RecordingError(
+                f"{path}, line {row + 2}: column {name!r} must be from -1 to 2^53: "
+                f"{str(column.iloc[row])!r}"
+            )
     return values
+
+
+#: [Hz] the frame rates a recording may have: the drone datasets record at 25 Hz;
+#: below 1 Hz nothing moves smoothly enough to score, and a rate near 0 would make
+#: the steps' times astronomically far apart (the encounters' PET search never ends)
+FRAME_RATE_RANGE_HZ = (1.0, 1000.0)
+
+
+def checked_frame_rate(path: Path, value: float) -> float:
+    """recordingMeta's ``frameRate``, refused (naming the file) outside the range."""
+    lo, hi = FRAME_RATE_RANGE_HZ
+    if not lo <= value <= hi:
+        raise RecordingError(f"{path}, line 2: frameRate {value:g} Hz is outside {lo:g}-{hi:g} Hz")
+    return value
 
 
 def _parser_message(exc: Exception) -> str:

@@ -15,7 +15,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
+from bridge.recordings.csvfiles import (
+    checked_frame_rate,
+    find_recording,
+    meta_rows,
+    one_row,
+    read_table,
+)
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.formats import DRONE_DATASETS
 from bridge.recordings.kinds import fill_sizes, kinds_of_classes
@@ -40,9 +46,7 @@ def read_drone(path, dataset: str, recording: int | None = None) -> Recording:
         )
     files = find_recording(path, recording)
     meta = one_row(files.recording_meta, numeric=RECORDING_META_REQUIRED)
-    rate = float(meta["frameRate"])
-    if not rate > 0:
-        raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
+    rate = checked_frame_rate(files.recording_meta, float(meta["frameRate"]))
     numeric_meta = tuple(c for c in TRACKS_META_COLUMNS if c != "class")
     tracks_meta = read_table(
         files.tracks_meta, numeric=numeric_meta, text=("class",), whole=("trackId",)

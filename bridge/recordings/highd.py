@@ -19,7 +19,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.csvfiles import find_recording, meta_rows, one_row, read_table
+from bridge.recordings.csvfiles import (
+    checked_frame_rate,
+    find_recording,
+    meta_rows,
+    one_row,
+    read_table,
+)
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.kinds import fill_sizes, kinds_of_classes
 from bridge.recordings.recording import Recording, find_rows, sort_by_frame
@@ -59,9 +65,7 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
         numeric=("id", "frameRate", "speedLimit", "duration"),
         text=("upperLaneMarkings", "lowerLaneMarkings"),
     )
-    rate = float(meta["frameRate"])
-    if not rate > 0:
-        raise RecordingError(f"{files.recording_meta}, line 2: frameRate must be > 0")
+    rate = checked_frame_rate(files.recording_meta, float(meta["frameRate"]))
     tracks_meta = read_table(
         files.tracks_meta, numeric=_NUMERIC_META, text=("class",), whole=_WHOLE_META
     )

@@ -136,6 +136,20 @@ BAD_INPUTS = {
         lambda d: _break(d / "data" / "01_tracksMeta.csv", "Truck", "Spaceship"),
         "01_tracksMeta.csv, line 2: unknown class 'Spaceship'",
     ),
+    # past 2^53 a float64 id no longer holds the number; it wrapped to -2^63 silently
+    "huge id": (
+        lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,100000000000000000000,"),
+        "01_tracks.csv, line 2: column 'id' must be from -1 to 2^53",
+    ),
+    "negative frame": (
+        lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n-5,1,"),
+        "01_tracks.csv, line 2: column 'frame' must be from -1 to 2^53",
+    ),
+    # a rate near 0 puts the frames ages apart: the replay never ended (PET's search)
+    "tiny frame rate": (
+        lambda d: _break(d / "data" / "01_recordingMeta.csv", "\n1,25.0,", "\n1,1e-09,"),
+        "01_recordingMeta.csv, line 2: frameRate 1e-09 Hz is outside 1-1000 Hz",
+    ),
 }
 
 
@@ -268,6 +282,15 @@ def test_a_folder_without_recordings_is_refused(tmp_path):
                      str(tmp_path / "out"), "--no-zenoh", check=False)  # fmt: skip
     assert result.returncode == 2 and "no recording files" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_files_beside_an_empty_data_folder_are_found(tmp_path):
+    write_highd(tmp_path / "rec", highd_vehicles(n_frames=3, count=2))
+    flat = tmp_path / "flat"
+    (tmp_path / "rec" / "data").rename(flat)  # the three files directly in flat/
+    (flat / "data").mkdir()  # and an unrelated, empty data/ beside them
+    rec, _ = read_highd(flat)
+    assert rec.recording_id == 1
 
 
 def test_exid_lanelets_become_lanes_and_lead_ids_leaders(tmp_path):
