@@ -198,14 +198,20 @@ def batch_to_frame(batch: pa.RecordBatch, index: int = 0) -> Frame:
                 columns[name] = _strings(batch, name, required=False)
     except QueryError as exc:
         raise QueryError(f"frame {index}: {exc}") from None
+    derived_speed = np.hypot(columns["vx"], columns["vy"])
     if "speed" not in columns:
-        columns["speed"] = np.hypot(columns["vx"], columns["vy"])
+        columns["speed"] = derived_speed
+    else:  # a null speed is derived too (docs/zenoh.md), row by row
+        columns["speed"] = np.where(np.isnan(columns["speed"]), derived_speed, columns["speed"])
     if "accel" in columns:
         columns["accel"] = np.nan_to_num(columns["accel"], nan=0.0)
     if "mass" in columns and np.isnan(columns["mass"]).any():  # a missing mass: the kind's
         columns["mass"] = np.where(np.isnan(columns["mass"]), mass_for_kinds(kind), columns["mass"])
+    step = _scalar(batch, "step", index)
+    if not (step == int(step) and 0 <= step < 2**31):  # the pairs table's int32 step
+        raise QueryError(f"frame {index}: step {step:g} is not a whole number from 0 to 2^31 - 1")
     frame = Frame.from_kinematics(
-        step=int(_scalar(batch, "step", index)),
+        step=int(step),
         time=_scalar(batch, "time", 0.0),
         agent_id=agent_id,
         kind=kind,

@@ -106,17 +106,17 @@ class ScoreService:
                 )
             frames = decode_query(payload.to_bytes(), self.limits)
             table = self.score(frames)
+            frame = frames[-1]
+            metadata = {**self._metadata, "risknet.step": str(frame.step),
+                        "risknet.time": f"{frame.time!r}"}  # fmt: skip
+            body = encode_ipc(table, metadata)
         except QueryError as exc:
             self._refuse(query, str(exc), "bad query")
             return
         except Exception as exc:  # a defect, not the client's fault: say so, keep serving
+            # (the encoding too: raised here it would end the service's only worker)
             self._refuse(query, f"internal error: {type(exc).__name__}: {exc}", "internal")
             return
-        frame = frames[-1]
-        body = encode_ipc(
-            table,
-            {**self._metadata, "risknet.step": str(frame.step), "risknet.time": f"{frame.time!r}"},
-        )
         with contextlib.suppress(Exception):
             query.reply(self.key, body, encoding=self._arrow)
             self.stats.answered += 1

@@ -119,6 +119,8 @@ def test_a_hand_computed_pair_and_the_table_contract(service):
         (lambda f: f.update(length=[4.5, -1.0, 12.0]), "column length"),
         (lambda f: f.update(heading=np.array(["n", "e", "s"])), "column 'heading' must be numeric"),
         (lambda f: f.update(agent_id=np.array(["a", "a", "c"])), "duplicate ids"),
+        # the pairs table's step is int32: 2^31 ended in "internal error: OverflowError"
+        (lambda f: f.update(step=np.full(3, 2**31)), "step 2.14748e.09 is not a whole number"),
     ],
 )
 def test_a_bad_frame_gets_an_error_naming_the_column_and_the_service_keeps_serving(
@@ -131,6 +133,14 @@ def test_a_bad_frame_gets_an_error_naming_the_column_and_the_service_keeps_servi
     ):
         service.score(frame)
     assert service.score(three_cars()).num_rows == 6
+
+
+def test_a_null_speed_is_derived_from_the_velocity(service):
+    # docs/zenoh.md: a null speed is derived from vx, vy; it was refused as "not finite"
+    columns = {k: np.asarray(v) for k, v in three_cars().items()}
+    given = pa.table({**columns, "speed": pa.array([30.0, 20.0, 25.0])})
+    nulls = pa.table({**columns, "speed": pa.array([None, 20.0, None], type=pa.float64())})
+    assert service.score(nulls).to_pandas().equals(service.score(given).to_pandas())  # NaN = NaN
 
 
 def test_queries_over_the_limits_or_not_arrow_get_error_replies(service):
@@ -201,3 +211,33 @@ def test_forecast_adds_risk_forecast_as_a_run_computes_it():
     assert got.ego_id.astype(str).tolist() == ids[scores.pairs.i].tolist()  # same pair order
     assert got.other_id.astype(str).tolist() == ids[scores.pairs.j].tolist()
     np.testing.assert_array_equal(got.risk_forecast.to_numpy(), want)
+
+
+def test_a_reply_that_cannot_be_encoded_is_an_error_and_the_service_keeps_serving(monkeypatch):
+    # in this process: the service's only worker thread must outlive a failure in the
+    # reply's encoding (it ran outside the worker's error handling and ended the thread)
+    import bridge.serve.service as service_module
+    from bridge.live.bus import LiveBus
+
+    bus = LiveBus.open(listen=[f"tcp/127.0.0.1:{free_port()}"])
+    real = service_module.encode_ipc
+    calls = []
+
+    def failing_once(table, metadata):
+        calls.append(1)
+        if len(calls) == 1:
+            raise pa.ArrowInvalid("cannot encode (test)")
+        return real(table, metadata)
+
+    monkeypatch.setattr(service_module, "encode_ipc", failing_once)
+    service = service_module.ScoreService(bus.session)
+    try:
+        payload = encode_frames(three_cars())
+        (first,) = bus.session.get("risknet/score", payload=payload, timeout=10)
+        assert "internal error: ArrowInvalid: cannot encode (test)" in first.err.payload.to_string()
+        (second,) = bus.session.get("risknet/score", payload=payload, timeout=10)
+        assert second.ok is not None
+        assert pa.ipc.open_stream(second.ok.payload.to_bytes()).read_all().num_rows == 6
+    finally:
+        service.close()
+        bus.close()
