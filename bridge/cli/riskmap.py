@@ -15,6 +15,8 @@ from bridge.sim.spec import FORECAST_MODELS, ForecastError
 if TYPE_CHECKING:  # numpy is imported where it is used: the parser stays light
     import numpy as np
 
+MIN_CELL_M, MAX_CELL_M = 0.05, 100.0  # --cell: the map's grid [m]
+
 
 def add_riskmap_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", metavar="DATA", help="dataset root (as written by 'risknet run')")
@@ -29,7 +31,9 @@ def add_riskmap_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print R_i and the map's integral as JSON")
     p.add_argument("--forecast-model", choices=FORECAST_MODELS, default="learned")
     p.add_argument("--forecast-checkpoint", metavar="FILE.pt")
-    p.add_argument("--cell", type=float, default=0.5, metavar="M", help="grid cell [m] (0.5)")
+    p.add_argument(
+        "--cell", type=float, default=0.5, metavar="M", help="grid cell [m], 0.05-100 (0.5)"
+    )
 
 
 def cmd_riskmap(args: argparse.Namespace) -> int:
@@ -38,8 +42,11 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
     from bridge.sim.riskmap import RiskMapError, moment
     from risknet.probabilistic import risk_map
 
-    if not args.cell > 0:
-        raise UserError(f"--cell expects a positive size in m, got {args.cell}")
+    # a grid of centimetre cells over a scene runs to billions of cells
+    if not MIN_CELL_M <= args.cell <= MAX_CELL_M:
+        raise UserError(
+            f"--cell expects a size from {MIN_CELL_M:g} to {MAX_CELL_M:g} m, got {args.cell:g}"
+        )
     out = Path(args.out or "riskmap.png")
     if not args.json:
         if not out.parent.is_dir():

@@ -10,6 +10,7 @@ interacting pairs from ``pairs/``, the engine parameters from the run's row in
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,6 +100,8 @@ def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=
 
     root = Path(root)
     row = _run_row(root, run_id)
+    if not (math.isfinite(time_s) and time_s >= 0):
+        raise RiskMapError(f"--time {time_s:g}: expected a simulated time of 0 s or more")
     if not on_grid(time_s):
         raise RiskMapError(f"--time {time_s:g}: forecasts are made every {DT:g} s")
     scenario = row["scenario"]
@@ -108,7 +111,10 @@ def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=
         raise RiskMapError(str(exc)) from None
     t0 = time_s - (MAX_HISTORY - 1) * DT - 1e-6
     window = (pc.field("time") >= t0) & (pc.field("time") <= time_s + 1e-6)
-    agents = ds.dataset(partition_dir(root, "agents", scenario, run_id), format="parquet")
+    folder = partition_dir(root, "agents", scenario, run_id)
+    if not folder.is_dir():  # a row without its data (removed, or another dataset's)
+        raise RiskMapError(f"{folder}: missing (the run's agents table)")
+    agents = ds.dataset(folder, format="parquet")
     table = agents.to_table(filter=window)
     frames = [f for f in _frames(table) if on_grid(f.time)]
     if not frames or abs(frames[-1].time - time_s) > 1e-6:

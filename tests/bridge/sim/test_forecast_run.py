@@ -1,6 +1,7 @@
 """Risk forecasting in a real run: the columns, the forecasts table, the topic, riskmap."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,21 @@ def test_riskmap_recomputes_the_forecast_and_integrates_to_r_i(tmp_path):
                        "--out", bad, check=False)  # fmt: skip
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
         assert message in proc.stderr, proc.stderr
+    # times and cells that are no moment or no grid: one line, not a traceback
+    for args, message in (
+        (["--time", "inf"], "expected a simulated time of 0 s or more"),
+        (["--time", "nan"], "expected a simulated time of 0 s or more"),
+        (["--time", "3", "--cell", "1e-6"], "--cell expects a size from 0.05 to 100 m"),
+    ):
+        proc = risknet("riskmap", out, "--run", "rm", "--forecast-model", "cv", "--json", *args,
+                       check=False)  # fmt: skip
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert message in proc.stderr, proc.stderr
+    # a run whose row is there but whose tables are not
+    shutil.rmtree(out / "agents")
+    proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
+                   "--json", check=False)  # fmt: skip
+    assert proc.returncode == 2 and "missing (the run's agents table)" in proc.stderr
 
 
 @pytest.mark.parametrize(
