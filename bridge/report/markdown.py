@@ -19,7 +19,8 @@ Definitions (fixed; risknet's docs/evaluation.md has them in full):
 - **detected**: the actor-target pair has an alarm step in
   [start - 1 s, conflict]; **lead time** = conflict - the first such step.
 - **steady share** / **episodes**: over [first alarm, conflict], the share of
-  steps in alarm and the number of episodes (means over detected events).
+  steps in alarm (the forecast measures': their 0.2 s steps) and the number of
+  episodes (means over detected events).
 - **false alarms per hour**: episodes on all pairs of the control runs per
   simulated hour (per 100 agents: per 100 agent-hours).
 - **thresholds**: (a) conventional: ttc, ttc_2d <= 3 s, thw <= 1 s,

@@ -17,6 +17,8 @@ from bridge.report.alarms import Detection, detect, join_steps, window_score
 from bridge.report.collect import Collected, EventTrace
 from bridge.report.measures import CONVENTIONAL, REFERENCE_MEASURE, REFERENCE_THRESHOLD_S
 from bridge.report.ranking import average_precision, roc_auc, roc_curve
+from risknet.measures import FORECAST_COLUMNS
+from risknet.predict.dataset import DT as FORECAST_DT_S
 
 EQUAL_FAR = "equal_far"
 CONVENTIONAL_SET = "conventional"
@@ -61,10 +63,22 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
     return {"median": float(median), "p25": float(p25), "p75": float(p75)}
 
 
+#: the forecast columns are computed on the predictor's grid (every FORECAST_DT_S), not
+#: every step: their steady share counts those steps only, or a 0.1 s run would cap it
+#: at about one half
+FORECAST_MEASURES = frozenset(column.name for column in FORECAST_COLUMNS)
+
+
+def _cadence_s(measure: str, step_length_s: float) -> float:
+    if measure in FORECAST_MEASURES:
+        return max(step_length_s, FORECAST_DT_S)
+    return step_length_s
+
+
 def _detections(traces: list[EventTrace], measure: str, threshold_score: float) -> list[Detection]:
     return [
         detect(t.time, t.step, t.risk[measure], threshold_score, t.start_time, t.conflict_time,
-               t.step_length_s, join_steps(t.step_length_s))
+               _cadence_s(measure, t.step_length_s), join_steps(t.step_length_s))
         for t in traces
     ]  # fmt: skip
 

@@ -184,3 +184,26 @@ def test_roc_auc_and_average_precision_on_a_known_case():
     fpr, tpr = roc_curve(pos, neg)
     assert (fpr[0], tpr[0], fpr[-1], tpr[-1]) == (0.0, 0.0, 1.0, 1.0)
     assert np.isnan(roc_auc(pos, np.array([])))
+
+
+def test_a_forecast_measures_steady_share_counts_its_own_steps():
+    # risk_forecast is computed every 0.2 s of a 0.1 s run (NaN between: never in
+    # alarm). In alarm at every forecast from 6 s to the conflict at 8 s, it is as
+    # steady as a measure can be; counted over 0.1 s steps it read about one half.
+    from bridge.report.collect import EventTrace
+    from bridge.report.summary import _detections
+
+    time = np.round(np.arange(101) * 0.1, 10)
+    step = np.arange(101)
+    forecast = np.full(101, -np.inf)
+    forecast[60:81:2] = 1.0
+    every = np.where(time >= 6.0 - 1e-9, 1.0, 0.0)
+    trace = EventTrace(kind="cut_in", scenario="highway", run_id="r", event_id="e", actor="a",
+                       target="b", start_time=5.0, conflict_time=8.0, end_time=9.0, min_ttc=1.0,
+                       step_length_s=0.1, time=time, step=step,
+                       risk={"risk_forecast": forecast, "ttc": every})  # fmt: skip
+    (d,) = _detections([trace], "risk_forecast", 1.0)
+    assert d.detected and d.lead_time_s == pytest.approx(2.0)
+    assert d.steady_share == pytest.approx(1.0)  # 11 of the 11 forecasts in 6.0..8.0 s
+    (d,) = _detections([trace], "ttc", 1.0)  # a measure of every step: 21 of 21 steps
+    assert d.steady_share == pytest.approx(1.0)
