@@ -17,13 +17,31 @@ def _positive(text: str) -> float:
     return value
 
 
+def _controller_key(text: str) -> str:
+    """argparse type: a Zenoh key expression that names one controller."""
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(text)
+    except Exception:  # zenoh's own error type
+        raise argparse.ArgumentTypeError(f"{text!r} is not a Zenoh key expression") from None
+    # several matching queryables would race for the first reply, and risknet/** would
+    # reach the run's own queryables
+    if "*" in text:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} has a wildcard (*, ** or $*); give the controller's exact key"
+        )
+    return text
+
+
 def add_control_options(p) -> None:
     g = p.add_argument_group("external control over Zenoh (docs/control.md)")
     g.add_argument(
         "--controller",
+        type=_controller_key,
         metavar="KEYEXPR",
-        help="lock-step: after each step, query KEYEXPR with the step's agents and pairs "
-        "and apply the commands it replies with before the next step",
+        help="lock-step: after each step, query KEYEXPR (one key, no wildcards) with the "
+        "step's agents and pairs and apply the commands it replies with before the next step",
     )
     g.add_argument(
         "--controller-timeout",
@@ -55,17 +73,16 @@ def control_hooks(args: argparse.Namespace, bus, live_sinks: list) -> tuple:
     realtime = getattr(args, "realtime", None)
     if controller is not None and bus is None:
         raise UserError("--controller talks over Zenoh: drop --no-zenoh")
-    if controller is not None:
-        import zenoh
-
-        try:
-            zenoh.KeyExpr(controller)
-        except Exception:  # zenoh's own error type
-            raise UserError(f"--controller {controller!r} is not a Zenoh key expression") from None
     hooks = []
     if bus is not None:
+
+        def report_control(run_id: str, fields: dict) -> None:  # into that run's status
+            for sink in live_sinks:
+                if sink.run_id == run_id:
+                    sink.status_extra.update(fields)
+
         timeout = getattr(args, "controller_timeout", DEFAULT_CONTROLLER_TIMEOUT_S)
-        hooks.append(control_hook_factory(bus.session, controller, timeout))
+        hooks.append(control_hook_factory(bus.session, controller, timeout, report=report_control))
     if realtime is not None:
 
         def report(fields: dict) -> None:  # into the status messages of the run's sinks

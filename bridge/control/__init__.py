@@ -8,6 +8,7 @@ Contracts: docs/control.md.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 from bridge.control.options import DEFAULT_CONTROLLER_TIMEOUT_S
@@ -18,14 +19,17 @@ def control_hook_factory(
     controller: str | None = None,
     timeout_s: float = DEFAULT_CONTROLLER_TIMEOUT_S,
     created: list | None = None,
+    report: Callable[[str, dict], None] | None = None,
 ) -> Callable:
     """A hook factory for ``execute_run``: free-running control on ``session``, and
-    lock-step with ``controller`` when given; ``created`` collects the hooks."""
+    lock-step with ``controller`` when given; ``created`` collects the hooks;
+    ``report(run_id, fields)`` receives each run's control figures as they change."""
 
     from bridge.control.hooks import ControlHook
 
     def factory(context):
-        hook = ControlHook(session, context.run_id, controller, timeout_s)
+        run_report = None if report is None else functools.partial(report, context.run_id)
+        hook = ControlHook(session, context.run_id, controller, timeout_s, run_report)
         if created is not None:
             created.append(hook)
         return hook

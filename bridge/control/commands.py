@@ -4,16 +4,18 @@ One command row names an agent (``agent_id``) and says what to do with it at the
 next step (docs/control.md):
 
 - ``add: true`` with ``kind`` (default ``car``), optionally ``length``/``width`` [m],
-  and a pose: a new external vehicle;
+  and a pose: a new external vehicle (``kind``, ``length`` and ``width`` only here:
+  a vehicle in the simulation keeps its own);
 - a pose: ``x, y`` [m, box centre], ``heading`` [rad, 0 = +x, counter-clockwise] and
   ``speed`` [m/s]; the vehicle is moved there (SUMO's ``moveToXY``, so the traffic
   around reacts to it);
 - or a manoeuvre: ``speed`` [m/s] (the speed after the step), ``accel`` [m/s^2]
   (the speed changes by accel x step length), ``lane_change``: ``left`` or ``right``;
-- ``release: true`` hands the agent back to SUMO.
+- ``release: true``, alone in its row, hands the agent back to SUMO.
 
 The first command for an existing SUMO vehicle takes it over. In Arrow, a null (or
-NaN) field is an absent one, so one table can mix poses and manoeuvres.
+NaN) field is an absent one, so one table can mix poses and manoeuvres. ``add`` and
+``release`` are booleans (JSON true/false, Arrow bool), never strings or numbers.
 """
 
 from __future__ import annotations
@@ -86,22 +88,40 @@ def command_from_row(row: dict, index: int) -> Command:
     where = f"command for {agent_id!r}"
     numbers = {n: _number(row, n, where) for n in ("length", "width", "x", "y", "heading")}
     numbers.update(speed=_number(row, "speed", where), accel=_number(row, "accel", where))
+    add, release = _flag(row, "add", where), _flag(row, "release", where)
     kind = row.get("kind") or "car"
     if kind not in VEHICLE_KINDS:
         raise ControlError(f"{where}: kind {kind!r} is not one of {', '.join(VEHICLE_KINDS)}")
     lane_change = row.get("lane_change")
     if lane_change not in (None, "left", "right"):
         raise ControlError(f"{where}: lane_change must be 'left' or 'right', got {lane_change!r}")
+    if release:
+        # judged on the row, not the Command: an absent kind reads as "car" there
+        others = [n for n, v in numbers.items() if v is not None]
+        others += [n for n in ("kind", "lane_change") if row.get(n) is not None]
+        others += ["add"] if add else []
+        if others:
+            raise ControlError(f"{where}: release takes no other field (got {', '.join(others)})")
+    elif not add:
+        # a vehicle's kind and size are read once when it enters the simulation, so
+        # changing them later would misplace its box; an added one gets them before
+        for name in ("kind", "length", "width"):
+            if row.get(name) is not None:
+                raise ControlError(f"{where}: {name} is only for add (a vehicle keeps its own)")
     command = Command(
-        agent_id=agent_id,
-        add=bool(row.get("add") or False),
-        kind=kind,
-        lane_change=lane_change,
-        release=bool(row.get("release") or False),
-        **numbers,
+        agent_id=agent_id, add=add, kind=kind, lane_change=lane_change, release=release, **numbers
     )
     _check(command, where)
     return command
+
+
+def _flag(row: dict, name: str, where: str) -> bool:
+    value = row.get(name)
+    if value is None:
+        return False
+    if not isinstance(value, bool):  # "false" or 0 would read as true or slip through
+        raise ControlError(f"{where}: {name} must be true or false, got {value!r}")
+    return value
 
 
 def _check(c: Command, where: str) -> None:
@@ -122,8 +142,6 @@ def _check(c: Command, where: str) -> None:
         )
     if c.speed is not None and c.accel is not None:
         raise ControlError(f"{where}: give speed or accel, not both")
-    if c.release and (c.add or c.has_pose or c.speed is not None or c.accel is not None):
-        raise ControlError(f"{where}: release takes no other field")
 
 
 def parse_commands(payload: bytes, encoding: str = "") -> list[Command]:
@@ -163,16 +181,70 @@ def _json_rows(payload: bytes) -> list[dict]:
     return data
 
 
+#: the Arrow types each column may have (a null column: all absent)
+_STRING_COLUMNS = ("agent_id", "kind", "lane_change")
+_BOOL_COLUMNS = ("add", "release")
+
+
 def _arrow_rows(payload: bytes) -> list[dict]:
+    """The rows of an Arrow IPC stream, its columns and row count checked before any
+    row is decoded (a compressed stream is refused unread: it states its own
+    decompressed size, so a few KiB could ask for gigabytes)."""
     import pyarrow as pa
 
+    from bridge.live.codec import IpcStreamError, refuse_compressed
+
     try:
-        table = pa.ipc.open_stream(pa.py_buffer(payload)).read_all()
+        reader = pa.ipc.open_stream(pa.py_buffer(payload))  # reads the schema only
     except (pa.ArrowInvalid, OSError) as exc:
         raise ControlError(f"commands: neither JSON nor an Arrow IPC stream ({exc})") from None
-    if "agent_id" not in table.column_names:
-        raise ControlError("commands: the Arrow table has no agent_id column")
+    _check_schema(reader.schema)
+    try:
+        refuse_compressed(payload)
+    except IpcStreamError as exc:
+        raise ControlError(f"commands: {exc}") from None
+    batches, rows = [], 0
+    while True:
+        try:
+            batch = reader.read_next_batch()  # uncompressed: views of the payload
+        except StopIteration:
+            break
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise ControlError(f"commands: unreadable Arrow batch ({exc})") from None
+        rows += batch.num_rows
+        if rows > MAX_COMMANDS:
+            raise ControlError(f"more than {MAX_COMMANDS} commands in one message, the limit")
+        batches.append(batch)
+    table = pa.Table.from_batches(batches, reader.schema)
     return [{k: v for k, v in row.items() if v is not None} for row in table.to_pylist()]
+
+
+def _check_schema(schema) -> None:
+    import pyarrow as pa
+
+    unknown = sorted(set(schema.names) - set(FIELDS))
+    if unknown:
+        raise ControlError(f"commands: unknown field(s) {', '.join(unknown)}")
+    if "agent_id" not in schema.names:
+        raise ControlError("commands: the Arrow table has no agent_id column")
+    if len(set(schema.names)) != len(schema.names):
+        raise ControlError("commands: the Arrow table has a column twice")
+    for field in schema:
+        t = field.type
+        if pa.types.is_null(t):
+            continue
+        if field.name in _STRING_COLUMNS:
+            if pa.types.is_dictionary(t):
+                t = t.value_type
+            ok, want = pa.types.is_string(t) or pa.types.is_large_string(t), "strings"
+        elif field.name in _BOOL_COLUMNS:
+            ok, want = pa.types.is_boolean(t), "booleans"
+        else:
+            ok, want = pa.types.is_integer(t) or pa.types.is_floating(t), "numbers"
+        if not ok:
+            raise ControlError(
+                f"commands: column {field.name!r} must hold {want}, got {field.type}"
+            )
 
 
 def encode_commands(commands: list[dict]) -> bytes:

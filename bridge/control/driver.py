@@ -33,9 +33,11 @@ class ExternalDriver:
         self._types: dict[str, str] = {}  # kind -> the vType made for external vehicles
         self.applied = 0
 
-    def apply(self, session, commands: list[Command]) -> None:
-        """Carry out ``commands`` before the next step (ControlError: none is half-done
-        for the failing agent; earlier ones of the list are applied)."""
+    def apply(self, session, commands: list[Command], refused=None) -> None:
+        """Carry out ``commands`` before the next step. One the run cannot follow raises
+        ControlError (the earlier ones of the list are applied), or, given ``refused``,
+        goes to ``refused(command, error)`` and the others are carried out. A command is
+        checked before it changes its vehicle, so a refused one leaves it as it was."""
         if not commands and not session.controlled:
             return  # the usual lock-step answer: nothing to do, not even a look at SUMO
         sumo = session.sumo
@@ -47,15 +49,24 @@ class ExternalDriver:
             self.modes.pop(gone, None)
         for command in commands:
             try:
-                self._apply_one(session, sumo, command, present)
-            except ControlError:
-                raise
-            except Exception as exc:  # libsumo's TraCIException: SUMO's own refusal
-                text = " ".join(str(exc).split())[:200]
-                raise ControlError(
-                    f"command for {command.agent_id!r}: SUMO refused it ({text})"
-                ) from None
+                self._follow(session, sumo, command, present)
+            except ControlError as exc:
+                if refused is None:
+                    raise
+                refused(command, exc)
+                continue
             self.applied += 1
+
+    def _follow(self, session, sumo, command: Command, present: set[str]) -> None:
+        try:
+            self._apply_one(session, sumo, command, present)
+        except ControlError:
+            raise
+        except Exception as exc:  # libsumo's TraCIException: SUMO's own refusal
+            text = " ".join(str(exc).split())[:200]
+            raise ControlError(
+                f"command for {command.agent_id!r}: SUMO refused it ({text})"
+            ) from None
 
     def _apply_one(self, session, sumo, c: Command, present: set[str]) -> None:
         vid = c.agent_id
@@ -72,22 +83,31 @@ class ExternalDriver:
         elif c.release:
             self._release(session, sumo, vid)
             return
-        elif vid not in session.controlled:
-            self.modes[vid] = (sumo.vehicle.getSpeedMode(vid), sumo.vehicle.getLaneChangeMode(vid))
-            sumo.vehicle.setSpeedMode(vid, 0)
-            sumo.vehicle.setLaneChangeMode(vid, 0)
-            session.controlled.add(vid)
+        else:
+            # the checks first: a refused command must not leave its vehicle taken over
+            if c.has_pose:  # against the lanes of the vehicle's own class, as moveToXY maps it
+                self._check_on_network(sumo, c, sumo.vehicle.getVehicleClass(vid))
+            if c.lane_change is not None:
+                target = self._lane_target(sumo, vid, c.lane_change)
+            if vid not in session.controlled:
+                self.modes[vid] = (
+                    sumo.vehicle.getSpeedMode(vid),
+                    sumo.vehicle.getLaneChangeMode(vid),
+                )
+                sumo.vehicle.setSpeedMode(vid, 0)
+                sumo.vehicle.setLaneChangeMode(vid, 0)
+                session.controlled.add(vid)
         if c.has_pose:
-            if not c.add:  # an added one was checked before it was added
-                self._check_on_network(sumo, c)
             self._pose(sumo, c)
         elif c.speed is not None:
             sumo.vehicle.setSpeed(vid, c.speed)
         if c.accel is not None:
             dt = sumo.simulation.getDeltaT()
             sumo.vehicle.setSpeed(vid, max(0.0, sumo.vehicle.getSpeed(vid) + c.accel * dt))
-        if c.lane_change is not None:
-            self._lane_change(sumo, vid, c.lane_change)
+        if c.lane_change is not None:  # an added vehicle has a pose, so no lane change
+            # held long enough for the change to finish: with the sublane model SUMO moves
+            # the vehicle across at its lateral speed, over several steps
+            sumo.vehicle.changeLane(vid, target, LANE_CHANGE_HOLD_S)
 
     def _add(self, sumo, c: Command) -> None:
         type_id = self._types.get(c.kind)
@@ -96,7 +116,7 @@ class ExternalDriver:
             sumo.vehicletype.copy("DEFAULT_VEHTYPE", type_id)
             sumo.vehicletype.setVehicleClass(type_id, _VCLASS[c.kind])
             self._types[c.kind] = type_id
-        self._check_on_network(sumo, c)
+        self._check_on_network(sumo, c, _VCLASS[c.kind])
         # no route: SUMO puts it on some edge, and the pose below moves it at once
         sumo.vehicle.add(c.agent_id, routeID="", typeID=type_id)
         if c.length is not None:
@@ -109,9 +129,9 @@ class ExternalDriver:
         self.pending.add(c.agent_id)
 
     @staticmethod
-    def _check_on_network(sumo, c: Command) -> None:
+    def _check_on_network(sumo, c: Command, vclass: str) -> None:
         try:
-            edge, pos, lane = sumo.simulation.convertRoad(c.x, c.y, False, _VCLASS[c.kind])
+            edge, pos, lane = sumo.simulation.convertRoad(c.x, c.y, False, vclass)
         except Exception:  # libsumo's TraCIException: no road for that position at all
             edge = ""
         if edge:
@@ -125,8 +145,10 @@ class ExternalDriver:
 
     @staticmethod
     def _pose(sumo, c: Command) -> None:
-        # our pose is the box centre; SUMO places the front bumper, angle from north, clockwise
-        half = 0.5 * (c.length or sumo.vehicle.getLength(c.agent_id))
+        # our pose is the box centre; SUMO places the front bumper, angle from north, clockwise.
+        # The vehicle's own length (an added one: set from the command), which is the one
+        # the run reads back at departure to find the centre again.
+        half = 0.5 * sumo.vehicle.getLength(c.agent_id)
         front_x = c.x + half * math.cos(c.heading)
         front_y = c.y + half * math.sin(c.heading)
         angle = (90.0 - math.degrees(c.heading)) % 360.0
@@ -135,15 +157,13 @@ class ExternalDriver:
             sumo.vehicle.setSpeed(c.agent_id, c.speed)
 
     @staticmethod
-    def _lane_change(sumo, vid: str, direction: str) -> None:
+    def _lane_target(sumo, vid: str, direction: str) -> int:
         index = sumo.vehicle.getLaneIndex(vid)
         lanes = sumo.edge.getLaneNumber(sumo.vehicle.getRoadID(vid))
         target = index + (1 if direction == "left" else -1)  # SUMO counts lanes from the right
         if not 0 <= target < lanes:
             raise ControlError(f"lane change {direction} for {vid!r}: no lane there")
-        # held long enough for the change to finish: with the sublane model SUMO moves the
-        # vehicle across at its lateral speed, over several steps
-        sumo.vehicle.changeLane(vid, target, LANE_CHANGE_HOLD_S)
+        return target
 
     def _release(self, session, sumo, vid: str) -> None:
         if vid not in session.controlled:

@@ -4,7 +4,8 @@
   scored, one Zenoh query carrying the step's agents and pairs; the reply's commands
   are applied before SUMO's next step, so a run with the same seed and the same
   controller gives the same tables) and free-running (``risknet/<run>/control``:
-  whatever arrived since the last step is applied at the next one).
+  whatever arrived since the last step is applied at the next one; what it cannot
+  follow is dropped and counted, the run goes on).
 - :class:`RealtimePacer`: ``--realtime FACTOR`` holds simulated time to the wall
   clock, and reports the achieved factor and the lag.
 
@@ -36,6 +37,7 @@ class ControlHook:
         run_id: str,
         controller: str | None = None,
         timeout_s: float = DEFAULT_CONTROLLER_TIMEOUT_S,
+        report: Callable[[dict], None] | None = None,
     ) -> None:
         import zenoh
 
@@ -46,6 +48,13 @@ class ControlHook:
         self.driver = ExternalDriver()
         self.queries = 0
         self.query_s = 0.0  # [s] wall time waiting for the controller
+        self.report = report  # receives {"control": self.figures()} when they change
+        # free-running: anyone may publish and a vehicle may leave between a put and
+        # the next step, so what the run cannot follow is dropped rather than fatal
+        self.dropped_messages = 0  # unreadable as a whole (format, limits)
+        self.dropped_commands = 0  # readable, but not for this simulation now
+        self.last_dropped = ""
+        self._reported: dict | None = None
         self._latest = None
         self._schema = pairs_schema(list(COLUMNS))
         self._arrow = zenoh.Encoding(ARROW_STREAM)
@@ -60,12 +69,39 @@ class ControlHook:
             self._latest = scores
 
     def before_step(self, session, step: int) -> None:
+        # every step of every publishing run passes here: without commands, no work
+        if not self._inbox and self._latest is None:
+            return
         while self._inbox:
             payload, encoding = self._inbox.popleft()
-            self.driver.apply(session, parse_commands(payload, encoding))
+            try:
+                commands = parse_commands(payload, encoding)
+            except ControlError as exc:
+                self.dropped_messages += 1
+                self.last_dropped = f"step {step}: {exc}"
+                continue
+            self.driver.apply(session, commands, refused=lambda c, exc: self._drop(step, exc))
         if self._latest is not None:
             scores, self._latest = self._latest, None
             self.driver.apply(session, self.ask(scores))
+        if self.report is not None:
+            figures = self.figures()
+            if figures != self._reported:
+                self._reported = figures
+                self.report({"control": figures})
+
+    def _drop(self, step: int, error: ControlError) -> None:
+        self.dropped_commands += 1
+        self.last_dropped = f"step {step}: {error}"
+
+    def figures(self) -> dict:
+        """Commands applied, free-running messages and commands dropped, the last reason."""
+        return {
+            "applied": self.driver.applied,
+            "dropped_messages": self.dropped_messages,
+            "dropped_commands": self.dropped_commands,
+            "last_dropped": self.last_dropped,
+        }
 
     def ask(self, scores) -> list:
         """One lock-step query with the step's agents (payload) and pairs (attachment)."""
@@ -75,32 +111,45 @@ class ControlHook:
         agents = encode_ipc(agents_arrow(scores), {**meta, "risknet.table": "agents"})
         pairs = encode_ipc(pairs_arrow(scores, self._schema), {**meta, "risknet.table": "pairs"})
         t0 = wallclock.perf_counter()
-        # The first query waits for the controller to come up (a get that nobody
-        # answers returns at once); later ones wait for its reply only.
+        # The first query waits for the controller to come up (a get that no queryable
+        # matches returns at once, empty); later ones wait for its reply only.
         deadline = t0 + self.timeout_s
         while True:
+            budget = max(deadline - wallclock.perf_counter(), 0.01)
+            started = wallclock.perf_counter()
             replies = list(
                 self.z.get(
                     self.controller,
                     payload=agents,
                     attachment=pairs,
                     encoding=self._arrow,
-                    timeout=max(deadline - wallclock.perf_counter(), 0.01),
+                    timeout=budget,
                 )
             )
+            # A queryable that matched but did not answer in time gives Zenoh's own
+            # "Timeout" error reply when the time is up; none that matched (never
+            # declared, or gone, even mid-query) gives nothing, at once.
+            elapsed = wallclock.perf_counter() - started
+            timed_out = bool(replies) and replies[0].ok is None and elapsed >= 0.99 * budget
+            if timed_out:
+                replies = []
             if replies or self.queries or wallclock.perf_counter() >= deadline:
                 break
             wallclock.sleep(0.05)
+        first = not self.queries
         self.queries += 1
-        waited = wallclock.perf_counter() - t0
-        self.query_s += waited
-        if replies and replies[0].ok is None and waited >= 0.99 * self.timeout_s:
-            replies = []  # Zenoh's own error reply when the time is up: no answer came
+        self.query_s += wallclock.perf_counter() - t0
         if not replies:
-            raise ControlError(
-                f"controller {self.controller}: no reply within {self.timeout_s:g} s "
-                f"(step {frame.step}, t = {frame.time:g} s)"
-            )
+            where = f"step {frame.step}, t = {frame.time:g} s"
+            if timed_out:
+                why = f"no reply within {self.timeout_s:g} s"
+            elif first:
+                why = (
+                    f"no queryable matched it in {self.timeout_s:g} s (start the controller first)"
+                )
+            else:  # it answered before: its queryable went away, mid-query or between
+                why = "no queryable matches it any more (the controller has gone)"
+            raise ControlError(f"controller {self.controller}: {why} ({where})")
         reply = replies[0]
         if reply.ok is None:
             text = reply.err.payload.to_string()[:300]

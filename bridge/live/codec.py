@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterable
 
 import numpy as np
@@ -81,3 +82,53 @@ def encode_ipc(table: pa.Table, metadata: dict[str, str] | None = None) -> bytes
 
 def decode_ipc(payload: bytes | memoryview) -> pa.Table:
     return pa.ipc.open_stream(pa.py_buffer(payload)).read_all()
+
+
+class IpcStreamError(ValueError):
+    """An Arrow IPC payload from outside (a scoring query, a controller's commands)
+    refused before it is decoded; one line."""
+
+
+def refuse_compressed(payload: bytes | memoryview) -> None:
+    """Refuse compressed record batches before Arrow decodes them: a compressed buffer
+    states its own decompressed size, which Arrow would allocate whatever the payload's
+    size (a 16 MiB query could ask for gigabytes)."""
+    try:
+        messages = pa.ipc.MessageReader.open_stream(pa.py_buffer(payload))
+        for message in messages:
+            if message.type != "schema" and _is_compressed(message.metadata.to_pybytes()):
+                raise IpcStreamError(
+                    "compressed Arrow IPC batches are not accepted; send them uncompressed"
+                )
+    except (pa.ArrowInvalid, OSError) as exc:
+        short = " ".join(str(exc).split())[:200]
+        raise IpcStreamError(f"not an Arrow IPC stream ({short})") from None
+
+
+def _table(meta: bytes, pos: int) -> tuple[int, tuple[int, ...]]:
+    """A flatbuffer table at ``pos``: its position and its vtable's field offsets."""
+    vtable = pos - struct.unpack_from("<i", meta, pos)[0]
+    size = struct.unpack_from("<H", meta, vtable)[0]
+    return pos, struct.unpack_from(f"<{(size - 4) // 2}H", meta, vtable + 4)
+
+
+def _child(meta: bytes, table: tuple[int, tuple[int, ...]], field: int):
+    pos, offsets = table
+    at = pos + offsets[field]
+    return _table(meta, at + struct.unpack_from("<I", meta, at)[0])
+
+
+def _is_compressed(meta: bytes) -> bool:
+    """Whether an IPC message's metadata (Arrow's Message flatbuffer, format/Message.fbs)
+    declares a body compression: Message.header (field 2) is a RecordBatch, or a
+    DictionaryBatch (header type 2) whose data (field 1) is one; RecordBatch field 3
+    is its compression."""
+    try:
+        message = _table(meta, struct.unpack_from("<I", meta, 0)[0])
+        header_type = meta[message[0] + message[1][1]]
+        batch = _child(meta, message, 2)
+        if header_type == 2:
+            batch = _child(meta, batch, 1)
+        return len(batch[1]) > 3 and batch[1][3] != 0
+    except (struct.error, IndexError):
+        raise IpcStreamError("not an Arrow IPC stream (malformed message metadata)") from None

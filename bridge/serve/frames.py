@@ -11,12 +11,11 @@ nothing), so an oversized query costs its bytes and no more.
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from bridge.live.codec import IpcStreamError, refuse_compressed
 from bridge.serve.limits import QueryLimits
 from risknet.client import REQUIRED_COLUMNS
 from risknet.frame import KIND_LABELS, Frame, mass_for_kinds
@@ -37,7 +36,10 @@ def read_batches(payload: bytes | memoryview, limits: QueryLimits) -> list[pa.Re
         raise QueryError("empty query: expected an Arrow IPC stream with one batch per frame")
     if size > limits.max_bytes:
         raise QueryError(f"payload of {size} bytes is over the limit of {limits.max_bytes}")
-    _refuse_compressed(payload)
+    try:
+        refuse_compressed(payload)
+    except IpcStreamError as exc:
+        raise QueryError(str(exc)) from None
     try:
         reader = pa.ipc.open_stream(pa.py_buffer(payload))
     except (pa.ArrowInvalid, OSError) as exc:
@@ -63,50 +65,6 @@ def read_batches(payload: bytes | memoryview, limits: QueryLimits) -> list[pa.Re
     if not batches:
         raise QueryError("the Arrow stream holds no frame (no record batch)")
     return batches
-
-
-def _refuse_compressed(payload: bytes | memoryview) -> None:
-    """Refuse compressed record batches before Arrow decodes them: a compressed buffer
-    states its own decompressed size, which Arrow would allocate whatever the payload's
-    size (a 16 MiB query could ask for gigabytes)."""
-    try:
-        messages = pa.ipc.MessageReader.open_stream(pa.py_buffer(payload))
-        for message in messages:
-            if message.type != "schema" and _is_compressed(message.metadata.to_pybytes()):
-                raise QueryError(
-                    "compressed Arrow IPC batches are not accepted; send them uncompressed"
-                )
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise QueryError(f"not an Arrow IPC stream ({_short(exc)})") from None
-
-
-def _table(meta: bytes, pos: int) -> tuple[int, tuple[int, ...]]:
-    """A flatbuffer table at ``pos``: its position and its vtable's field offsets."""
-    vtable = pos - struct.unpack_from("<i", meta, pos)[0]
-    size = struct.unpack_from("<H", meta, vtable)[0]
-    return pos, struct.unpack_from(f"<{(size - 4) // 2}H", meta, vtable + 4)
-
-
-def _child(meta: bytes, table: tuple[int, tuple[int, ...]], field: int):
-    pos, offsets = table
-    at = pos + offsets[field]
-    return _table(meta, at + struct.unpack_from("<I", meta, at)[0])
-
-
-def _is_compressed(meta: bytes) -> bool:
-    """Whether an IPC message's metadata (Arrow's Message flatbuffer, format/Message.fbs)
-    declares a body compression: Message.header (field 2) is a RecordBatch, or a
-    DictionaryBatch (header type 2) whose data (field 1) is one; RecordBatch field 3
-    is its compression."""
-    try:
-        message = _table(meta, struct.unpack_from("<I", meta, 0)[0])
-        header_type = meta[message[0] + message[1][1]]
-        batch = _child(meta, message, 2)
-        if header_type == 2:
-            batch = _child(meta, batch, 1)
-        return len(batch[1]) > 3 and batch[1][3] != 0
-    except (struct.error, IndexError):
-        raise QueryError("not an Arrow IPC stream (malformed message metadata)") from None
 
 
 def _short(exc: BaseException) -> str:

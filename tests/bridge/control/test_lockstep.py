@@ -104,10 +104,10 @@ class Controller:
         self.session.close()
 
 
-def controlled_run(out: Path, answer, *extra: str, duration: float = 1.0):
+def controlled_run(out: Path, answer, *extra: str, duration: float = 1.0, scenario="highway"):
     controller = Controller(answer)
     try:
-        return risknet("run", "highway", "--duration", duration, "--out", out, "--no-progress",
+        return risknet("run", scenario, "--duration", duration, "--out", out, "--no-progress",
                        "--connect", controller.endpoint, "--require-zenoh",
                        "--controller", "test/ctl", *extra, check=False)  # fmt: skip
     finally:
@@ -182,7 +182,11 @@ def test_no_controller_in_time_ends_the_run_failed(tmp_path):
                    "--listen", endpoint, "--controller", "nobody/here",
                    "--controller-timeout", "0.5", check=False)  # fmt: skip
     assert proc.returncode == 2
-    assert "controller nobody/here: no reply within 0.5 s" in proc.stderr.strip().splitlines()[-1]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert (
+        "controller nobody/here: no queryable matched it in 0.5 s (start the controller" in lines[0]
+    )
     runs = ds.dataset(tmp_path / "runs.parquet").to_table().to_pylist()
     assert runs[0]["status"] == "failed"
 
@@ -201,6 +205,86 @@ def test_a_slow_controller_is_a_timeout_too(tmp_path):
         release.set()
     assert proc.returncode == 2 and "no reply within 0.3 s (step 2" in proc.stderr
     assert not math.isnan(read_table(tmp_path, "agents").column("x").to_numpy()[0])
+
+
+# A controller in its own process that answers steps 1 and 2, then dies holding the
+# query of step 3 (a crash: no reply, no goodbye).
+DYING_CONTROLLER = """
+import json, os, sys
+import pyarrow as pa
+import zenoh
+
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"peer"')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+session = zenoh.open(cfg)
+
+def on_query(query):
+    agents = pa.ipc.open_stream(query.payload.to_bytes())
+    if int(agents.schema.metadata[b"risknet.step"]) >= 3:
+        os._exit(3)
+    with query:
+        query.reply("test/dying", b"[]")
+
+session.declare_queryable("test/dying", on_query)
+print("ready", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_controller_that_has_gone_is_named_so_not_a_timeout(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    controller = subprocess.Popen(
+        [sys.executable, "-c", DYING_CONTROLLER, endpoint],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert controller.stdout.readline().strip() == "ready", controller.stderr.read()
+        # a timeout this long would fail the test's own time limit if the run waited it out
+        proc = risknet("run", "highway", "--duration", "2", "--out", tmp_path, "--no-progress",
+                       "--connect", endpoint, "--require-zenoh", "--controller", "test/dying",
+                       "--controller-timeout", "600", check=False, timeout=240)  # fmt: skip
+    finally:
+        controller.stdin.close()
+        controller.wait(timeout=30)
+    assert controller.returncode == 3  # it did die on the query of step 3
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    gone = "controller test/dying: no queryable matches it any more (the controller has gone)"
+    assert f"{gone} (step 3, t = 0.3 s)" in lines[0]
+    runs = ds.dataset(tmp_path / "runs.parquet").to_table().to_pylist()
+    assert runs[0]["status"] == "failed" and gone in runs[0]["error"]
+
+
+def test_a_bicycle_pose_is_checked_against_the_lanes_bicycles_use(tmp_path):
+    # On the intersection's W_in (default parameters) the bike lane's centre line runs at
+    # y = -4.05 and the road lane's at y = -1.62: y = -13.5 is 9.45 m from the first (on
+    # the network for a bicycle) and 11.9 m from the second (off it for a car).
+    poses = {}
+
+    def answer(agents, step):
+        if step < 3:
+            return b"[]"
+        x = -80.0 + 0.4 * (step - 3)
+        poses[step + 1] = x
+        command = {"agent_id": "bike", "x": x, "y": -13.5, "heading": 0.0, "speed": 4.0}
+        if step == 3:
+            command.update(add=True, kind="bicycle")
+        return json.dumps([command]).encode()
+
+    proc = controlled_run(tmp_path, answer, scenario="intersection")
+    assert proc.returncode == 0, proc.stderr
+    agents = read_table(tmp_path, "agents").to_pandas()
+    bike = agents[agents.agent_id == "bike"].set_index("step")
+    assert (bike.kind == "bicycle").all() and bike.controlled.all()
+    steps = sorted(set(poses) & set(bike.index))
+    assert len(steps) >= 5 and steps[0] == 4
+    np.testing.assert_allclose(bike.x[steps], [poses[s] for s in steps], atol=1e-6)
+    np.testing.assert_allclose(bike.y[steps], -13.5, atol=1e-6)
 
 
 def test_controller_needs_zenoh(tmp_path):
