@@ -71,7 +71,7 @@ def _engine(args: argparse.Namespace):
 def cmd_replay(args: argparse.Namespace) -> int:
     from bridge.recordings.errors import RecordingError
     from bridge.recordings.recording import frame_stride
-    from bridge.recordings.replay import ReplaySpec, new_replay_id
+    from bridge.recordings.replay import ReplaySpec, check_window, new_replay_id
     from bridge.store.runs import RunsFileError
 
     if args.compare and args.format != "highd":
@@ -99,6 +99,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
             flush_steps=args.flush_steps,
         )
     except ValueError as exc:  # a --run-id that cannot name a run
+        raise UserError(str(exc)) from None
+    try:
+        check_window(spec)
+    except RecordingError as exc:
         raise UserError(str(exc)) from None
     bus, options = open_live(args)
     try:

@@ -232,8 +232,10 @@ def _recording_meta(run, recording: int, tracks, meta) -> pd.DataFrame:
         "totalDrivenDistance": float(meta["traveledDistance"].sum()),
         "totalDrivenTime": float(meta["numFrames"].sum()) / rate,
         "numVehicles": len(meta),
-        "numCars": int((classes == "car").sum()),
-        "numTrucks": int((classes == "truck").sum()),
+        # highD has cars and trucks only: numCars + numTrucks = numVehicles, so a bus
+        # counts as a truck and anything else (a motorcycle) as a car
+        "numCars": int((~classes.isin(("truck", "bus"))).sum()),
+        "numTrucks": int(classes.isin(("truck", "bus")).sum()),
         "upperLaneMarkings": _markings(tracks, 1),
         "lowerLaneMarkings": _markings(tracks, 2),
     }

@@ -128,10 +128,7 @@ def replay(
     stream = frames(spec.recording, spec.start_s, spec.end_s, spec.step_length)
     first = next(stream, None)
     if first is None:
-        raise RecordingError(
-            f"{spec.recording.source.get('tracks', 'recording')}: no frame between "
-            f"--from {spec.start_s} and --to {spec.end_s}"
-        )
+        raise _no_frame(spec)
     record = _first_record(spec, step_length, first)
     # as a run: an id the dataset holds under any scenario is refused before anything
     # is written (its runs.parquet row would be replaced)
@@ -175,6 +172,27 @@ def replay(
         if failure is not None:  # only for a run that had completed: nothing else is raised
             raise failure
     return record
+
+
+def check_window(spec: ReplaySpec) -> None:
+    """Raise RecordingError if the spec's window holds no frame (as :func:`replay`
+    would, but before a command line opens Zenoh or draws its progress bar)."""
+    if next(frames(spec.recording, spec.start_s, spec.end_s, spec.step_length), None) is None:
+        raise _no_frame(spec)
+
+
+def _no_frame(spec: ReplaySpec) -> RecordingError:
+    source = spec.recording.source.get("tracks", "recording")
+    start, end = spec.start_s, spec.end_s
+    if start is None and end is None:
+        return RecordingError(f"{source}: no frame (the tracks file has no rows)")
+    if start is not None and end is not None:
+        window = f"between {start:g} s and {end:g} s (--from, --to)"
+    elif start is not None:
+        window = f"from {start:g} s on (--from)"
+    else:
+        window = f"up to {end:g} s (--to)"
+    return RecordingError(f"{source}: no frame {window}")
 
 
 def _chain(first: Frame, rest):

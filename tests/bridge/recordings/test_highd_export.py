@@ -35,3 +35,18 @@ def test_dhw_thw_and_ttc_divide_the_same_corner_distance():
     # highD's ttc divides dhw (not the gap) by the closing speed: 30 m / 2 m/s
     assert truck["ttc"] == pytest.approx(15.0)
     assert tracks.loc[2, ["dhw", "thw", "ttc"]].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_vehicle_counts_add_up_with_kinds_highd_does_not_have():
+    # highD has Car and Truck only; a bus and a motorcycle were counted in neither
+    run = _run()
+    extra = run.agents.copy()
+    extra["agent_id"] = ["bus", "moto"]
+    extra["kind"] = ["bus", "motorcycle"]
+    extra["y"] = -14.0
+    agents = pd.concat([run.agents, extra], ignore_index=True)
+    tables = highd_tables(StoredRun("r", "replay-highd", {}, 0.04, run.started_at, agents), 1)
+    meta = tables["recordingMeta"].iloc[0]
+    assert meta["numVehicles"] == 4
+    assert (meta["numCars"], meta["numTrucks"]) == (2, 2)  # car + motorcycle, truck + bus
+    assert sorted(tables["tracksMeta"]["class"]) == ["Bus", "Car", "Motorcycle", "Truck"]

@@ -145,6 +145,12 @@ BAD_INPUTS = {
         lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n-5,1,"),
         "01_tracks.csv, line 2: column 'frame' must be from -1 to 2^53",
     ),
+    "no rows": (
+        lambda d: (d / "data" / "01_tracks.csv").write_text(
+            (d / "data" / "01_tracks.csv").read_text().splitlines()[0] + "\n"
+        ),
+        "01_tracks.csv: no frame (the tracks file has no rows)",
+    ),
     # a rate near 0 puts the frames ages apart: the replay never ended (PET's search)
     "tiny frame rate": (
         lambda d: _break(d / "data" / "01_recordingMeta.csv", "\n1,25.0,", "\n1,1e-09,"),
@@ -212,7 +218,7 @@ def test_the_highd_reader_names_the_file_and_line_of_what_it_refuses(tmp_path, c
         (["--format", "highd", "--step-length", "nan"], "must be a positive number of seconds"),
         (["--format", "highd", "--step-length", "inf"], "must be a positive number of seconds"),
         (["--format", "highd", "--run-id", "a b"], "run id 'a b': use 1-128 letters"),
-        (["--format", "highd", "--from", "100"], "no frame between --from 100"),
+        (["--format", "highd", "--from", "100"], "no frame from 100 s on (--from)"),
     ],
 )
 def test_unknown_format_recording_or_step_is_refused(tmp_path, args, message):
