@@ -212,8 +212,9 @@ def build_table(
             take = dict.pop if consume else dict.__getitem__
             values = np.concatenate([take(chunk, field.name) for chunk in chunks]) if chunks else []
         if field.name in dictionaries:
-            codes = pa.array(np.asarray(values, dtype=np.int32), type=pa.int32())
-            array = pa.DictionaryArray.from_arrays(codes, dictionaries[field.name])
+            codes = np.asarray(values, dtype=np.int32)
+            codes, dictionary = _compact(codes, dictionaries[field.name])
+            array = pa.DictionaryArray.from_arrays(pa.array(codes, type=pa.int32()), dictionary)
         elif _is_dictionary(field):
             array = pa.array(values, type=pa.string()).dictionary_encode()
             if array.type != field.type:
@@ -222,6 +223,28 @@ def build_table(
             array = pa.array(values, type=field.type, from_pandas=field.name in NULL_WHEN_NAN)
         columns.append(array)
     return pa.Table.from_arrays(columns, schema=schema)
+
+
+#: a dictionary longer than this is cut to the words a row group uses (see _compact)
+COMPACT_DICTIONARY_ABOVE = 4096
+
+
+def _compact(codes: np.ndarray, dictionary: pa.Array) -> tuple[np.ndarray, pa.Array]:
+    """The codes into, and the dictionary of, the words these rows use, where the run's
+    vocabulary is long: Parquet stores a column's whole dictionary in every row group,
+    so a long run's groups would each carry every id seen since its start (a day at a
+    busy junction: over 100,000 ids per group, where a group uses a few hundred).
+    O(vocabulary + rows); short runs keep the shared dictionary as it is."""
+    size = len(dictionary)
+    if size <= COMPACT_DICTIONARY_ABOVE or not codes.size:
+        return codes, dictionary
+    used = np.zeros(size, dtype=bool)
+    used[codes] = True
+    keep = np.flatnonzero(used)
+    if 2 * keep.size > size:  # most words in use: not worth a new dictionary
+        return codes, dictionary
+    remap = np.cumsum(used, dtype=np.int32) - 1  # old code -> its rank among the kept
+    return remap[codes], dictionary.take(pa.array(keep, type=pa.int64()))
 
 
 _KIND_NAMES = np.array(KIND_LABELS, dtype=object)

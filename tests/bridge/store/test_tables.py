@@ -82,3 +82,31 @@ def test_vocabulary_new_words_among_known_ones_and_the_dictionary_kept_up():
     assert before.to_pylist() == ["a", "b"]  # a flush's snapshot does not change
     assert vocab.codes(np.array([], dtype=object)).tolist() == []
     assert [vocab.word(k) for k in (3, 0)] == ["c", "a"]
+
+
+def test_a_row_group_of_a_long_run_carries_only_the_ids_it_uses(tmp_path):
+    # Parquet writes a column's dictionary into every row group: with the run's whole
+    # vocabulary there, each group of a long run carried every id seen since its start
+    import pyarrow.parquet as pq
+
+    vocab = Vocabulary()
+    vocab.codes(np.array([f"gone{k}" for k in range(200_000)], dtype=object))
+    scores = step(7)
+    chunks = [coded_pairs_columns(scores, vocab.codes(scores.frame.agent_id))]
+    schema = pairs_schema(list(scores.measures))
+    dictionaries = {"ego_id": vocab.dictionary(), "other_id": vocab.dictionary(),
+                    "ego_kind": KIND_DICTIONARY, "other_kind": KIND_DICTIONARY}  # fmt: skip
+    table = build_table(chunks, schema, dictionaries)
+    assert len(table["ego_id"].chunk(0).dictionary) <= 30  # the step's 30 agents at most
+    expected = build_table([pairs_columns(scores)], schema)  # the plain string path
+    for name in ("ego_id", "other_id"):
+        assert table[name].to_pylist() == expected[name].to_pylist()
+    pq.write_table(table, tmp_path / "part.parquet")
+    assert (tmp_path / "part.parquet").stat().st_size < 100_000  # 200,000 ids: ~2 MB
+    # a short run's vocabulary is kept as it is (every group shares it)
+    small = Vocabulary()
+    codes = small.codes(scores.frame.agent_id)
+    short = build_table([coded_pairs_columns(scores, codes)], schema,
+                        {**dictionaries, "ego_id": small.dictionary(),
+                         "other_id": small.dictionary()})  # fmt: skip
+    assert short["ego_id"].chunk(0).dictionary.equals(small.dictionary())
