@@ -8,10 +8,12 @@ from ._types import ParamSpec, ScenarioError, ScenarioFamily
 from .core import (
     FAMILIES,
     MAX_DURATION_S,
+    MAX_SEED,
     BuiltScenario,
     build,
     build_network,
     check_duration,
+    check_seed,
     coerce_param,
     default_cache_dir,
     resolve_params,
@@ -21,6 +23,7 @@ from .netbuild import SCHEMA_VERSION
 __all__ = [
     "FAMILIES",
     "MAX_DURATION_S",
+    "MAX_SEED",
     "SCHEMA_VERSION",
     "BuiltScenario",
     "ParamSpec",
@@ -29,6 +32,7 @@ __all__ = [
     "build",
     "build_network",
     "check_duration",
+    "check_seed",
     "default_cache_dir",
     "coerce_param",
     "resolve_params",

@@ -39,6 +39,20 @@ def check_duration(value: object) -> float:
     return duration
 
 
+#: the largest seed: SUMO's --seed is a C int, and SUMO refuses more only once it
+#: starts, after the network and the demand are built
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(value: object) -> int:
+    """``value`` as a seed in [0, MAX_SEED], or a ScenarioError."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ScenarioError(f"bad seed {value!r}; expected a whole number from 0 to {MAX_SEED}")
+    if not 0 <= value <= MAX_SEED:
+        raise ScenarioError(f"bad seed {value!r}; expected a whole number from 0 to {MAX_SEED}")
+    return int(value)
+
+
 def get_family(family: str) -> ScenarioFamily:
     try:
         return FAMILIES[family]
@@ -110,8 +124,7 @@ def build(
     out_dir."""
     fam = get_family(family)
     p = resolve_params(family, params)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ScenarioError(f"bad seed {seed!r}; expected a non-negative integer")
+    seed = check_seed(seed)
     duration = check_duration(duration)
     net_params = {s.name: p[s.name] for s in fam.params if s.affects_network}
     src = fam.network(p)

@@ -93,7 +93,7 @@ PARAMS = (
         "length of the recorded segment centred on the road (m)",
         minimum=100.0,
         maximum=1000.0,
-        affects_network=False,
+        # the on-ramp's merge is placed from the segment (_merge_x)
     ),
     ParamSpec(
         "initial_fill",

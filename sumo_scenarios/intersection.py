@@ -123,8 +123,12 @@ def network(p: Mapping[str, object]) -> NetSource:
         )
         edges.append(f'    <edge id="{a}_in" from="{a}" to="C" {common}/>')
         edges.append(f'    <edge id="{a}_out" from="C" to="{a}" {common}/>')
+    # at a traffic light the crossings are signalled: netconvert wants them prioritised
+    # (it warns and overrides "false" there)
+    crossing_priority = "true" if p["control"] == "signal" else "false"
     crossings = [
-        f'    <crossing node="C" edges="{a}_in {a}_out" priority="false" width="4.00"/>'
+        f'    <crossing node="C" edges="{a}_in {a}_out" priority="{crossing_priority}" '
+        'width="4.00"/>'
         for a in arms
     ]
     nod = '<?xml version="1.0" encoding="UTF-8"?>\n<nodes>\n' + "\n".join(nodes) + "\n</nodes>\n"

@@ -281,6 +281,8 @@ def _seeds(value: object, path: tuple) -> list[int]:
         )
     if any(s < 0 for s in seeds):
         raise _Bad(path, "seeds must be >= 0")
+    if max(seeds) > sumo_scenarios.MAX_SEED:  # SUMO's --seed is a C int
+        raise _Bad(path, f"seeds must be at most {sumo_scenarios.MAX_SEED}, got {max(seeds)}")
     dupes = sorted(s for s, n in collections.Counter(seeds).items() if n > 1)
     if dupes:
         raise _Bad(path, f"seed {dupes[0]} listed twice")

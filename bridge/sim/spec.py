@@ -69,12 +69,11 @@ class RunSpec:
 
         try:
             sumo_scenarios.check_duration(self.duration)
+            sumo_scenarios.check_seed(self.seed)
         except sumo_scenarios.ScenarioError as exc:
             raise ValueError(str(exc)) from None
         if not (math.isfinite(self.step_length) and 0 < self.step_length <= 10):
             raise ValueError(f"step length must be in (0, 10] seconds, got {self.step_length}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.run_id is not None:
             check_run_id(self.run_id)
         if self.forecast is not None:

@@ -31,16 +31,18 @@ INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs sk
 
 
 # A run id names a folder (``run=R``, ``_inputs/R``) and a Zenoh key chunk
-# (``risknet/R/...``): no separators, wildcards or ``=``, and not hidden.
+# (``risknet/R/...``): no separators, wildcards or ``=``, and not hidden. Not digits
+# only either: hive partitioning reads ``run=007`` as the integer 7 (pyarrow), so the
+# partition would no longer join with runs.parquet's string run_id.
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
 def check_run_id(run_id: str) -> str:
     """``run_id`` if it can name a run, else ValueError with the rule."""
-    if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id):
+    if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id) or run_id.isdigit():
         raise ValueError(
             f"run id {run_id!r}: use 1-128 letters, digits, '.', '_' or '-', "
-            "starting with a letter or digit"
+            "starting with a letter or digit, not digits only"
         )
     return run_id
 

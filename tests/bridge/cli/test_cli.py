@@ -25,6 +25,10 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--run-id", "a/b"], "run id 'a/b': use 1-128 letters"),
         (["run", "highway", "--run-id", "r*"], "run id 'r*'"),
         (["run", "highway", "--run-id", ".hidden"], "run id '.hidden'"),
+        # hive partitioning would read run=007 as the integer 7
+        (["run", "highway", "--run-id", "007"], "not digits only"),
+        # SUMO's --seed is a C int: it refused this only after the build, mid-header
+        (["run", "highway", "--seed", "99999999999"], "bad seed 99999999999"),
         (["run"], "scenario"),
         (["bogus"], "invalid choice"),
     ],
