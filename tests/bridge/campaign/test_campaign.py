@@ -107,8 +107,11 @@ BAD = [
     ),
     ('name = "x"\nseeds = [1, -2]\n[[matrix]]\nscenario = "highway"\n', 2, "seeds[1]"),
     # SUMO's --seed is a C int: every such run failed, after its network was built
-    ('name = "x"\nseeds = {start = 2147483647, count = 2}\n[[matrix]]\nscenario = "highway"\n',
-     2, "seeds must be at most 2147483647"),
+    (
+        'name = "x"\nseeds = {start = 2147483647, count = 2}\n[[matrix]]\nscenario = "highway"\n',
+        2,
+        "seeds must be at most 2147483647",
+    ),
     ('name = "x"\n[[matrix]]\nscenario = "highway"\n', 1, 'missing key "seeds"'),
     ('name = "x"\nseeds = [1]\n', 1, "no [[matrix]]"),
     ('name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "motorway"\n', 4, "unknown scenario family"),
