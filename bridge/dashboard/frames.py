@@ -51,12 +51,32 @@ class MeasureInfo:
     higher_is_riskier: bool
 
 
+class BadMeasure(ValueError):
+    """The measure asked for is a column that holds no numbers (user input)."""
+
+
+def _numeric(data_type: pa.DataType) -> bool:
+    """Whether a column can be read as floats (strings, ids and lists cannot)."""
+    return (
+        pa.types.is_integer(data_type) or pa.types.is_floating(data_type)
+        or pa.types.is_boolean(data_type) or pa.types.is_decimal(data_type)
+    )  # fmt: skip
+
+
 def measure_infos(pairs_schema: pa.Schema) -> dict[str, MeasureInfo]:
     """The ranked measures of a pairs table (a direction in its ``risknet.columns``
-    metadata, or the registry's for a table read from Parquet)."""
+    metadata, or the registry's for a table read from Parquet).
+
+    The metadata comes from whoever published the table on Zenoh: an entry that is not
+    an object, or a column that holds no numbers, is no measure (it could not be drawn)."""
     meta = (pairs_schema.metadata or {}).get(b"risknet.columns")
     if meta:
-        info = json.loads(meta)
+        try:
+            info = json.loads(meta)
+        except ValueError:
+            info = {}
+        if not isinstance(info, dict):
+            info = {}
     else:
         from risknet.measures import COLUMNS
 
@@ -64,11 +84,20 @@ def measure_infos(pairs_schema: pa.Schema) -> dict[str, MeasureInfo]:
             n: {"unit": c.unit, "higher_is_riskier": c.higher_is_riskier}
             for n, c in COLUMNS.items()
         }
-    return {
-        name: MeasureInfo(name, info[name].get("unit", ""), bool(info[name]["higher_is_riskier"]))
-        for name in pairs_schema.names
-        if name in info and info[name].get("higher_is_riskier") is not None
-    }
+    measures = {}
+    for column in pairs_schema:
+        entry = info.get(column.name)
+        if (
+            isinstance(entry, dict)
+            and entry.get("higher_is_riskier") is not None
+            and _numeric(column.type)
+        ):
+            unit = entry.get("unit")
+            measures[column.name] = MeasureInfo(
+                column.name, unit if isinstance(unit, str) else "",
+                bool(entry["higher_is_riskier"]),
+            )  # fmt: skip
+    return measures
 
 
 def _strings(column: pa.ChunkedArray | pa.Array) -> pa.Array:
@@ -162,7 +191,12 @@ def frame_message(
     top: int = 10,
     measures: dict[str, MeasureInfo] | None = None,
 ) -> dict:
-    """The ``frame`` message of one step (what the page draws; docs/dashboard.md)."""
+    """The ``frame`` message of one step (what the page draws; docs/dashboard.md).
+
+    :class:`BadMeasure` when ``measure`` is a pairs column that holds no numbers (an id);
+    a measure the table does not have is drawn grey (no values), like a step without it."""
+    if measure in pairs.column_names and not _numeric(pairs.schema.field(measure).type):
+        raise BadMeasure(f"measure {measure!r}: that column of the pairs table holds no numbers")
     measures = measure_infos(pairs.schema) if measures is None else measures
     info = measures.get(measure) or MeasureInfo(measure, "", True)
     values, ego_rows, other_rows = agent_values(agents, pairs, measure, info.higher_is_riskier)

@@ -34,6 +34,39 @@ COMPLETE_STEPS = 32
 TABLES = ("agents", "pairs")
 
 
+class BadRunId(ValueError):
+    """A run id that cannot be one chunk of a Zenoh key (user input)."""
+
+
+def check_run_key(run_id: str) -> str:
+    """``run_id`` if it can name one run in ``risknet/<run_id>/...``, else :class:`BadRunId`.
+
+    Refused: what Zenoh refuses as a key (an empty chunk, ``#``, ``?``, a lone ``$``)
+    and also what it would take as a wildcard (``*``, ``**``, ``$*``): the page names
+    one run, and a wildcard would ask, or subscribe to the tables of, every run."""
+    import zenoh
+
+    problem = not run_id or any(c in run_id for c in "/*$")
+    if not problem:
+        try:
+            zenoh.KeyExpr(f"risknet/{run_id}/network")
+        except Exception:  # zenoh.ZError: the reason is Zenoh's, with Rust source paths
+            problem = True
+    if problem:
+        raise BadRunId(
+            f"bad run id {run_id!r}: a run id is one non-empty part of a Zenoh key, "
+            "without '/', '*', '$', '#' or '?'"
+        )
+    return run_id
+
+
+def _finite_or_none(_constant: str) -> None:
+    """``NaN``/``Infinity`` in a message (Python's json writes them, a run's sink too)
+    read as null: the server writes strict JSON to the page (the browser's JSON has
+    neither), so one NaN would make every message that carries it unsendable."""
+    return None
+
+
 @dataclass
 class CompleteStep:
     seq: int  # counts the run's complete steps, from 1
@@ -106,6 +139,7 @@ class LiveWatcher:
         self._lock = threading.Lock()
         self._runs: dict[str, RunFeed] = {}
         self.received = collections.Counter()
+        self.ignored = collections.Counter()  # status/alerts messages that are not a JSON object
         # The tables only of the runs a page watches: a run nobody looks at has no
         # subscriber to its tables, so it encodes and sends none (its sink checks).
         self._networks: dict[str, dict | None] = {}  # None: being fetched
@@ -153,11 +187,16 @@ class LiveWatcher:
     def _on_json(self, sample) -> None:
         run_id, topic = parse_key(str(sample.key_expr))
         try:
-            data = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
+            data = json.loads(sample.payload.to_bytes(), parse_constant=_finite_or_none)
+        except ValueError:  # not JSON (or not UTF-8)
+            data = None
         with self._lock:
             self.received[topic] += 1
+            if not isinstance(data, dict):
+                # Anyone on Zenoh may publish here; the run list and the pages read the
+                # fields of an object, so anything else ([1], "x", null) is dropped, counted.
+                self.ignored[topic] += 1
+                return
             feed = self._feed(run_id)
             if topic == "status":
                 feed.status = data
@@ -186,7 +225,7 @@ class LiveWatcher:
 
     def _fetch_network(self, run_id: str) -> None:
         try:
-            shapes = query_network(self.session, run_id, timeout=5.0)
+            shapes = _shapes(run_id, query_network(self.session, run_id, timeout=5.0))
         except Exception:
             with self._lock:
                 self._networks.pop(run_id, None)  # a page's request asks again
@@ -196,15 +235,19 @@ class LiveWatcher:
 
     # -- the server's thread ---------------------------------------------------------
     def watch(self, run_id: str) -> None:
-        """A page watches ``run_id``: subscribe to its tables (once for all pages)."""
+        """A page watches ``run_id``: subscribe to its tables (once for all pages).
+
+        A run id that is not one key chunk (:func:`check_run_key`) names no run: nothing
+        is subscribed (a ``*`` would make every run encode and send its tables)."""
         self._watchers[run_id] += 1
         if self._watchers[run_id] == 1:
             try:
+                check_run_key(run_id)
                 self._table_subscribers[run_id] = [
                     self.session.declare_subscriber(f"risknet/{run_id}/{t}", self._on_table)
                     for t in TABLES
                 ]
-            except Exception:  # not a valid key (a run id with * or $): no such run
+            except Exception:  # BadRunId, or Zenoh refused the key: no such run
                 self._table_subscribers[run_id] = []
 
     def unwatch(self, run_id: str) -> None:
@@ -268,12 +311,19 @@ class LiveWatcher:
 
     def network(self, run_id: str, timeout: float = 3.0) -> dict:
         """The run's lane and junction shapes, fetched when its token appeared or asked
-        now (blocking: call it off the event loop)."""
+        now (blocking: call it off the event loop). :class:`BadRunId` for a run id that
+        is not one key chunk, LookupError when the run does not answer, ValueError when
+        its answer is not a JSON object."""
+        check_run_key(run_id)
         with self._lock:
             shapes = self._networks.get(run_id)
         if shapes is not None:
             return shapes
-        shapes = query_network(self.session, run_id, timeout)
+        try:
+            reply = query_network(self.session, run_id, timeout)
+        except ValueError:  # the reply is not JSON: said as one, below
+            reply = None
+        shapes = _shapes(run_id, reply)
         with self._lock:
             self._networks[run_id] = shapes
         return shapes
@@ -291,3 +341,11 @@ class LiveWatcher:
             self.session.close()
         except Exception:
             pass
+
+
+def _shapes(run_id: str, reply) -> dict:
+    """The reply to ``risknet/<run>/network`` if it is a JSON object (anyone on Zenoh can
+    answer; the page reads fields of an object)."""
+    if not isinstance(reply, dict):
+        raise ValueError(f"run {run_id} answered its network query with no JSON object")
+    return reply

@@ -11,7 +11,7 @@ Routes (all JSON but the page and its files; docs/dashboard.md has the messages)
   the last 30 s (of the live run, or up to step K of the stored one);
 - ``GET /api/stats``: per page, the run's complete steps received, the frames
   sent and those dropped (for the benchmark);
-- ``GET /ws``: live frames, pushed.
+- ``GET /ws``: live frames, pushed (refused to a page of another site: its Origin).
 
 Flow control: a page acknowledges each frame once it has drawn it, and the
 server sends the next one only then, always the newest step; the steps in
@@ -24,7 +24,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import ipaddress
 import json
+import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,13 +34,15 @@ import pyarrow as pa
 from aiohttp import WSCloseCode, WSMsgType, web
 
 from bridge.dashboard.frames import (
+    BadMeasure,
     MeasureInfo,
     frame_message,
     measure_infos,
     pair_series,
 )
-from bridge.dashboard.live import LiveWatcher
+from bridge.dashboard.live import BadRunId, LiveWatcher
 from bridge.dashboard.stored import StoredRun
+from bridge.live.bus import one_line
 from bridge.live.codec import decode_ipc
 
 STATIC_DIR = Path(__file__).with_name("static")
@@ -46,6 +50,8 @@ PAIR_WINDOW_S = 30.0  # [s] of simulated time in the pair plot
 HISTORY_SPACING_S = 0.1  # [s] the pair plot's resolution (kept steps at least this apart)
 MAX_TOP = 200
 TICK_S = 0.5  # the run list and the connection state are refreshed this often
+#: the close reason a page is given when its messages cannot be sent (at most 123 bytes)
+SEND_FAILED = b"the dashboard could not send to this page; reload it"
 
 
 def _dumps(message: dict) -> str:
@@ -131,6 +137,8 @@ class _Page:
     sent: int = 0
     alert_seq: int = 0
     runs_due: bool = False  # the run list is to be sent again
+    error: str | None = None  # the last error sent to the page (each is sent once)
+    gone: bool = False  # forgotten by the server: nothing more is watched for it
     wake: asyncio.Event = field(default_factory=asyncio.Event)
 
 
@@ -146,6 +154,9 @@ class Dashboard:
         self._networks: dict[str, dict] = {}
         self._finished: list[dict] = []  # figures of pages that closed
         self.bad_steps = 0  # steps that could not be composed into a frame
+        self.send_errors = 0  # pages ended because a message could not be sent to them
+        self.http_host: str | None = None  # the host served (serve); None: loopback
+        self._closing: set[asyncio.Task] = set()  # websockets being closed by the server
         self.app = web.Application()
         self.app.add_routes(
             [
@@ -195,8 +206,12 @@ class Dashboard:
                     return _error(503, "starting")
                 else:
                     shapes = await loop.run_in_executor(None, self.watcher.network, run_id)
+            except BadRunId as exc:
+                return _error(400, str(exc))
             except LookupError as exc:
                 return _error(404, str(exc))
+            except ValueError as exc:  # the run's answer was not a JSON object
+                return _error(502, one_line(exc))
             self._networks[run_id] = shapes
         return web.json_response(shapes, dumps=_dumps)
 
@@ -206,7 +221,13 @@ class Dashboard:
         if self.stored is None:
             if self.hub is None:
                 return _error(503, "starting")
-            found = self.hub.frame_text(query.get("run", ""), measure, top)
+            try:
+                found = self.hub.frame_text(query.get("run", ""), measure, top)
+            except BadMeasure as exc:
+                return _error(400, str(exc))
+            except Exception as exc:  # what a run published cannot be drawn: its fault
+                self.bad_steps += 1
+                return _error(502, f"run {query.get('run')!r}: {_cannot_draw(exc)}")
             if found is None:
                 return _error(404, f"no step of run {query.get('run')!r} has arrived")
             return web.Response(text=found[1], content_type="application/json")
@@ -219,7 +240,10 @@ class Dashboard:
             return _error(400, f"bad step {query.get('step')!r}")
         step = min(max(step, stored.first_step), stored.last_step)
         loop = asyncio.get_running_loop()
-        message = await loop.run_in_executor(None, self._stored_frame, step, measure, top)
+        try:
+            message = await loop.run_in_executor(None, self._stored_frame, step, measure, top)
+        except BadMeasure as exc:
+            return _error(400, str(exc))
         return web.Response(text=_dumps(message), content_type="application/json")
 
     def _stored_frame(self, step: int, measure: str, top: int) -> dict:
@@ -237,7 +261,10 @@ class Dashboard:
         if self.stored is None:
             if self.hub is None:
                 return _error(503, "starting")
-            message = self.hub.pair(query.get("run", ""), ego, other)
+            try:
+                message = self.hub.pair(query.get("run", ""), ego, other)
+            except Exception as exc:  # as in _frame: the run's tables cannot be read
+                return _error(502, f"run {query.get('run')!r}: {_cannot_draw(exc)}")
         else:
             try:
                 step = int(query.get("step", self.stored.last_step))
@@ -259,11 +286,23 @@ class Dashboard:
 
     async def _stats(self, request: web.Request) -> web.Response:
         pages = [self._page_figures(p) for p in self.pages]
-        stats = {"pages": pages, "closed": self._finished, "bad_steps": self.bad_steps}
+        stats = {
+            "pages": pages,
+            "closed": self._finished,
+            "bad_steps": self.bad_steps,
+            "send_errors": self.send_errors,
+            "ignored_messages": dict(self.watcher.ignored) if self.watcher else {},
+        }
         return web.json_response(stats, dumps=_dumps)
 
     # -- the live websocket ------------------------------------------------------------
-    async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
+    async def _websocket(self, request: web.Request) -> web.StreamResponse:
+        origin = request.headers.get("Origin")
+        if origin is not None and not self._own_origin(origin, request.host):
+            # A browser sends the Origin of the page that opens the websocket, and no
+            # same-origin rule guards websockets: any site the user visits could else
+            # read the live frames from this machine.
+            return _error(403, f"websocket refused: {origin[:100]!r} is not this dashboard")
         # timeout: how long close() waits for a page's answer (a stopped browser gives none)
         ws = web.WebSocketResponse(max_msg_size=1 << 20, timeout=2.0)
         await ws.prepare(request)
@@ -276,17 +315,45 @@ class Dashboard:
                     self._on_page_message(page, msg.data)
         finally:
             sender.cancel()
+            # Forgotten before anything else is awaited: whatever ended the page (its
+            # sender failing, this handler cancelled), it is unlisted and unsubscribed.
+            self._forget(page)
             with contextlib.suppress(asyncio.CancelledError):
                 await sender
-            self.pages.remove(page)
-            self._finished.append(self._page_figures(page))
-            self._watch(page, None)
         return ws
 
+    def _own_origin(self, origin: str, host: str) -> bool:
+        """Whether ``origin`` is a page of this dashboard: the address the browser asked
+        for (the Host header) and a name this dashboard is served under (the host of
+        ``--http``; on loopback, any loopback name: ``localhost``, an SSH tunnel; on
+        0.0.0.0 or ::, any). The name check refuses a site whose name was made to point
+        at 127.0.0.1 (DNS rebinding: its Origin and Host agree)."""
+        parts = urllib.parse.urlsplit(origin)
+        if parts.scheme not in ("http", "https") or parts.netloc.lower() != host.lower():
+            return False
+        name, served = parts.hostname or "", (self.http_host or "127.0.0.1").lower()
+        if served in ("", "0.0.0.0", "::"):
+            return True
+        return name == served or (_is_loopback(served) and _is_loopback(name))
+
+    def _forget(self, page: _Page) -> None:
+        """Unlist the page and unwatch its run, once (its sender and its handler both
+        come here)."""
+        if page.gone:
+            return
+        page.gone = True
+        self.pages.remove(page)
+        self._finished.append(self._page_figures(page))
+        self._watch(page, None)
+
     def _on_page_message(self, page: _Page, text: str) -> None:
+        if page.gone:  # its websocket is closing: a late "watch" would subscribe again
+            return
         try:
             message = json.loads(text)
         except ValueError:
+            return
+        if not isinstance(message, dict):  # [1], "x", null: no message of the page's
             return
         kind = message.get("type")
         if kind == "ack":
@@ -299,7 +366,7 @@ class Dashboard:
             page.measure = str(message.get("measure") or "field")
             page.top = _top(message.get("top"))
             page.paused = bool(message.get("paused"))
-            page.in_flight = False
+            page.in_flight, page.error = False, None
         page.wake.set()
 
     async def close_pages(self) -> None:
@@ -321,6 +388,19 @@ class Dashboard:
             page.wake.set()
 
     async def _send_loop(self, page: _Page) -> None:
+        try:
+            await self._send_messages(page)
+        except Exception:
+            # A send that failed (the page went away mid-send) or a message that could
+            # not be made: this page ends. It is forgotten now, then closed in a task of
+            # its own (the handler cancels this one once the close ends its receive loop).
+            self.send_errors += 1
+            self._forget(page)
+            task = asyncio.create_task(_close_quietly(page.ws, SEND_FAILED))
+            self._closing.add(task)
+            task.add_done_callback(self._closing.discard)
+
+    async def _send_messages(self, page: _Page) -> None:
         # Every send to a page happens here, so a browser that reads nothing blocks
         # its own loop and no other page's.
         await page.ws.send_str(_dumps({"type": "runs", **self.info()}))
@@ -339,6 +419,11 @@ class Dashboard:
                 continue
             try:
                 found = self.hub.frame_text(page.run, page.measure, page.top)
+            except BadMeasure as exc:  # the page asked for it: say so, once per setting
+                if page.error != str(exc):
+                    page.error = str(exc)
+                    await page.ws.send_str(_dumps({"type": "error", "error": page.error}))
+                continue
             except Exception:  # a step that cannot be drawn: skip it, not the page
                 self.bad_steps += 1
                 continue
@@ -371,6 +456,26 @@ def _error(status: int, message: str) -> web.Response:
     return web.json_response({"error": message}, status=status)
 
 
+def _cannot_draw(exc: Exception) -> str:
+    return f"its newest step cannot be drawn ({type(exc).__name__}: {one_line(exc)[:200]})"
+
+
+def _is_loopback(name: str) -> bool:
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
+async def _close_quietly(ws: web.WebSocketResponse, reason: bytes) -> None:
+    # The page may be gone already (that may be why a send failed): close() then fails
+    # too, and there is nobody left to tell.
+    with contextlib.suppress(Exception):
+        await ws.close(code=WSCloseCode.INTERNAL_ERROR, message=reason)
+
+
 class PortInUse(OSError):
     """The HTTP address cannot be bound."""
 
@@ -393,6 +498,7 @@ async def serve(
         dashboard.app, access_log=None, handle_signals=False, shutdown_timeout=2.0
     )
     await runner.setup()
+    dashboard.http_host = host  # the pages' own origin (the websocket's Origin check)
     try:
         await web.TCPSite(runner, host, port).start()
     except OSError as exc:

@@ -9,7 +9,7 @@ const S = {
   mode: null, runs: [], run: null, network: null, frame: null, pending: null,
   measure: params.get("measure") || "field", top: Number(params.get("top") || 10),
   paused: false, view: null, follow: false, agent: null, pair: null, series: null,
-  frames: 0, ws: null, alerts: [], seekWanted: null, seekBusy: false,
+  frames: 0, ws: null, alerts: [], seekWanted: null, seekBusy: false, error: null,
 };
 // for tests and the benchmark: [performance.now(), step, agents] of the latest draws
 window.__risknet = { draws: [], state: S };
@@ -169,6 +169,7 @@ function render() {
   }
   redraw();
   S.frames += 1;
+  S.error = null;
   const d = window.__risknet.draws;
   d.push([performance.now(), f.step, f.agents.id.length]);
   if (d.length > 5000) d.splice(0, d.length - 5000);
@@ -193,14 +194,24 @@ function updateStatus(f) {
 function updatePanels(f) {
   const sel = $("measure");
   if (sel.options.length !== f.measures.length) {
-    sel.innerHTML = "";
+    sel.replaceChildren();
     for (const m of f.measures) sel.add(new Option(m, m, false, m === S.measure));
   }
   const dir = f.higher_is_riskier ? "higher is riskier" : "lower is riskier";
-  $("legend").innerHTML = `<div>${f.measure} [${f.unit}] · ${dir}</div><div class="bar"></div>` +
-    `<div>${fmt(f.levels.safe)} &rarr; ${fmt(f.levels.danger)}${f.levels.log ? " (log)" : ""}</div>`;
+  // Text nodes, never HTML: the measure comes from the URL (?measure=) and the unit from
+  // the table's metadata, which anyone publishing on Zenoh writes.
+  const line = (text, cls) => {
+    const div = document.createElement("div");
+    div.textContent = text;
+    if (cls) div.className = cls;
+    return div;
+  };
+  $("legend").replaceChildren(
+    line(`${f.measure} [${f.unit}] · ${dir}`), line("", "bar"),
+    line(`${fmt(f.levels.safe)} → ${fmt(f.levels.danger)}${f.levels.log ? " (log)" : ""}`),
+  );
   const list = $("pairs");
-  list.innerHTML = "";
+  list.replaceChildren();
   for (const p of f.top) {
     const li = document.createElement("li");
     li.textContent = `${p.ego} → ${p.other}: ${fmt(p.value)}`;
@@ -212,7 +223,7 @@ function updatePanels(f) {
 function showRuns(runs) {
   S.runs = runs;
   const list = $("runs");
-  list.innerHTML = "";
+  list.replaceChildren();
   for (const r of runs) {
     const li = document.createElement("li");
     const state = S.mode === "data" || r.final ? r.status : r.alive === false ? "gone" : r.alive ? "alive" : "?";
@@ -233,7 +244,7 @@ function showAlerts(alerts) {
   for (const a of alerts) S.alerts.unshift(a);
   S.alerts.length = Math.min(S.alerts.length, 50);
   const list = $("alerts");
-  list.innerHTML = "";
+  list.replaceChildren();
   for (const a of S.alerts) {
     const li = document.createElement("li");
     li.className = a.event;
@@ -264,6 +275,7 @@ function chooseRun(run) {
   showRuns(S.runs);
 }
 function watch() {
+  S.error = null; // a new setting: the server says again if it is refused
   if (S.mode === "live" && S.ws && S.ws.readyState === 1) {
     S.ws.send(JSON.stringify({ type: "watch", run: S.run, measure: S.measure, top: S.top, paused: S.paused }));
   } else if (S.mode === "data") seek(Number($("slider").value));
@@ -335,14 +347,19 @@ function connect() {
   ws.onmessage = (e) => {
     const m = JSON.parse(e.data);
     if (m.type === "runs") {
-      if (m.connection) message(m.connection.message, m.connection.reached);
+      // the server's error for this page's setting stays shown until a frame is drawn
+      if (m.connection) message(S.error || m.connection.message, !S.error && m.connection.reached);
       showRuns(m.runs); // after: a run that is not there says so over the connection line
     } else if (m.type === "frame") {
       if (m.run === S.run) { S.pending = m; schedule(); }
       else ws.send(JSON.stringify({ type: "ack", step: m.step }));
     } else if (m.type === "alerts") showAlerts(m.alerts);
+    else if (m.type === "error") { S.error = m.error; message(m.error); } // e.g. ?measure=ego_id
   };
-  ws.onclose = () => { message("the dashboard server has gone; reload the page when it is back"); };
+  ws.onclose = (e) => {
+    // the server's reason when it ended this page (it could not send to it), else it has gone
+    message(e.reason || "the dashboard server has gone; reload the page when it is back");
+  };
 }
 async function seek(step) {
   S.seekWanted = step;

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pyarrow as pa
 import pytest
 
-from bridge.dashboard.frames import agent_values, frame_message, pair_series, top_pairs
+from bridge.dashboard.frames import (
+    BadMeasure,
+    agent_values,
+    frame_message,
+    measure_infos,
+    pair_series,
+    top_pairs,
+)
 
 INF = math.inf
 
@@ -87,3 +95,34 @@ def test_pair_series_follows_one_ordered_pair_over_steps():
     assert series["time"] == [0.1, 0.2]
     assert series["series"] == {"field": [100.0, 100.0], "ttc": [5.0, 5.0]}
     assert pair_series(tables, "c", "a", ["field"])["time"] == []
+
+
+def with_columns(table: pa.Table, columns) -> pa.Table:
+    text = columns if isinstance(columns, str) else json.dumps(columns)
+    return table.replace_schema_metadata({"risknet.columns": text})
+
+
+def test_measures_are_the_numeric_columns_the_metadata_ranks():
+    # whoever publishes on Zenoh writes this metadata: an id column ranked as a measure,
+    # an entry that is no object, a unit that is no string
+    columns = {
+        "field": {"unit": "N", "higher_is_riskier": True},
+        "ttc": {"unit": {"html": 1}, "higher_is_riskier": False},
+        "ego_id": {"unit": "", "higher_is_riskier": True},
+        "other_id": [1],
+    }
+    infos = measure_infos(with_columns(pairs_table(), columns).schema)
+    assert sorted(infos) == ["field", "ttc"]
+    assert infos["field"].unit == "N" and infos["ttc"].unit == ""
+    for junk in ("[1]", "not json", '"x"'):
+        assert measure_infos(with_columns(pairs_table(), junk).schema) == {}
+    message = frame_message("r", agents_table(), with_columns(pairs_table(), columns), "field")
+    assert message["measures"] == ["field", "ttc"]
+
+
+def test_a_column_without_numbers_is_refused_as_measure():
+    with pytest.raises(BadMeasure, match="measure 'ego_id': .* holds no numbers"):
+        frame_message("r1", agents_table(), pairs_table(), "ego_id")
+    # a measure the step does not have: drawn grey (the page's choice may come first)
+    message = frame_message("r1", agents_table(), pairs_table(), "drac")
+    assert message["agents"]["value"] == [None, None, None] and message["top"] == []
