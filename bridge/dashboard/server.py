@@ -157,7 +157,7 @@ class Dashboard:
         self.send_errors = 0  # pages ended because a message could not be sent to them
         self.http_host: str | None = None  # the host served (serve); None: loopback
         self._closing: set[asyncio.Task] = set()  # websockets being closed by the server
-        self.app = web.Application()
+        self.app = web.Application(middlewares=[self._served_host])
         self.app.add_routes(
             [
                 web.get("/", self._index),
@@ -331,10 +331,25 @@ class Dashboard:
         parts = urllib.parse.urlsplit(origin)
         if parts.scheme not in ("http", "https") or parts.netloc.lower() != host.lower():
             return False
-        name, served = parts.hostname or "", (self.http_host or "127.0.0.1").lower()
+        return self._serves_name(parts.hostname or "")
+
+    def _serves_name(self, name: str) -> bool:
+        """Whether the dashboard is served under host ``name`` (see _own_origin)."""
+        served = (self.http_host or "127.0.0.1").lower()
         if served in ("", "0.0.0.0", "::"):
             return True
+        name = name.lower()
         return name == served or (_is_loopback(served) and _is_loopback(name))
+
+    @web.middleware
+    async def _served_host(self, request: web.Request, handler):
+        # DNS rebinding: a site whose name was made to point at 127.0.0.1 is the same
+        # origin as itself, so a page of it may read /api/* like the dashboard's own;
+        # its requests carry its name in Host, which this dashboard is not served under
+        name = urllib.parse.urlsplit(f"//{request.host}").hostname or ""
+        if not self._serves_name(name):
+            return _error(403, f"host {request.host[:100]!r} is not this dashboard's")
+        return await handler(request)
 
     def _forget(self, page: _Page) -> None:
         """Unlist the page and unwatch its run, once (its sender and its handler both

@@ -273,3 +273,15 @@ def test_websocket_from_another_site_is_refused(live):
 
     code, body = asyncio.run(refusal())
     assert code == 403 and body["error"].startswith("websocket refused: 'http://evil.example'")
+
+    # the HTTP API too: a rebinding site's page is its own origin, but names itself
+    async def api(host: str | None) -> int:
+        headers = {} if host is None else {"Host": host}
+        async with (
+            aiohttp.ClientSession() as http,
+            http.get(f"http://127.0.0.1:{server.port}/api/info", headers=headers) as r,
+        ):
+            return r.status
+
+    assert asyncio.run(api(rebound)) == 403
+    assert asyncio.run(api(local)) == 200 and asyncio.run(api(None)) == 200
