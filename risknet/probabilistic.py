@@ -451,6 +451,12 @@ class RiskMap:
         return float(self.density.sum() * self.cell_area_m2)
 
 
+#: bounds of one risk map's work: 25 M cells (200 MB of float64) and 2e9 Gaussian
+#: evaluations (about 20 s; the default 0.5 m cells of a highway scene take 1e6)
+MAX_MAP_CELLS = 25_000_000
+MAX_MAP_EVALUATIONS = 2_000_000_000
+
+
 def risk_map(
     frame: Frame,
     pairs: PairIndex,
@@ -501,6 +507,11 @@ def risk_map(
     x0, x1, y0, y1 = bounds_m
     nx = max(1, int(np.ceil((x1 - x0) / cell_m)))
     ny = max(1, int(np.ceil((y1 - y0) / cell_m)))
+    if nx * ny > MAX_MAP_CELLS:
+        raise ValueError(
+            f"a map of {nx:,} x {ny:,} cells of {cell_m:g} m is over {MAX_MAP_CELLS:,} cells: "
+            "use a larger cell or smaller bounds"
+        )
     xs, ys = x0 + cell_m * (np.arange(nx) + 0.5), y0 + cell_m * (np.arange(ny) + 0.5)
     density = _splat(mean, cov, weight, x0, y0, cell_m, nx, ny).reshape(ny, nx)
     return RiskMap(xs, ys, density, cell_m * cell_m)
@@ -530,6 +541,12 @@ def _splat(
     norm = weight / (2 * np.pi * np.sqrt(det))
     reach = np.ceil(4 * np.sqrt(np.maximum(a, d)) / cell_m)  # [cells] each way
     half = 2 ** np.ceil(np.log2(np.maximum(reach, 1))).astype(np.int64)
+    evaluations = int(((2 * half + 1) ** 2).sum())
+    if evaluations > MAX_MAP_EVALUATIONS:
+        raise ValueError(
+            f"a map at {cell_m:g} m cells needs {evaluations:,} Gaussian evaluations, over "
+            f"{MAX_MAP_EVALUATIONS:,}: use a larger cell"
+        )
     col = np.floor((mean[:, 0] - x0) / cell_m).astype(np.int64)
     row = np.floor((mean[:, 1] - y0) / cell_m).astype(np.int64)
     out = np.zeros(nx * ny)

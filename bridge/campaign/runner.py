@@ -63,9 +63,9 @@ class CampaignResult:
 
 
 def _row_status(root: Path) -> dict[str, dict]:
-    from bridge.store.runs import read_runs
+    from bridge.store.runs import readable_runs
 
-    return {row["run_id"]: row for row in read_runs(root).to_pylist()}
+    return {row["run_id"]: row for row in readable_runs(root).to_pylist()}
 
 
 def _settle(root: Path, task: RunTask, result: dict) -> None:
@@ -128,12 +128,12 @@ def default_workers() -> int:
 
 def plan(campaign: Campaign, root: Path, force: bool = False) -> tuple[list, list]:
     """(runs to do, run ids skipped because they completed before)."""
-    import pyarrow as pa
+    from bridge.store.runs import RunsFileError
 
     try:
         rows = _row_status(root) if (root / "runs.parquet").exists() else {}
-    except (OSError, pa.ArrowException) as exc:  # nothing is run over a dataset we cannot read
-        raise CampaignError(f"{root / 'runs.parquet'}: cannot read it ({exc})") from None
+    except RunsFileError as exc:  # nothing is run over a dataset we cannot read
+        raise CampaignError(str(exc)) from None
     todo, skipped = [], []
     for run in campaign.runs:
         row = rows.get(run.run_id)

@@ -273,6 +273,9 @@ def _seeds(value: object, path: tuple) -> list[int]:
             raise _Bad((*path, "start"), f"expected a non-negative integer, got {start!r}")
         if not _is_int(count) or count <= 0:
             raise _Bad((*path, "count"), f"expected a positive integer, got {count!r}")
+        if start + count - 1 > sumo_scenarios.MAX_SEED:  # before the list is made
+            raise _Bad(path, f"seeds must be at most {sumo_scenarios.MAX_SEED}, "
+                             f"got up to {start + count - 1}")  # fmt: skip
         seeds = list(range(start, start + count))
     else:
         raise _Bad(

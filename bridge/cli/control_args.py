@@ -19,19 +19,12 @@ def _positive(text: str) -> float:
 
 def _controller_key(text: str) -> str:
     """argparse type: a Zenoh key expression that names one controller."""
-    import zenoh
+    from bridge.control.options import check_controller_key
 
     try:
-        zenoh.KeyExpr(text)
-    except Exception:  # zenoh's own error type
-        raise argparse.ArgumentTypeError(f"{text!r} is not a Zenoh key expression") from None
-    # several matching queryables would race for the first reply, and risknet/** would
-    # reach the run's own queryables
-    if "*" in text:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} has a wildcard (*, ** or $*); give the controller's exact key"
-        )
-    return text
+        return check_controller_key(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_control_options(p) -> None:

@@ -57,8 +57,11 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
         ego = m.ego_row(args.ego)
     except (RiskMapError, ForecastError) as exc:
         raise UserError(str(exc)) from None
-    grid = risk_map(m.frame, m.pairs, m.forecast, ego, m.engine.field, m.engine.forecast,
-                    cell_m=args.cell)  # fmt: skip
+    try:
+        grid = risk_map(m.frame, m.pairs, m.forecast, ego, m.engine.field, m.engine.forecast,
+                        cell_m=args.cell)  # fmt: skip
+    except ValueError as exc:  # a map too large to compute at that --cell
+        raise UserError(f"--cell {args.cell:g}: {exc}") from None
     r_i = float(m.risk["agent_risk_forecast"][ego])
     mine = np.flatnonzero(m.pairs.i == ego)
     others = {str(m.frame.agent_id[m.pairs.j[k]]): float(m.risk["risk_forecast"][k]) for k in mine}

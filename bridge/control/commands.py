@@ -105,9 +105,11 @@ def command_from_row(row: dict, index: int) -> Command:
     elif not add:
         # a vehicle's kind and size are read once when it enters the simulation, so
         # changing them later would misplace its box; an added one gets them before
-        for name in ("kind", "length", "width"):
-            if row.get(name) is not None:
-                raise ControlError(f"{where}: {name} is only for add (a vehicle keeps its own)")
+        # (the sizes as read: null or NaN is absent, as in an Arrow table's other rows)
+        given = [n for n in ("length", "width") if numbers.get(n) is not None]
+        given += ["kind"] if row.get("kind") is not None else []
+        if given:
+            raise ControlError(f"{where}: {given[0]} is only for add (a vehicle keeps its own)")
     command = Command(
         agent_id=agent_id, add=add, kind=kind, lane_change=lane_change, release=release, **numbers
     )

@@ -21,7 +21,11 @@ from collections.abc import Callable
 
 from bridge.control.commands import ControlError, parse_commands
 from bridge.control.driver import ExternalDriver
-from bridge.control.options import DEFAULT_CONTROLLER_TIMEOUT_S, FREE_RUNNING_DEPTH
+from bridge.control.options import (
+    DEFAULT_CONTROLLER_TIMEOUT_S,
+    FREE_RUNNING_DEPTH,
+    check_controller_key,
+)
 from bridge.live.codec import agents_arrow, encode_ipc, pairs_arrow
 from bridge.live.options import ARROW_STREAM, key
 from bridge.store.tables import pairs_schema
@@ -41,6 +45,8 @@ class ControlHook:
     ) -> None:
         import zenoh
 
+        if controller is not None:
+            check_controller_key(controller)  # the library's callers too, not only --controller
         self.z, self.run_id = session, run_id
         self.controller, self.timeout_s = controller, timeout_s
         # lock-step needs each step's scores before the next step; free-running, none

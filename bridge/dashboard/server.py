@@ -346,9 +346,16 @@ class Dashboard:
         # DNS rebinding: a site whose name was made to point at 127.0.0.1 is the same
         # origin as itself, so a page of it may read /api/* like the dashboard's own;
         # its requests carry its name in Host, which this dashboard is not served under
-        name = urllib.parse.urlsplit(f"//{request.host}").hostname or ""
-        if not self._serves_name(name):
-            return _error(403, f"host {request.host[:100]!r} is not this dashboard's")
+        host = request.headers.get("Host")  # none: not a browser (HTTP/1.0, a script)
+        if host is not None and not self._serves_name(
+            urllib.parse.urlsplit(f"//{host}").hostname or ""
+        ):
+            served = self.http_host or "127.0.0.1"
+            return _error(
+                403,
+                f"host {host[:100]!r}: this dashboard is served as {served!r}; open it under "
+                "that name, or serve it under the name you use (--http NAME:PORT)",
+            )
         return await handler(request)
 
     def _forget(self, page: _Page) -> None:

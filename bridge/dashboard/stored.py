@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from bridge.sim.network import NetworkError, net_shapes
 from bridge.store.layout import RUNS_FILE, partition_dir
-from bridge.store.runs import read_runs
+from bridge.store.runs import RunsFileError, read_runs, readable_runs
 
 
 class StoredRunError(ValueError):
@@ -70,9 +70,9 @@ class StoredRun:
                 "give the --out folder of a run"
             )
         try:
-            runs = read_runs(self.root).to_pylist()
-        except Exception as exc:
-            raise StoredRunError(f"--data {self.root}: cannot read {RUNS_FILE} ({exc})") from None
+            runs = readable_runs(self.root).to_pylist()
+        except RunsFileError as exc:
+            raise StoredRunError(f"--data {exc}") from None
         known = {r["run_id"]: r for r in runs}
         if run_id is None:
             if len(known) != 1:

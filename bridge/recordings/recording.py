@@ -154,6 +154,21 @@ def frames(
 ) -> Iterator[Frame]:
     """One Frame per frame of the recording in [start_s, end_s] (every ``stride``-th
     frame with ``step_length``); step = the frame number, time = frame / frameRate."""
+    starts, ends, firsts, keep = _kept_frames(recording, start_s, end_s, step_length)
+    if not keep.any():
+        return
+    columns = _frame_columns(recording)
+    for a, b, number in zip(starts[keep], ends[keep], firsts[keep], strict=True):
+        yield _frame(recording, columns, slice(a, b), int(number))
+
+
+def has_frames(recording: Recording, start_s=None, end_s=None, step_length=None) -> bool:
+    """Whether :func:`frames` yields any (without building one)."""
+    return bool(_kept_frames(recording, start_s, end_s, step_length)[3].any())
+
+
+def _kept_frames(recording: Recording, start_s, end_s, step_length):
+    """Each frame's rows ``[starts, ends)`` and number, and which of them are kept."""
     stride = frame_stride(recording, step_length)
     numbers = recording.frame
     bounds = np.flatnonzero(np.diff(numbers)) + 1
@@ -166,11 +181,7 @@ def frames(
         keep &= times >= start_s - 1e-9
     if end_s is not None:
         keep &= times <= end_s + 1e-9
-    if not keep.any():
-        return
-    columns = _frame_columns(recording)
-    for a, b, number in zip(starts[keep], ends[keep], firsts[keep], strict=True):
-        yield _frame(recording, columns, slice(a, b), int(number))
+    return starts, ends, firsts, keep
 
 
 def _frame(rec: Recording, col: _FrameColumns, rows: slice, number: int) -> Frame:

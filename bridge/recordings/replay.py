@@ -24,7 +24,7 @@ import numpy as np
 from bridge.recordings.drone import read_drone
 from bridge.recordings.errors import RecordingError
 from bridge.recordings.highd import read_highd
-from bridge.recordings.recording import Recording, frame_stride, frames
+from bridge.recordings.recording import Recording, frame_stride, frames, has_frames
 from bridge.store.layout import DEFAULT_FLUSH_STEPS, check_run_id
 from bridge.store.runs import RunRecord, stored_run, upsert_run
 from bridge.store.sinks import ParquetSink, Sink, close_run, failure_text
@@ -177,7 +177,7 @@ def replay(
 def check_window(spec: ReplaySpec) -> None:
     """Raise RecordingError if the spec's window holds no frame (as :func:`replay`
     would, but before a command line opens Zenoh or draws its progress bar)."""
-    if next(frames(spec.recording, spec.start_s, spec.end_s, spec.step_length), None) is None:
+    if not has_frames(spec.recording, spec.start_s, spec.end_s, spec.step_length):
         raise _no_frame(spec)
 
 

@@ -20,7 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
 from bridge.report.errors import ReportError
-from bridge.store.runs import read_runs
+from bridge.store.runs import RunsFileError, readable_runs
 
 _PARTITIONING = ds.partitioning(
     pa.schema([("scenario", pa.string()), ("run", pa.string())]), flavor="hive"
@@ -100,9 +100,9 @@ def open_dataset(root: str | Path) -> Dataset:
     if not (root / "runs.parquet").is_file() or not (root / "pairs").is_dir():
         raise ReportError(f"{root}: not a risknet dataset (no runs.parquet and pairs/ in it)")
     try:
-        rows = read_runs(root).to_pylist()
-    except (OSError, pa.ArrowException) as exc:
-        raise ReportError(f"{root}/runs.parquet: cannot read it ({exc})") from None
+        rows = readable_runs(root).to_pylist()
+    except RunsFileError as exc:
+        raise ReportError(str(exc)) from None
     runs = [
         RunInfo(
             run_id=r["run_id"],

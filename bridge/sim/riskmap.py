@@ -20,7 +20,7 @@ import pyarrow.dataset as ds
 
 from bridge.sim.forecast import Forecaster, on_grid
 from bridge.store.layout import RUNS_FILE, partition_dir
-from bridge.store.runs import read_runs
+from bridge.store.runs import RunsFileError, readable_runs
 from risknet.frame import KIND_LABELS, Frame, PairIndex
 from risknet.predict.dataset import DT, MAX_HISTORY
 
@@ -55,7 +55,10 @@ class Moment:
 def _run_row(root: Path, run_id: str) -> dict:
     if not (root / RUNS_FILE).is_file():
         raise RiskMapError(f"{root}: not a risknet dataset (no {RUNS_FILE})")
-    rows = read_runs(root).filter(pc.field("run_id") == run_id).to_pylist()
+    try:
+        rows = readable_runs(root).filter(pc.field("run_id") == run_id).to_pylist()
+    except RunsFileError as exc:
+        raise RiskMapError(str(exc)) from None
     if not rows:
         raise RiskMapError(f"{root}: no run {run_id!r} in {RUNS_FILE}")
     return rows[0]

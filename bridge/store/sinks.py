@@ -278,7 +278,7 @@ class PartWriter:
     def _write_group(self, chunks, steps: int, dictionaries) -> None:
         if self.on_group is not None:
             self.on_group(chunks)
-        table = build_table(chunks, self.schema, dictionaries, consume=True)
+        table = build_table(chunks, self.schema, dictionaries, consume=True, compact=True)
         if table.num_rows == 0:
             return
         if self._writer is None:

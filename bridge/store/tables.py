@@ -191,6 +191,7 @@ def build_table(
     dictionaries: dict[str, pa.Array] | None = None,
     *,
     consume: bool = False,
+    compact: bool = False,
 ) -> pa.Table:
     """Concatenate per-step column chunks (numpy) into one Arrow table of ``schema``.
 
@@ -201,7 +202,8 @@ def build_table(
     dictionary; any other dictionary column holds strings and is encoded here.
     With ``consume``, each column is taken out of the chunks once it is
     concatenated, so a row group's buffers and its Arrow copy are not all held
-    at once (the chunks are the caller's to give up).
+    at once (the chunks are the caller's to give up). With ``compact`` (a Parquet row
+    group), a long dictionary is cut to the words the rows use (:func:`_compact`).
     """
     dictionaries = dictionaries or {}
     columns = []
@@ -212,8 +214,9 @@ def build_table(
             take = dict.pop if consume else dict.__getitem__
             values = np.concatenate([take(chunk, field.name) for chunk in chunks]) if chunks else []
         if field.name in dictionaries:
-            codes = np.asarray(values, dtype=np.int32)
-            codes, dictionary = _compact(codes, dictionaries[field.name])
+            codes, dictionary = np.asarray(values, dtype=np.int32), dictionaries[field.name]
+            if compact:
+                codes, dictionary = _compact(codes, dictionary)
             array = pa.DictionaryArray.from_arrays(pa.array(codes, type=pa.int32()), dictionary)
         elif _is_dictionary(field):
             array = pa.array(values, type=pa.string()).dictionary_encode()

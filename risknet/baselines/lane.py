@@ -9,7 +9,8 @@ dv = v_follower - v_leader along the lane,
 - ``drac`` [m/s^2] = dv^2 / (2 g) when closing, 0 otherwise.
 
 All three are NaN for pairs that are not a follower and its leader (the
-relation comes from the Frame's lane data, see ``risknet.leaders``); a pair
+relation comes from the Frame's lane data, see ``risknet.leaders``), and for a
+leader whose gap is unknown (a NaN ``leader_gap``: a client's frame); a pair
 gets the same value in both orders. A gap <= 0 (bumpers touching or
 overlapping) gives TTC 0 and DRAC +inf when closing.
 """

@@ -426,6 +426,25 @@ def test_risk_map_integrates_to_the_agent_risk(ego):
     assert near < 5.0
 
 
+def test_a_risk_map_too_large_to_compute_is_refused_before_it_is_allocated(monkeypatch):
+    import risknet.probabilistic as probabilistic
+
+    frame, fc = random_scene(seed=2, speed_max=10.0, sigma_min=0.8)
+    pairs = all_pairs(frame.n)
+    grid = risk_map(frame, pairs, fc, 0, cell_m=1.0)
+    cells = grid.density.size
+    monkeypatch.setattr(probabilistic, "MAX_MAP_CELLS", cells - 1)
+    with pytest.raises(ValueError, match=f"over {cells - 1:,} cells"):
+        risk_map(frame, pairs, fc, 0, cell_m=1.0)
+    monkeypatch.setattr(probabilistic, "MAX_MAP_CELLS", cells)
+    monkeypatch.setattr(probabilistic, "MAX_MAP_EVALUATIONS", 1000)
+    with pytest.raises(ValueError, match="Gaussian evaluations, over 1,000") as refused:
+        risk_map(frame, pairs, fc, 0, cell_m=1.0)
+    evaluations = int(str(refused.value).split(" needs ")[1].split()[0].replace(",", ""))
+    monkeypatch.setattr(probabilistic, "MAX_MAP_EVALUATIONS", evaluations)
+    assert risk_map(frame, pairs, fc, 0, cell_m=1.0).total() == grid.total()  # at the bounds
+
+
 def test_risk_map_of_the_closing_variant_integrates_to_its_agent_risk():
     frame, fc = random_scene(seed=2, speed_max=10.0, sigma_min=0.8)
     pairs = all_pairs(frame.n)

@@ -106,7 +106,7 @@ BAD = [
         "matrix[0].duration: expected simulated seconds in (0, 86400]",
     ),
     ('name = "x"\nseeds = [1, -2]\n[[matrix]]\nscenario = "highway"\n', 2, "seeds[1]"),
-    # SUMO's --seed is a C int: every such run failed, after its network was built
+    # SUMO's --seed is a C int: such a run would fail once its network is built
     (
         'name = "x"\nseeds = {start = 2147483647, count = 2}\n[[matrix]]\nscenario = "highway"\n',
         2,

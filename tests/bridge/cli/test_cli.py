@@ -27,7 +27,7 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--run-id", ".hidden"], "run id '.hidden'"),
         # hive partitioning would read run=007 as the integer 7
         (["run", "highway", "--run-id", "007"], "not digits only"),
-        # SUMO's --seed is a C int: it refused this only after the build, mid-header
+        # SUMO's --seed is a C int: refused before the build, not by SUMO mid-header
         (["run", "highway", "--seed", "99999999999"], "bad seed 99999999999"),
         (["run"], "scenario"),
         (["bogus"], "invalid choice"),

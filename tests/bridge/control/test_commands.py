@@ -96,6 +96,17 @@ def test_arrow_flags_must_be_booleans():
         parse_commands(arrow_stream(strings), ARROW)
 
 
+def test_an_arrow_table_may_add_one_vehicle_and_steer_another():
+    # one column for every row: the steered vehicle's length is NaN there, which is
+    # "absent" (docs/control.md), not a size for a vehicle that has one
+    rows = pa.table({"agent_id": ["new", "old"], "add": [True, None], "x": [1.0, 2.0],
+                     "y": [0.0, 0.0], "heading": [0.0, 0.0], "speed": [5.0, 6.0],
+                     "length": [4.0, float("nan")], "width": [1.8, None]})  # fmt: skip
+    added, steered = parse_commands(arrow_stream(rows), ARROW)
+    assert added.add and added.length == 4.0 and added.width == 1.8
+    assert not steered.add and steered.length is None and steered.speed == 6.0
+
+
 def test_a_compressed_arrow_stream_is_refused_before_it_is_decompressed():
     rows = pa.table({"agent_id": ["a", "b"], "speed": [3.0, 4.0]})
     assert len(parse_commands(arrow_stream(rows), ARROW)) == 2  # the same, uncompressed

@@ -33,3 +33,11 @@ def test_a_controller_key_that_is_no_key_expression_is_refused_in_one_line(tmp_p
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert "'a//b' is not a Zenoh key expression" in lines[0]
+
+
+def test_the_library_refuses_a_wildcard_controller_too():
+    # a caller of the hook, not the command line: no session is needed to refuse it
+    from bridge.control.hooks import ControlHook
+
+    with pytest.raises(ValueError, match="'risknet/\\*\\*' has a wildcard"):
+        ControlHook(None, "r", controller="risknet/**")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 
 import aiohttp
 import pytest
@@ -285,3 +286,8 @@ def test_websocket_from_another_site_is_refused(live):
 
     assert asyncio.run(api(rebound)) == 403
     assert asyncio.run(api(local)) == 200 and asyncio.run(api(None)) == 200
+    # a request that names no host at all (HTTP/1.0, a script) is not a browser's
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10) as raw:
+        raw.sendall(b"GET /api/info HTTP/1.0\r\n\r\n")
+        status_line = raw.makefile("rb").readline()
+    assert status_line.split()[1] == b"200", status_line

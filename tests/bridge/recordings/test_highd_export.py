@@ -38,7 +38,7 @@ def test_dhw_thw_and_ttc_divide_the_same_corner_distance():
 
 
 def test_vehicle_counts_add_up_with_kinds_highd_does_not_have():
-    # highD has Car and Truck only; a bus and a motorcycle were counted in neither
+    # highD has Car and Truck only: the counts must still add up to numVehicles
     run = _run()
     extra = run.agents.copy()
     extra["agent_id"] = ["bus", "moto"]

@@ -136,7 +136,7 @@ BAD_INPUTS = {
         lambda d: _break(d / "data" / "01_tracksMeta.csv", "Truck", "Spaceship"),
         "01_tracksMeta.csv, line 2: unknown class 'Spaceship'",
     ),
-    # past 2^53 a float64 id no longer holds the number; it wrapped to -2^63 silently
+    # past 2^53 a float64 id no longer holds the number (cast to int64 it would wrap)
     "huge id": (
         lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,100000000000000000000,"),
         "01_tracks.csv, line 2: column 'id' must be from -1 to 2^53",

@@ -119,7 +119,7 @@ def test_a_hand_computed_pair_and_the_table_contract(service):
         (lambda f: f.update(length=[4.5, -1.0, 12.0]), "column length"),
         (lambda f: f.update(heading=np.array(["n", "e", "s"])), "column 'heading' must be numeric"),
         (lambda f: f.update(agent_id=np.array(["a", "a", "c"])), "duplicate ids"),
-        # the pairs table's step is int32: 2^31 ended in "internal error: OverflowError"
+        # the pairs table's step is int32: 2^31 is the client's error, named as such
         (lambda f: f.update(step=np.full(3, 2**31)), "step 2.14748e.09 is not a whole number"),
     ],
 )
@@ -136,7 +136,7 @@ def test_a_bad_frame_gets_an_error_naming_the_column_and_the_service_keeps_servi
 
 
 def test_a_null_speed_is_derived_from_the_velocity(service):
-    # docs/zenoh.md: a null speed is derived from vx, vy; it was refused as "not finite"
+    # docs/zenoh.md: a null speed is derived from vx, vy, row by row
     columns = {k: np.asarray(v) for k, v in three_cars().items()}
     given = pa.table({**columns, "speed": pa.array([30.0, 20.0, 25.0])})
     nulls = pa.table({**columns, "speed": pa.array([None, 20.0, None], type=pa.float64())})

@@ -132,6 +132,13 @@ def test_riskmap_recomputes_the_forecast_and_integrates_to_r_i(tmp_path):
     assert proc.returncode == 2 and "missing (the run's agents table)" in proc.stderr
 
 
+def test_riskmap_on_a_runs_file_that_cannot_be_read_is_one_line(tmp_path):
+    (tmp_path / "runs.parquet").write_bytes(b"not parquet")
+    proc = risknet("riskmap", tmp_path, "--run", "r", "--time", 1.0, "--json", check=False)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "runs.parquet: cannot read it" in proc.stderr
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

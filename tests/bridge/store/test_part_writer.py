@@ -135,3 +135,22 @@ def test_pair_agents_are_gathered_on_the_writer_thread_also_across_a_cut(tmp_pat
     assert table.column("ego_kind").to_pylist() == kind[i].tolist()
     assert table.column("other_kind").to_pylist() == kind[j].tolist()
     assert np.array_equal(np.concatenate(seen), conflict_angles_deg(heading[i], heading[j]))
+
+
+def test_each_row_group_carries_the_dictionary_words_it_uses(tmp_path):
+    # a long run's vocabulary: every id since the start, where a group uses a few
+    words = pa.array([f"v{k}" for k in range(100_000)], type=pa.string())
+    coded = pa.dictionary(pa.int32(), pa.string())
+    schema = pa.schema([("step", pa.int32()), ("agent_id", coded)])
+    writer = PartWriter(tmp_path / "t", schema, flush_steps=1,
+                        dictionaries=lambda: {"agent_id": words})  # fmt: skip
+    for step, codes in enumerate(([7, 99_999], [99_999, 123, 7])):
+        writer.append({"step": np.full(len(codes), step, np.int32),
+                       "agent_id": np.array(codes, np.int32)})  # fmt: skip
+    writer.close()
+    (part,) = writer.files
+    file = pq.ParquetFile(part)
+    assert file.metadata.num_row_groups == 2
+    groups = [file.read_row_group(k).column("agent_id").chunk(0) for k in range(2)]
+    assert [len(g.dictionary) for g in groups] == [2, 3]
+    assert [g.to_pylist() for g in groups] == [["v7", "v99999"], ["v99999", "v123", "v7"]]

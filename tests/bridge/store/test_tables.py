@@ -96,7 +96,7 @@ def test_a_row_group_of_a_long_run_carries_only_the_ids_it_uses(tmp_path):
     schema = pairs_schema(list(scores.measures))
     dictionaries = {"ego_id": vocab.dictionary(), "other_id": vocab.dictionary(),
                     "ego_kind": KIND_DICTIONARY, "other_kind": KIND_DICTIONARY}  # fmt: skip
-    table = build_table(chunks, schema, dictionaries)
+    table = build_table(chunks, schema, dictionaries, compact=True)
     assert len(table["ego_id"].chunk(0).dictionary) <= 30  # the step's 30 agents at most
     expected = build_table([pairs_columns(scores)], schema)  # the plain string path
     for name in ("ego_id", "other_id"):
@@ -108,5 +108,5 @@ def test_a_row_group_of_a_long_run_carries_only_the_ids_it_uses(tmp_path):
     codes = small.codes(scores.frame.agent_id)
     short = build_table([coded_pairs_columns(scores, codes)], schema,
                         {**dictionaries, "ego_id": small.dictionary(),
-                         "other_id": small.dictionary()})  # fmt: skip
+                         "other_id": small.dictionary()}, compact=True)  # fmt: skip
     assert short["ego_id"].chunk(0).dictionary.equals(small.dictionary())
