@@ -67,20 +67,21 @@ def control_hooks(args: argparse.Namespace, bus, live_sinks: list) -> tuple:
     if controller is not None and bus is None:
         raise UserError("--controller talks over Zenoh: drop --no-zenoh")
     hooks = []
+
+    def into_status(fields: dict, run_id: str | None = None) -> None:
+        """Into the status messages of the run's sinks (all of them without ``run_id``:
+        ``--realtime`` is for ``run``, one run)."""
+        for sink in live_sinks:
+            if run_id is None or sink.run_id == run_id:
+                sink.status_extra.update(fields)
+
     if bus is not None:
 
-        def report_control(run_id: str, fields: dict) -> None:  # into that run's status
-            for sink in live_sinks:
-                if sink.run_id == run_id:
-                    sink.status_extra.update(fields)
+        def report_control(run_id: str, fields: dict) -> None:
+            into_status(fields, run_id)
 
         timeout = getattr(args, "controller_timeout", DEFAULT_CONTROLLER_TIMEOUT_S)
         hooks.append(control_hook_factory(bus.session, controller, timeout, report=report_control))
     if realtime is not None:
-
-        def report(fields: dict) -> None:  # into the status messages of the run's sinks
-            for sink in live_sinks:
-                sink.status_extra.update(fields)
-
-        hooks.append(realtime_hook_factory(realtime, report))
+        hooks.append(realtime_hook_factory(realtime, into_status))
     return tuple(hooks)

@@ -101,8 +101,12 @@ def refuse_compressed(payload: bytes | memoryview) -> None:
                     "compressed Arrow IPC batches are not accepted; send them uncompressed"
                 )
     except (pa.ArrowInvalid, OSError) as exc:
-        short = " ".join(str(exc).split())[:200]
-        raise IpcStreamError(f"not an Arrow IPC stream ({short})") from None
+        raise IpcStreamError(f"not an Arrow IPC stream ({short_reason(exc)})") from None
+
+
+def short_reason(exc: BaseException) -> str:
+    """Arrow's error, on one line and short enough to quote in a reply."""
+    return " ".join(str(exc).split())[:200]
 
 
 def _table(meta: bytes, pos: int) -> tuple[int, tuple[int, ...]]:

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from bridge.live.codec import IpcStreamError, refuse_compressed
+from bridge.live.codec import IpcStreamError, refuse_compressed, short_reason
 from bridge.serve.limits import QueryLimits
 from risknet.client import REQUIRED_COLUMNS
 from risknet.frame import KIND_LABELS, Frame, mass_for_kinds
@@ -43,7 +43,7 @@ def read_batches(payload: bytes | memoryview, limits: QueryLimits) -> list[pa.Re
     try:
         reader = pa.ipc.open_stream(pa.py_buffer(payload))
     except (pa.ArrowInvalid, OSError) as exc:
-        raise QueryError(f"not an Arrow IPC stream ({_short(exc)})") from None
+        raise QueryError(f"not an Arrow IPC stream ({short_reason(exc)})") from None
     batches: list[pa.RecordBatch] = []
     while True:
         try:
@@ -52,7 +52,7 @@ def read_batches(payload: bytes | memoryview, limits: QueryLimits) -> list[pa.Re
             break
         except (pa.ArrowInvalid, OSError) as exc:
             raise QueryError(
-                f"frame {len(batches)}: unreadable Arrow batch ({_short(exc)})"
+                f"frame {len(batches)}: unreadable Arrow batch ({short_reason(exc)})"
             ) from None
         if len(batches) == limits.max_frames:
             raise QueryError(f"more than {limits.max_frames} frames in one query")
@@ -65,10 +65,6 @@ def read_batches(payload: bytes | memoryview, limits: QueryLimits) -> list[pa.Re
     if not batches:
         raise QueryError("the Arrow stream holds no frame (no record batch)")
     return batches
-
-
-def _short(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:200]
 
 
 def _strings(batch: pa.RecordBatch, name: str, *, required: bool) -> np.ndarray:
