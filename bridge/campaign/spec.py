@@ -292,14 +292,16 @@ def _seeds(value: object, path: tuple) -> list[int]:
     return seeds
 
 
-def resolve_event_list(scenario: str, params: Mapping, items: Sequence) -> tuple:
+def resolve_event_list(
+    scenario: str, params: Mapping, items: Sequence, duration: float | None = None
+) -> tuple:
     """One event list of a campaign, validated and resolved.
 
     The single place where campaign events meet the event catalogue: it
     hands each item (``"KIND[:p=v,...]"`` like ``--event``, or a table
     ``{kind = "...", p = v}``) to :func:`bridge.events.resolve_events`, which
     raises :class:`bridge.events.EventError`. Raises ``_Bad`` with the item's
-    index.
+    index. ``duration``: the runs' (an event at or after it is refused).
     """
     from bridge.events import EventError, resolve_events
 
@@ -310,13 +312,14 @@ def resolve_event_list(scenario: str, params: Mapping, items: Sequence) -> tuple
             if not isinstance(kind, str):
                 raise _Bad((k,), 'an event table needs kind = "KIND"')
             item = {"kind": kind, "params": {p: v for p, v in item.items() if p != "kind"}}
+            # (a table's "params" key is then a parameter of that name: refused as unknown)
         elif not isinstance(item, str):
             raise _Bad(
                 (k,),
                 f'expected an event "KIND[:param=value,...]" or a table, got {_type_name(item)}',
             )
         try:
-            out.extend(resolve_events(scenario, params, [item]))
+            out.extend(resolve_events(scenario, params, [item], duration))
         except EventError as exc:
             raise _Bad((k,), str(exc)) from None
     return tuple(out)
@@ -500,7 +503,7 @@ def _entry_runs(entry: dict, i: int, top: _Settings, engine_dict: dict):
             raise _Bad((*where, "params"), str(exc)) from None
         for k, items in enumerate(event_lists):
             try:
-                events = resolve_event_list(scenario, resolved, items)
+                events = resolve_event_list(scenario, resolved, items, duration)
             except _Bad as bad:
                 raise _Bad((*where, "events", k, *bad.path), bad.message) from None
             for seed in seeds:

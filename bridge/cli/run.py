@@ -47,7 +47,7 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
     from bridge.events import EventError, resolve_events
 
     try:
-        events = resolve_events(scenario, params, getattr(args, "event", None) or [])
+        events = resolve_events(scenario, params, getattr(args, "event", None) or [], args.duration)
     except EventError as exc:
         raise UserError(str(exc)) from None
     try:

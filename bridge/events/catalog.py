@@ -510,9 +510,15 @@ def resolve_event(
 
 
 def resolve_events(
-    family: str, scenario_params: Mapping[str, object], events: Iterable[object]
+    family: str,
+    scenario_params: Mapping[str, object],
+    events: Iterable[object],
+    duration: float | None = None,
 ) -> tuple[EventSpec, ...]:
-    """Accepts ``"KIND:p=v"`` strings, ``(kind, params)`` pairs, dicts or EventSpecs."""
+    """Accepts ``"KIND:p=v"`` strings, ``(kind, params)`` pairs, dicts (``{"kind": K,
+    "params": {...}}`` or, as a campaign file's tables, ``{"kind": K, "p": v}``) or
+    EventSpecs. With ``duration`` (the run's, s), an event that would start at or after
+    the end of the run is refused: it could never happen."""
     out = []
     for ev in events:
         if isinstance(ev, EventSpec):
@@ -520,10 +526,27 @@ def resolve_events(
         elif isinstance(ev, str):
             kind, raw = parse_event(ev)
         elif isinstance(ev, Mapping):
-            kind, raw = ev.get("kind"), ev.get("params", {})
+            kind = ev.get("kind")
+            flat = {key: value for key, value in ev.items() if key not in ("kind", "params")}
+            if "params" in ev and flat:
+                raise EventError(
+                    f"event {kind!r}: parameters go either under 'params' or beside 'kind', "
+                    f"not both (beside it: {', '.join(map(str, flat))})"
+                )
+            raw = ev.get("params", flat)
+            if not isinstance(raw, Mapping):
+                raise EventError(f"event {kind!r}: 'params' must be a mapping of name to value")
         else:
             kind, raw = ev  # type: ignore[misc]
         out.append(resolve_event(family, scenario_params, str(kind), raw))
+    if duration is not None:
+        for spec in out:
+            at = spec.values.get("at")
+            if at is not None and float(at) >= duration:
+                raise EventError(
+                    f"event {spec.kind!r}: at={float(at):g} s is not before the end of the run "
+                    f"({duration:g} s), so it could never happen"
+                )
     return tuple(out)
 
 

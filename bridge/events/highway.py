@@ -333,6 +333,20 @@ class RearCutIn(_PositionedLaneChange):
         )
 
 
+CLOSERS = 2  # the paper's Scenario 1: two vehicles close in behind the ego
+CLOSER_RANGE_M = 150.0  # [m] from the ego's rear to a closer's front
+
+
+def _closers(cands: list[dict], ego: dict) -> list[str]:
+    """The ids of the (at most ``CLOSERS``) nearest vehicles behind ``ego`` in its lane
+    within ``CLOSER_RANGE_M``, nearest first."""
+    behind = sorted(
+        (a for a in cands if a["lane"] == ego["lane"] and _front(a) < _rear(ego)),
+        key=lambda a: _rear(ego) - _front(a),
+    )
+    return [a["id"] for a in behind[:CLOSERS] if _rear(ego) - _front(a) < CLOSER_RANGE_M]
+
+
 class BlockedLaneChange(_HighwayEvent):
     kind = "blocked_lane_change"
     setup_timeout = 20.0
@@ -352,19 +366,22 @@ class BlockedLaneChange(_HighwayEvent):
                     continue
                 ahead = _rear(slow) - _front(ego)
                 if gap <= ahead <= gap + 60.0:
-                    pairs.append((ego, slow))
-        choice = self._pick(pairs)
+                    pairs.append((ego, slow, _closers(cands, ego)))
+        # the scenario wants two closers: the pairs with the most of them (often
+        # fewer than two in light traffic; the notes say how many it had)
+        most = max((len(closers) for *_, closers in pairs), default=0)
+        choice = self._pick([pair for pair in pairs if len(pair[2]) == most])
         if choice is None:
             return False
-        ego, slow = choice
+        ego, slow, self.others = choice
+        if most < CLOSERS:
+            self.notes.append(
+                f"{most} of the {CLOSERS} vehicles behind the ego to close in: no other "
+                f"within {CLOSER_RANGE_M:g} m behind it in its lane at t={t:.1f} s"
+            )
         self.actor, self.target = ego["id"], slow["id"]
         self.lane_index = self._lane_index(ego) - 1
         edge = _split(ego["lane"])[0]
-        behind = sorted(
-            (a for a in cands if a["lane"] == ego["lane"] and _front(a) < _rear(ego)),
-            key=lambda a: _rear(ego) - _front(a),
-        )
-        self.others = [a["id"] for a in behind[:2] if _rear(ego) - _front(a) < 150.0]
         self.v_ego = ego["speed"]
         self.v_slow = max(0.0, ego["speed"] - float(self.p["slow_diff"]))
         for vid in (self.actor, self.target, *self.others):

@@ -52,6 +52,11 @@ def _cross(p, d, q, e):
     return (p[0] + s * d[0], p[1] + s * d[1])
 
 
+#: SUMO's signal state letters (TraCI's link states)
+_SIGNAL_LABELS = {"r": "red", "y": "yellow", "u": "red-yellow", "G": "green", "g": "green",
+                  "s": "green right turn", "o": "off, blinking", "O": "off"}  # fmt: skip
+
+
 def _signal(lib, vid: str) -> str | None:
     """The state of the next traffic light link on ``vid``'s way (None if none)."""
     try:
@@ -410,7 +415,12 @@ class RedLightRun(_JunctionEvent):
 
     def begin(self, lib, view, t):
         super().begin(lib, view, t)
-        self.notes.append(f"signal state for the actor at start: red (t={t:.1f} s)")
+        # as SUMO gives it when the run starts, which may have moved on since the
+        # selection (red, yellow or red-yellow then)
+        state = _signal(lib, self.actor)
+        label = _SIGNAL_LABELS.get(state, "unknown") if state else "none ahead"
+        shown = f"{label} ({state!r})" if state else label
+        self.notes.append(f"signal state for the actor at start: {shown} (t={t:.1f} s)")
 
 
 class PedestrianEmergence(Event):

@@ -329,7 +329,7 @@ class _Run:
         self.on_step = on_step
         self.params = sumo_scenarios.resolve_params(spec.scenario, spec.params)
         # EventError before any write
-        events = resolve_events(spec.scenario, self.params, spec.events)
+        events = resolve_events(spec.scenario, self.params, spec.events, spec.duration)
         if not any(isinstance(h, EventHookFactory) for h in hooks):
             # writes the events table, empty without events; first, so that the hooks
             # given (external control) have the last word on the vehicles they drive

@@ -152,6 +152,12 @@ BAD = [
         5,
         "decel",
     ),
+    (
+        'name = "x"\nseeds = [1]\nduration = 4\n[[matrix]]\nscenario = "highway"\n'
+        'events = [[{ kind = "hard_brake", at = 4 }]]\n',
+        6,
+        "matrix[0].events[0][0]: event 'hard_brake': at=4 s is not before the end of the run",
+    ),
 ]
 
 

@@ -74,6 +74,28 @@ def test_resolve_refuses_bad_events(family, params, text, message):
         resolve_events(family, params, [text])
 
 
+def test_a_table_event_takes_its_parameters_flat_or_under_params():
+    # the flat form is a campaign file's table; it used to lose every parameter
+    (flat,) = resolve_events("highway", HIGHWAY, [{"kind": "cut_in", "gap": 3.0}])
+    (nested,) = resolve_events("highway", HIGHWAY, [{"kind": "cut_in", "params": {"gap": 3.0}}])
+    assert flat == nested and flat.values["gap"] == 3.0
+    with pytest.raises(EventError, match="unknown parameter 'lag'"):
+        resolve_events("highway", HIGHWAY, [{"kind": "cut_in", "lag": 3.0}])
+    with pytest.raises(EventError, match="not both"):
+        resolve_events("highway", HIGHWAY, [{"kind": "cut_in", "gap": 3, "params": {"at": 2}}])
+    with pytest.raises(EventError, match="'params' must be a mapping"):
+        resolve_events("highway", HIGHWAY, [{"kind": "cut_in", "params": 3}])
+
+
+def test_an_event_that_could_not_start_before_the_end_is_refused():
+    (ev,) = resolve_events("highway", HIGHWAY, ["cut_in:at=9.9"], duration=10.0)
+    assert ev.values["at"] == 9.9
+    with pytest.raises(EventError, match=r"at=10 s is not before the end of the run \(10 s\)"):
+        resolve_events("highway", HIGHWAY, ["cut_in:at=10"], duration=10.0)
+    with pytest.raises(EventError, match="at=5 s"):  # the default trigger time
+        resolve_events("highway", HIGHWAY, ["hard_brake"], duration=3.0)
+
+
 # -- geometry ----------------------------------------------------------------------
 def _box(x, y, heading=0.0, vx=0.0, vy=0.0, length=4.0, width=2.0):
     return dict(x=x, y=y, heading=heading, vx=vx, vy=vy, length=length, width=width)
@@ -141,6 +163,7 @@ def test_the_ground_truth_ttc_agrees_with_the_engines_2d_ttc(frame_factory):
         (["run", "highway", "--event", "hard_brake:decel=40"], "decel"),
         (["run", "highway", "--event", "cut_in:gap=3,"], "expected param=value"),
         (["run", "roundabout", "--event", "pedestrian_emergence"], "does not fit"),
+        (["run", "highway", "--duration", "10", "--event", "cut_in:at=100"], "could never"),
     ],
 )
 def test_cli_bad_event(tmp_path, args, message):
@@ -217,12 +240,17 @@ def test_smaller_cut_in_gap_gives_smaller_min_ttc(tmp_path):
 @pytest.mark.sumo
 def test_collision_is_linked_to_its_event_and_skips_are_logged(tmp_path):
     risknet(
-        "run", "highway", "--duration", 30, "--seed", 1, "--out", tmp_path,
-        "--no-progress", "--event", "blocked_lane_change", "--event", "hard_brake:at=1000",
+        "run", "highway", "--duration", 30, "--seed", 1, "--out", tmp_path, "--no-progress",
+        "--event", "blocked_lane_change",
+        # a leader at 35 m/s or more followed within 0.3 s: none in this run
+        "--event", "hard_brake:to_speed=30,max_headway=0.3",
     )  # fmt: skip
     events = _events(tmp_path).sort_values("event_id").to_dict("records")
     fired, skipped = events
     assert fired["status"] == "fired" and fired["collision"]
+    # Scenario 1 wants two closers behind the ego; a run with fewer says so
+    closers = json.loads(fired["others"])
+    assert len(closers) == 2 or f"{len(closers)} of the 2 vehicles behind" in fired["notes"]
     assert skipped["status"] == "skipped" and "no suitable actor/target pair" in skipped["reason"]
     assert fired["start_time"] <= fired["conflict_time"] <= fired["end_time"]
     collisions = read_table(tmp_path, "collisions").to_pandas()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -67,6 +68,11 @@ def test_small_city_end_to_end(tmp_path):
     assert set(ev.index) == set(EVENTS)
     assert (ev["status"] == "fired").all(), ev[["status", "reason"]]
     assert (ev["min_ttc"] < 3.0).all()  # each made a conflict, not a near-by pass
+    # the runner's signal as SUMO had it when the run started (not always "red")
+    assert re.search(
+        r"signal state for the actor at start: (red|yellow|red-yellow) \('[ryu]'\)",
+        ev.loc["red_light_run", "notes"],
+    ), ev.loc["red_light_run", "notes"]
     assert read_table(out, "encounters").num_rows > 0
 
     # the subscriber in the other process decoded the same pairs as Parquet holds
