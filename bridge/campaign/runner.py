@@ -3,9 +3,6 @@ workers could not record, and sum up."""
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
-import hashlib
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -14,6 +11,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Protocol
 
+from bridge.campaign.lock import campaign_lock
 from bridge.campaign.spec import (
     CONFLICT_TTC_S,
     Campaign,
@@ -102,23 +100,6 @@ def _settle(root: Path, task: RunTask, result: dict) -> None:
     upsert_run(root, record)
 
 
-@contextlib.contextmanager
-def _campaign_lock(root: Path, name: str):
-    root.mkdir(parents=True, exist_ok=True)
-    digest = hashlib.sha256(name.encode()).hexdigest()[:8]
-    with open(root / f".campaign-{digest}.lock", "a+") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise CampaignError(
-                f"campaign {name!r} is already running into {root} (another risknet process)"
-            ) from None
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-
-
 def default_workers() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -191,7 +172,7 @@ def run_campaign(
         raise CampaignError(f"unknown engine {engine!r}; allowed: local, ray")
     root = Path(root or campaign.out or DEFAULT_OUT).resolve()
     started = time.perf_counter()
-    with _campaign_lock(root, campaign.name):
+    with campaign_lock(root, campaign.name) as lock:
         todo, skipped = plan(campaign, root, force)
         if engine == "local" or address is None:
             n_workers = workers or campaign.workers or default_workers()
@@ -211,7 +192,7 @@ def run_campaign(
             callbacks = EngineCallbacks(bar.started, bar.step, finished)
             if tasks:
                 if engine == "local":
-                    run_local(tasks, n_workers, callbacks)
+                    run_local(tasks, n_workers, callbacks, lock)
                 else:
                     run_ray(tasks, n_workers, address, callbacks)
         finally:

@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from bridge.campaign.lock import hold_shared
 from bridge.campaign.spec import CampaignError
 from bridge.live.options import LiveOptions
 from bridge.sim.run import execute_run
@@ -76,12 +77,43 @@ def run_task(task: RunTask, report: Callable[[float], None] | None = None) -> di
     return result
 
 
-def _worker_main(conn) -> None:  # the loop of a spawned local worker process
+#: prctl(2) option: the signal this process gets when its parent dies
+_PR_SET_PDEATHSIG = 1
+
+
+def _interrupt_when_orphaned(parent_pid: int) -> None:
+    """Ask Linux to send SIGINT to this worker when the campaign's process dies (even by
+    SIGKILL): the run in flight then ends as an interrupted run, as on Ctrl-C, instead
+    of going on with nobody to settle it. Elsewhere nothing is asked."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGINT), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # it died before the request was in place
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     """Run the tasks the parent sends, one SUMO session at a time, until told to stop.
 
     After a run that did not complete the process exits, so the next run gets
-    a fresh process (libsumo's state after an error is not trusted).
+    a fresh process (libsumo's state after an error is not trusted). The worker
+    holds the campaign's lock, shared, for its life (``bridge.campaign.lock``),
+    and is interrupted when the campaign's process dies.
     """
+    try:
+        if parent_pid is not None:
+            _interrupt_when_orphaned(parent_pid)
+        lock = hold_shared(lock_path) if lock_path is not None else True
+    except KeyboardInterrupt:
+        return
+    if lock is None:  # another campaign holds the data now: run nothing
+        return
     last = [0.0]
     current: list[str] = [""]
 
@@ -156,10 +188,13 @@ class _LocalPool:
     """A pool of ``workers`` spawned processes; each runs one run at a time and is
     reused for the next, and a process that dies is replaced by a fresh one."""
 
-    def __init__(self, tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks) -> None:
+    def __init__(
+        self, tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks, lock_path=None
+    ) -> None:
         import multiprocessing as mp
 
         self.ctx = mp.get_context("spawn")
+        self.lock_path = lock_path
         self.pending = deque(tasks)
         self.workers, self.cb = workers, cb
         self.pool: dict[int, _Worker] = {}  # sentinel -> worker
@@ -167,7 +202,9 @@ class _LocalPool:
     def spawn(self) -> _Worker:
         parent_end, child_end = self.ctx.Pipe(duplex=True)
         proc = self.ctx.Process(
-            target=_worker_main, args=(child_end,), name="risknet-campaign-worker"
+            target=_worker_main,
+            args=(child_end, self.lock_path, os.getpid()),
+            name="risknet-campaign-worker",
         )
         proc.start()
         child_end.close()
@@ -258,9 +295,10 @@ class _LocalPool:
                 self._lost(worker, "interrupted", "campaign interrupted")
 
 
-def run_local(tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks) -> None:
-    """Run ``tasks`` on a pool of ``workers`` spawned local processes (:class:`_LocalPool`)."""
-    pool = _LocalPool(tasks, workers, cb)
+def run_local(tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks, lock_path=None) -> None:
+    """Run ``tasks`` on a pool of ``workers`` spawned local processes (:class:`_LocalPool`);
+    each holds the campaign's lock at ``lock_path`` (``bridge.campaign.lock``) shared."""
+    pool = _LocalPool(tasks, workers, cb, lock_path)
     try:
         pool.run()
     except BaseException:

@@ -137,6 +137,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.command == "demo" and args.param:
             raise UserError("demo takes no --param; use 'risknet run FAMILY --param ...'")
+        if getattr(args, "out", None) == "":  # Path("") is the current folder
+            raise UserError("--out: an empty path (an unset variable?); name a folder or file")
         return args.func(args)
     except UserError as exc:
         print(f"risknet: error: {exc}", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -129,6 +130,19 @@ def _params_label(run, defaults: Mapping) -> str:
     return ", ".join(f"{k}={v}" for k, v in changed.items()) or "defaults"
 
 
+def _duplicates_line(campaign) -> str:
+    n = campaign.duplicates
+    return (
+        f"({n} matrix point{'s' if n > 1 else ''} gave the same run as another "
+        f"(same scenario, parameters, events, seed and length) and {'are' if n > 1 else 'is'} "
+        "run once)"
+    )
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     import sumo_scenarios
     from bridge.campaign.runner import default_workers, run_campaign
@@ -167,6 +181,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             )
         out.print(table)
         out.print(f"{len(todo)} to run, {len(skipped)} already completed in {root}")
+        if campaign.duplicates:
+            out.print(_duplicates_line(campaign))
         return 0
     check_writable_dir(root)
     if args.engine == "ray" and not ray_available():
@@ -192,6 +208,11 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(skipped)} already completed, "
         f"{doing} -> {root}"
     )
+    if campaign.duplicates:
+        out.print(_duplicates_line(campaign))
+    # SIGTERM (a scheduler's stop, kill) ends the campaign as Ctrl-C does: the runs in
+    # flight are stopped and recorded as interrupted, not left to workers of no one
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = run_campaign(
             campaign,
@@ -204,6 +225,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         )
     except CampaignError as exc:
         raise UserError(str(exc)) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print_summary(out, result)
     return 1 if result.failed else 0
 

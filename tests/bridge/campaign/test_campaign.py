@@ -80,6 +80,21 @@ def test_param_lists_sweep_and_ids_follow_the_inputs(tmp_path):
     assert not {r.run_id for r in runs} & {r.run_id for r in other.runs}
 
 
+def test_matrix_points_that_are_one_run_are_run_once_and_the_plan_says_so(tmp_path, capsys):
+    text = (
+        'name = "dup"\nduration = 10\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n'
+        'params = { lanes = [3, 3] }\nevents = [[], [], ["cut_in"], ["cut_in:gap=5"]]\n'
+        '[[matrix]]\nscenario = "highway"\n'
+    )  # 2 x 4 + 1 = 9 points: lanes=3 is the default, gap=5 the cut-in's default
+    path = _write(tmp_path, text)
+    campaign = load_campaign(path)
+    assert len(campaign.runs) == 2 and campaign.duplicates == 7
+    assert main(["campaign", str(path), "--out", str(tmp_path / "d"), "--dry-run"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "2 to run, 0 already completed" in out
+    assert "(7 matrix points gave the same run as another" in out
+
+
 def test_a_sweep_checks_parameters_together_per_combination(tmp_path):
     """signal_share = 0.9 is refused beside the default roundabout_share 0.2 (their sum
     must stay <= 1), but not beside 0.1: values are checked alone, then per combination."""
@@ -289,6 +304,93 @@ def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_pat
     mine = [(a["step"], a["agent_id"]) for a in agents if a["run"] == victim["run_id"]]
     assert len({step for step, _ in mine}) == 200
     assert len(mine) == len(set(mine))  # redone from scratch: no step written twice
+
+
+ONE_LONG_RUN = 'name = "long"\nduration = 600\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n'
+
+
+def _gone(pid: int, timeout: float = 60.0) -> bool:
+    """Whether process ``pid`` has ended within ``timeout`` (it is not our child)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _status_becomes(root, run_id, status, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        row = _rows(root)[run_id]
+        if row["status"] == status:
+            return row
+        time.sleep(0.05)
+    raise AssertionError(f"{run_id} stayed {row['status']}")
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how):
+    """Its worker used to go on as an orphan, its run 'running', and a second campaign
+    took the lock and redid that run beside it: two processes writing one run."""
+    path = _write(tmp_path, ONE_LONG_RUN)
+    root = tmp_path / "data"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", "1"]
+        + ["--out", root, "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        row = _wait_for_running_row(root, proc)
+        worker = int(row["worker"].rsplit(":", 1)[1])
+        os.kill(proc.pid, how)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if how == signal.SIGTERM:  # as Ctrl-C: the run stopped and recorded by the campaign
+        assert proc.returncode == 130 and "interrupted" in err, err
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    assert _gone(worker), "the worker went on without its campaign"
+    done = _status_becomes(root, row["run_id"], "interrupted")
+    assert done["finished_at"] and done["steps"] < 6000
+    # the lock is free again: the campaign resumes the run (dry run: nothing started)
+    again = risknet("campaign", path, "--out", root, "--dry-run")
+    assert "1 to run, 0 already completed" in again.stdout
+
+
+def test_a_second_campaign_is_refused_while_a_worker_of_the_first_lives(tmp_path, capsys):
+    from bridge.campaign.lock import campaign_lock, hold_shared, lock_path
+
+    path = _write(tmp_path, FOUR_RUNS)
+    root = tmp_path / "data"
+    with campaign_lock(root, "t4") as held:
+        assert held == lock_path(root, "t4")
+        worker = hold_shared(held)  # as a worker process does, beside its campaign
+        assert worker is not None
+    # the campaign's process is gone; its worker still holds the lock
+    assert main(["campaign", str(path), "--out", str(root), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "already running" in err and "still stopping" in err
+    assert not (root / "runs.parquet").exists()
+    worker.close()  # the worker exits
+    with campaign_lock(root, "t4"):
+        assert hold_shared(lock_path(root, "t4")) is not None  # shared with the campaign
+    with campaign_lock(root, "t4"), pytest.raises(CampaignError, match="already running"):
+        with campaign_lock(root, "t4"):
+            pass
+    # a worker started after another campaign took the lock runs nothing
+    import fcntl
+
+    with open(lock_path(root, "t4"), "a+") as other:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert hold_shared(lock_path(root, "t4")) is None
 
 
 @pytest.mark.sumo

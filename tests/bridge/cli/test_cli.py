@@ -1,6 +1,8 @@
 """Bad input: one line on stderr, exit code 2, nothing written."""
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -45,6 +47,28 @@ def test_bad_input(tmp_path, args, message):
     assert len(lines) == 1, proc.stderr
     assert message in lines[0] and lines[0].startswith("risknet: error:")
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "intersection", "--duration", "1"],
+        ["campaign", "examples/demo-campaign.toml"],
+        ["report", "."],
+    ],
+    ids=["run", "campaign", "report"],
+)
+def test_an_empty_out_is_refused_not_taken_for_the_current_folder(tmp_path, args):
+    # (an unset shell variable, --out "$OUT": Path("") is the current folder)
+    proc = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args, "--out", ""],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == (
+        "risknet: error: --out: an empty path (an unset variable?); name a folder or file"
+    )
+    assert list(tmp_path.iterdir()) == []
 
 
 def _files(root):
