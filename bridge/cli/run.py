@@ -174,11 +174,12 @@ def _print_summary(console, summaries) -> None:
 
 
 def _top_table(summaries, which: str, title: str, value: str):
+    from rich.markup import escape
     from rich.table import Table
 
     top = Table(title=title, title_justify="left")
     for col in ("scenario", "t [s]", "ego", "other", "kinds", value, "dist [m]", "|dv| [m/s]"):
-        top.add_column(col)
+        top.add_column(escape(col))  # '[s]' is not markup
     for s in summaries:
         for t in getattr(s, which)[:5]:
             top.add_row(

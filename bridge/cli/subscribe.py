@@ -61,22 +61,30 @@ class _Watch:
             self.arrivals.popleft()
         if msg.latency_s is not None:
             self.latencies.append(msg.latency_s)
+        if msg.undecodable:  # not what its key and encoding say (anyone may put there)
+            self.counts["undecodable"] += 1
+            return
         view = self.run(msg.run_id)
         view.messages += 1
-        if msg.topic == "alive":
-            view.alive = bool(msg.data()["alive"])
-            if not view.alive:
+        data = msg.data()
+        if msg.topic == "alive" and isinstance(data, dict):
+            view.alive = bool(data.get("alive"))
+            if view.alive:  # (again: a run restarted under the same id)
+                view.final, view.gone_at = False, None
+            else:
                 view.gone_at = now
-        elif msg.topic == "status":
-            view.status = msg.data()
+        elif msg.topic == "status" and isinstance(data, dict):
+            view.status = data
             if view.alive is None:
                 view.alive = True
-            if view.status.get("final"):
+            if data.get("final"):
                 view.final = True
                 view.gone_at = view.gone_at or now
-        elif msg.topic == "alerts":
-            self.alerts.appendleft(msg.data())
-        elif msg.topic == "pairs":
+            elif view.final:  # running again: a run restarted under the same id
+                view.final, view.gone_at, view.alive = False, None, True
+        elif msg.topic == "alerts" and isinstance(data, dict):
+            self.alerts.appendleft(data)
+        elif msg.topic == "pairs" and msg.is_table:
             view.pairs = msg
 
     def rate(self) -> tuple[float, float]:
@@ -111,6 +119,10 @@ def _json_line(msg: LiveMessage, top: int | None, sort: str) -> str:
     }
     if msg.latency_s is not None:
         head["latency_ms"] = round(1e3 * msg.latency_s, 3)
+    if msg.undecodable:
+        head["encoding"] = msg.encoding
+        head["undecodable_bytes"] = len(msg.payload)
+        return json.dumps(head)
     if msg.is_table:
         table = msg.table()
         head["step"], head["time"], head["rows"] = msg.step, msg.time, table.num_rows
@@ -138,11 +150,12 @@ def _fmt(value) -> str:
 
 
 def _runs_table(watch: _Watch):
+    from rich.markup import escape
     from rich.table import Table
 
     runs = Table(title="Runs", title_justify="left", expand=False)
     for col in ("run", "alive", "step", "sim t [s]", "agents", "pairs", "steps/s", "alerts"):
-        runs.add_column(col)
+        runs.add_column(escape(col))  # '[s]' is not markup
     for view in sorted(watch.runs.values(), key=lambda v: v.run_id):
         s = view.status or {}
         alive = {True: "[green]alive[/green]", False: "[dim]gone[/dim]", None: "?"}[view.alive]
@@ -155,6 +168,7 @@ def _runs_table(watch: _Watch):
 
 def _pairs_table(watch: _Watch, top: int, sort: str, columns):
     """The top-N pairs of every run's latest step, merged and ranked by ``sort``."""
+    from rich.markup import escape
     from rich.table import Table
 
     rows = []
@@ -180,7 +194,7 @@ def _pairs_table(watch: _Watch, top: int, sort: str, columns):
         rows.sort(key=rank)
     pairs = Table(title=f"Top {top} pairs of the latest step by {sort}", title_justify="left")
     for col in ("run", "t [s]", "ego", "other", "kinds", *shown):
-        pairs.add_column(col)
+        pairs.add_column(escape(col))  # '[s]' is not markup
     for run_id, t, r, _ in rows[:top]:
         pairs.add_row(
             run_id,
@@ -194,11 +208,12 @@ def _pairs_table(watch: _Watch, top: int, sort: str, columns):
 
 
 def _alerts_table(watch: _Watch):
+    from rich.markup import escape
     from rich.table import Table
 
     alerts = Table(title="Alerts (newest first)", title_justify="left")
     for col in ("t [s]", "run", "event", "rule", "value", "pair"):
-        alerts.add_column(col)
+        alerts.add_column(escape(col))  # '[s]' is not markup
     for a in watch.alerts:
         value = a.get("value") if a.get("event") == "raised" else a.get("peak")
         event = a.get("event", "")
@@ -247,6 +262,7 @@ def _subscribe(args) -> int:
         connect = [default_endpoint()]
     if args.top is not None and args.top <= 0:
         raise ZenohConfigError(f"--top expects a positive integer, got {args.top}")
+    _check_measures(args.sort, [c.strip() for c in args.columns.split(",")] if args.columns else [])
     sub = RiskSubscriber(
         args.keyexpr,
         connect=connect or (),
@@ -281,6 +297,20 @@ def _subscribe(args) -> int:
         )
         return 1
     return 0
+
+
+def _check_measures(sort: str, columns) -> None:
+    """--sort and --columns name measure columns of the pairs table (an unknown one used
+    to leave the rows unranked, or the view without the column, silently)."""
+    from risknet.measures import COLUMNS
+
+    for option, names in (("--sort", [sort]), ("--columns", columns or [])):
+        unknown = [name for name in names if name not in COLUMNS]
+        if unknown:
+            raise ZenohConfigError(
+                f"{option}: unknown measure {', '.join(map(repr, unknown))}; "
+                f"known: {', '.join(COLUMNS)}"
+            )
 
 
 def _expired(deadline) -> bool:

@@ -44,6 +44,8 @@ from bridge.live.options import (
     key,
 )
 
+_UNDECODABLE = object()  # LiveMessage.data() of a payload that is not JSON
+
 
 def parse_key(key_expr: str) -> tuple[str, str]:
     """``risknet/<run_id>/<topic>`` -> ``(run_id, topic)`` (topic may have sub-keys)."""
@@ -72,7 +74,8 @@ class LiveMessage:
         return self.encoding.startswith(ARROW_STREAM)
 
     def table(self) -> pa.Table:
-        """The step's table (pairs or agents), with the Parquet columns."""
+        """The step's table (pairs or agents), with the Parquet columns. Raises ValueError
+        (pyarrow's ArrowInvalid is one) when the payload is not one."""
         if not self.is_table:
             raise ValueError(f"{self.key} carries {self.encoding or 'no encoding'}, not a table")
         if self._table is None:
@@ -83,10 +86,28 @@ class LiveMessage:
         return self.table().to_pandas()
 
     def data(self):
-        """The JSON body of alerts and status messages (and ``{"alive": ...}`` events)."""
-        if self._data is None:
-            self._data = json.loads(self.payload) if self.payload else None
-        return self._data
+        """The JSON body of alerts and status messages (and ``{"alive": ...}`` events);
+        None when there is none, or when the payload is not JSON: anyone may put on a
+        run's keys (its control key takes commands from anyone), so a subscriber of
+        ``risknet/**`` sees whatever was put there (:attr:`undecodable` says so)."""
+        if self._data is None and self.payload:
+            try:
+                self._data = json.loads(self.payload)
+            except ValueError:  # not UTF-8, or not JSON
+                self._data = _UNDECODABLE
+        return None if self._data is _UNDECODABLE else self._data
+
+    @property
+    def undecodable(self) -> bool:
+        """Whether the payload is neither the table nor the JSON its encoding says."""
+        if self.is_table:
+            try:
+                self.table()
+            except ValueError:
+                return True
+            return False
+        self.data()
+        return self._data is _UNDECODABLE
 
     @property
     def step(self) -> int | None:
