@@ -151,7 +151,17 @@ def _open_session(connect, listen, config_file):
             return zenoh.open(zenoh_config(connect=connect, mode="client"))
         except Exception:  # zenoh's own error type: nobody there yet
             pass
-    return zenoh.open(zenoh_config(connect=connect, listen=listen, config_file=config_file))
+    cfg = zenoh_config(connect=connect, listen=listen, config_file=config_file)
+    if connect and config_file is None:
+        # Nobody there yet: a subscriber started before its run. Zenoh retries after
+        # 1 s, then 2 s, 4 s, 4 s...: a run of a few seconds fell between two tries and
+        # was missed whole. Every quarter second costs a refused loopback connect.
+        cfg.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    return zenoh.open(cfg)
+
+
+#: how often a subscriber that found no one at its endpoints tries again
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 250, "period_increase_factor": 1.0}
 
 
 def _message_from_sample(sample, received_at: float) -> LiveMessage:

@@ -1,9 +1,14 @@
 """What ``risknet subscribe`` makes of the messages it gets: ones that are not what their
-key says, a run restarted under the same id, and options naming unknown measures."""
+key says, a run restarted under the same id, options naming unknown measures, and a
+run that starts after the subscriber."""
 
 from __future__ import annotations
 
 import json
+import socket
+import struct
+import subprocess
+import sys
 
 import pyarrow as pa
 import pytest
@@ -79,3 +84,35 @@ def test_unknown_measures_are_refused(args, message):
     proc = risknet("subscribe", "--json", "--timeout", "1", *args, check=False)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith(f"risknet: error: {message}"), proc.stderr
+
+
+@pytest.mark.sumo
+def test_a_subscriber_started_before_its_run_hears_a_short_run(tmp_path):
+    # It retried its endpoint after 1, 2, 4, 4... s (Zenoh's default), and a run of
+    # about a second fell between two tries: nothing received, exit 1.
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.listen()
+        cli = [sys.executable, "-m", "bridge.cli"]
+        sub = subprocess.Popen(
+            [*cli, "subscribe", "risknet/**", "--connect", f"tcp/127.0.0.1:{port}", "--json",
+             "--until-done", "--timeout", "60"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        # its first try reaches this socket: it is up and trying; refuse it (a reset, so
+        # the port is free again at once) and close the port, as when no run is there
+        probe.settimeout(60)
+        conn, _ = probe.accept()
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        conn.close()
+    run = subprocess.run(
+        [*cli, "run", "highway", "--duration", "10", "--out", str(tmp_path / "d"),
+         "--no-progress", "--listen", f"tcp/127.0.0.1:{port}"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    out, err = sub.communicate(timeout=120)
+    assert sub.returncode == 0, err
+    topics = [json.loads(line)["topic"] for line in out.splitlines()]
+    assert topics.count("status") >= 10 and "alive" in topics  # the whole run, nearly
