@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
+import signal
+import threading
 import time as wallclock
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -117,6 +119,27 @@ class RunSummary:
     @property
     def agents(self) -> int:
         return sum(self.agents_by_kind.values())
+
+
+@contextlib.contextmanager
+def interrupts_held():
+    """Hold SIGINT back for the ``with`` block, then raise the KeyboardInterrupt it would
+    have raised. A run's wrap-up (closing its files, its final row) must not be cut
+    short by a second interrupt: its row would stay 'running', and a Parquet writer's
+    thread, half started, kept the process from exiting (a campaign worker whose
+    parent was killed met both: bridge/campaign/workers.py). Outside the main thread,
+    where Python runs signal handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught and callable(previous):  # Python's own raises KeyboardInterrupt
+        previous(signal.SIGINT, None)
 
 
 def new_run_id(scenario: str, seed: int) -> str:
@@ -511,14 +534,15 @@ class _Run:
             self.error = failure_text(exc)
             raise
         finally:
-            # a step scored but not handed on (a failed query, an interruption) is
-            # still written: what the run had is on disk
-            if pending is not None:
-                with contextlib.suppress(Exception):
-                    finisher.submit(*pending)
-            finisher.close(raise_error=False)
-            session.close()
-            by_kind = self._wrap_up()
+            with interrupts_held():
+                # a step scored but not handed on (a failed query, an interruption) is
+                # still written: what the run had is on disk
+                if pending is not None:
+                    with contextlib.suppress(Exception):
+                        finisher.submit(*pending)
+                finisher.close(raise_error=False)
+                session.close()
+                by_kind = self._wrap_up()
         return self._summary(by_kind)
 
     def _wrap_up(self) -> dict[str, int]:

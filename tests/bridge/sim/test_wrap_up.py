@@ -1,9 +1,11 @@
 """A run whose wrap-up fails (a full disk when a hook or sink closes) still closes
 everything else and writes its row as failed; a failed table write still lets the
-other tables finish."""
+other tables finish; a second interrupt waits for the wrap-up's end."""
 
+import signal
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pyarrow as pa
@@ -11,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from helpers import read_table
 
+from bridge.sim.run import interrupts_held
 from bridge.store.sinks import BackgroundWriter, PartWriter
 
 
@@ -154,3 +157,34 @@ except OSError as exc:
     assert "raised No space left on device (test)" in done.stderr
     left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
     assert left == []
+
+
+def _interrupt_me() -> None:
+    signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+
+
+def test_an_interrupt_in_the_block_waits_for_its_end():
+    before = signal.getsignal(signal.SIGINT)
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_held():
+            _interrupt_me()
+            done.append("the rest of the wrap-up")
+    assert done == ["the rest of the wrap-up"]
+    assert signal.getsignal(signal.SIGINT) is before
+    with interrupts_held():  # none: nothing raised
+        done.append("again")
+    assert done[-1] == "again"
+
+
+def test_outside_the_main_thread_nothing_changes():
+    seen = []
+
+    def work():
+        with interrupts_held():
+            seen.append(signal.getsignal(signal.SIGINT))
+
+    thread = threading.Thread(target=work)
+    thread.start()
+    thread.join()
+    assert seen == [signal.getsignal(signal.SIGINT)]
