@@ -247,6 +247,20 @@ def test_two_workers_complete_four_runs_and_a_rerun_does_nothing(tmp_path, capsy
     assert "4 to run, 0 already completed" in capsys.readouterr().out
 
 
+def _start_campaign(path, root, workers: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", str(workers)]
+        + ["--out", root, "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _worker_pid(row) -> int:
+    return int(row["worker"].rsplit(":", 1)[1])  # "host:pid"
+
+
 def _wait_for_running_row(root, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -266,16 +280,10 @@ def _wait_for_running_row(root, proc, timeout=120):
 def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_path):
     path = _write(tmp_path, FOUR_RUNS.replace("duration = 10", "duration = 20"))
     root = tmp_path / "data"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", "2"]
-        + ["--out", root, "--no-progress"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _start_campaign(path, root, workers=2)
     try:
         victim = _wait_for_running_row(root, proc)
-        pid = int(victim["worker"].rsplit(":", 1)[1])
+        pid = _worker_pid(victim)
         assert pid != proc.pid
         os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=300)
@@ -338,16 +346,10 @@ def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how):
     took the lock and redid that run beside it: two processes writing one run."""
     path = _write(tmp_path, ONE_LONG_RUN)
     root = tmp_path / "data"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", "1"]
-        + ["--out", root, "--no-progress"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _start_campaign(path, root, workers=1)
     try:
         row = _wait_for_running_row(root, proc)
-        worker = int(row["worker"].rsplit(":", 1)[1])
+        worker = _worker_pid(row)
         os.kill(proc.pid, how)
         _, err = proc.communicate(timeout=60)
     finally:
