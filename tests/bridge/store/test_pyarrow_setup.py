@@ -21,7 +21,7 @@ import sys
 from bridge.sim.run import execute_run
 from bridge.sim.spec import RunSpec
 s = execute_run(RunSpec("intersection", duration=3.0, out={str(tmp_path / "d")!r},
-                        events=("failed_yield",)))
+                        events=("failed_yield:at=1",)))
 print(s.status, s.steps, "pandas" in sys.modules, "numba" in sys.modules,
       "pyarrow.dataset" in sys.modules)
 """)
