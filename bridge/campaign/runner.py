@@ -164,16 +164,20 @@ def run_campaign(
     address: str | None = None,
     force: bool = False,
     progress: ProgressFactory | None = None,
+    on_plan: Callable[[list, list], None] | None = None,
 ) -> CampaignResult:
     """Run every run of ``campaign`` that has not completed into ``root``; never raises
     for a failed run (see :attr:`CampaignResult.failed`). ``progress(tasks, skipped)``
-    makes the :class:`CampaignProgress` that hears about the runs as they go."""
+    makes the :class:`CampaignProgress` that hears about the runs as they go;
+    ``on_plan(todo, skipped)`` hears the plan once the campaign holds its lock."""
     if engine not in ("local", "ray"):
         raise CampaignError(f"unknown engine {engine!r}; allowed: local, ray")
     root = Path(root or campaign.out or DEFAULT_OUT).resolve()
     started = time.perf_counter()
     with campaign_lock(root, campaign.name) as lock:
         todo, skipped = plan(campaign, root, force)
+        if on_plan is not None:
+            on_plan(todo, skipped)
         if engine == "local" or address is None:
             n_workers = workers or campaign.workers or default_workers()
         else:

@@ -192,24 +192,28 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             check_ray_address(args.address)
         except CampaignError as exc:
             raise UserError(str(exc)) from None
-    todo, skipped = _plan(campaign, root, args.force)
+    _plan(campaign, root, args.force)  # an unreadable dataset: one line, before anything
     where = "local" if args.engine == "local" else f"Ray at {args.address or 'a local instance'}"
     workers = args.workers or campaign.workers
     if workers is None and not args.address:
         workers = default_workers()
-    if not todo:
-        doing = "nothing to run"
-    elif workers:
-        n = min(workers, len(todo))
-        doing = f"{len(todo)} to run on {n} worker{'s' if n > 1 else ''} ({where})"
-    else:
-        doing = f"{len(todo)} to run on the cluster's CPUs ({where})"
-    out.print(
-        f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(skipped)} already completed, "
-        f"{doing} -> {root}"
-    )
-    if campaign.duplicates:
-        out.print(_duplicates_line(campaign))
+
+    def announce(todo, skipped) -> None:
+        """The plan, once the campaign holds its lock (a refused one prints none)."""
+        if not todo:
+            doing = "nothing to run"
+        elif workers:
+            n = min(workers, len(todo))
+            doing = f"{len(todo)} to run on {n} worker{'s' if n > 1 else ''} ({where})"
+        else:
+            doing = f"{len(todo)} to run on the cluster's CPUs ({where})"
+        out.print(
+            f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(skipped)} already "
+            f"completed, {doing} -> {root}"
+        )
+        if campaign.duplicates:
+            out.print(_duplicates_line(campaign))
+
     # SIGTERM (a scheduler's stop, kill) ends the campaign as Ctrl-C does: the runs in
     # flight are stopped and recorded as interrupted, not left to workers of no one
     previous = signal.signal(signal.SIGTERM, _interrupt)
@@ -222,6 +226,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             address=args.address,
             force=args.force,
             progress=None if args.no_progress else _progress_bar(campaign.name),
+            on_plan=announce,
         )
     except CampaignError as exc:
         raise UserError(str(exc)) from None

@@ -378,8 +378,9 @@ def test_a_second_campaign_is_refused_while_a_worker_of_the_first_lives(tmp_path
         assert worker is not None
     # the campaign's process is gone; its worker still holds the lock
     assert main(["campaign", str(path), "--out", str(root), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "already running" in err and "still stopping" in err
+    captured = capsys.readouterr()
+    assert "already running" in captured.err and "still stopping" in captured.err
+    assert captured.out == ""  # no plan printed for a campaign that does not run
     assert not (root / "runs.parquet").exists()
     worker.close()  # the worker exits
     with campaign_lock(root, "t4"):
