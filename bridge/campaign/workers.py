@@ -109,6 +109,7 @@ def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     try:
         if parent_pid is not None:
             _interrupt_when_orphaned(parent_pid)
+        # kept in this frame for the process's life: the lock lasts as long as its file
         lock = hold_shared(lock_path) if lock_path is not None else True
     except KeyboardInterrupt:
         return

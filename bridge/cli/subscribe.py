@@ -262,7 +262,8 @@ def _subscribe(args) -> int:
         connect = [default_endpoint()]
     if args.top is not None and args.top <= 0:
         raise ZenohConfigError(f"--top expects a positive integer, got {args.top}")
-    _check_measures(args.sort, [c.strip() for c in args.columns.split(",")] if args.columns else [])
+    columns = [c.strip() for c in args.columns.split(",")] if args.columns else None
+    _check_measures(args.sort, columns)
     sub = RiskSubscriber(
         args.keyexpr,
         connect=connect or (),
@@ -270,7 +271,6 @@ def _subscribe(args) -> int:
         config_file=args.zenoh_config,
         max_pending=4096 if args.json else 1024,
     )
-    columns = [c.strip() for c in args.columns.split(",")] if args.columns else None
     deadline = None if args.timeout is None else wallclock.monotonic() + args.timeout
     watch = _Watch()
     try:

@@ -418,8 +418,7 @@ class RedLightRun(_JunctionEvent):
         # as SUMO gives it when the run starts, which may have moved on since the
         # selection (red, yellow or red-yellow then)
         state = _signal(lib, self.actor)
-        label = _SIGNAL_LABELS.get(state, "unknown") if state else "none ahead"
-        shown = f"{label} ({state!r})" if state else label
+        shown = f"{_SIGNAL_LABELS.get(state, 'unknown')} ({state!r})" if state else "none ahead"
         self.notes.append(f"signal state for the actor at start: {shown} (t={t:.1f} s)")
 
 

@@ -261,19 +261,28 @@ def _worker_pid(row) -> int:
     return int(row["worker"].rsplit(":", 1)[1])  # "host:pid"
 
 
-def _wait_for_running_row(root, proc, timeout=120):
+def _poll(probe, timeout: float, failure: str):
+    """``probe()``'s first truthy value, asked every 20 ms (another process's state: its
+    files, whether it lives); AssertionError(``failure``) once ``timeout`` s have passed."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        found = probe()
+        if found:
+            return found
+        time.sleep(0.02)
+    raise AssertionError(failure)
+
+
+def _wait_for_running_row(root, proc, timeout=120):
+    def running():
         assert proc.poll() is None, "the campaign ended before any run was seen running"
         try:
             rows = pq.read_table(root / "runs.parquet").to_pylist()
         except (FileNotFoundError, OSError):
             rows = []
-        for row in rows:
-            if row["status"] == "running":
-                return row
-        time.sleep(0.02)
-    raise AssertionError("no run reached status running")
+        return next((row for row in rows if row["status"] == "running"), None)
+
+    return _poll(running, timeout, "no run reached status running")
 
 
 @pytest.mark.sumo
@@ -317,26 +326,13 @@ def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_pat
 ONE_LONG_RUN = 'name = "long"\nduration = 600\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n'
 
 
-def _gone(pid: int, timeout: float = 60.0) -> bool:
-    """Whether process ``pid`` has ended within ``timeout`` (it is not our child)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.02)
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (it is not our child: no wait() for it)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
     return False
-
-
-def _status_becomes(root, run_id, status, timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        row = _rows(root)[run_id]
-        if row["status"] == status:
-            return row
-        time.sleep(0.05)
-    raise AssertionError(f"{run_id} stayed {row['status']}")
 
 
 @pytest.mark.sumo
@@ -359,8 +355,13 @@ def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how):
         assert proc.returncode == 130 and "interrupted" in err, err
     else:
         assert proc.returncode == -signal.SIGKILL
-    assert _gone(worker), "the worker went on without its campaign"
-    done = _status_becomes(root, row["run_id"], "interrupted")
+    _poll(lambda: _gone(worker), 60, "the worker went on without its campaign")
+
+    def interrupted():
+        now = _rows(root)[row["run_id"]]
+        return now if now["status"] == "interrupted" else None
+
+    done = _poll(interrupted, 60, f"{row['run_id']} never became interrupted")
     assert done["finished_at"] and done["steps"] < 6000
     # the lock is free again: the campaign resumes the run (dry run: nothing started)
     again = risknet("campaign", path, "--out", root, "--dry-run")
