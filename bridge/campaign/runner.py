@@ -165,11 +165,14 @@ def run_campaign(
     force: bool = False,
     progress: ProgressFactory | None = None,
     on_plan: Callable[[list, list], None] | None = None,
+    run_timeout: float | None = None,
 ) -> CampaignResult:
     """Run every run of ``campaign`` that has not completed into ``root``; never raises
     for a failed run (see :attr:`CampaignResult.failed`). ``progress(tasks, skipped)``
     makes the :class:`CampaignProgress` that hears about the runs as they go;
-    ``on_plan(todo, skipped)`` hears the plan once the campaign holds its lock."""
+    ``on_plan(todo, skipped)`` hears the plan once the campaign holds its lock.
+    ``run_timeout`` (else the file's ``run_timeout``) limits each run's wall seconds:
+    a run still going then is stopped and recorded failed."""
     if engine not in ("local", "ray"):
         raise CampaignError(f"unknown engine {engine!r}; allowed: local, ray")
     root = Path(root or campaign.out or DEFAULT_OUT).resolve()
@@ -194,11 +197,12 @@ def run_campaign(
                 bar.finished(task, result)
 
             callbacks = EngineCallbacks(bar.started, bar.step, finished)
+            limit = run_timeout if run_timeout is not None else campaign.run_timeout
             if tasks:
                 if engine == "local":
-                    run_local(tasks, n_workers, callbacks, lock)
+                    run_local(tasks, n_workers, callbacks, lock, limit)
                 else:
-                    run_ray(tasks, n_workers, address, callbacks)
+                    run_ray(tasks, n_workers, address, callbacks, limit)
         finally:
             bar.close()
         rows = _row_status(root)

@@ -7,6 +7,7 @@ import collections
 import hashlib
 import itertools
 import json
+import math
 import re
 import shlex
 import tomllib
@@ -37,6 +38,8 @@ TOP_KEYS = {
     "config": "engine parameter file, relative to the campaign file (string)",
     "engine": "engine parameters, the same tables as a --config file",
     "flush_steps": "steps per Parquet row group (integer > 0, default 200)",
+    "run_timeout": "wall seconds a run may take before it is stopped and recorded failed "
+    "(number > 0; --run-timeout wins; default: no limit)",
     "forecast": 'risk forecasting in every run: "learned", "cv" or "ca" (default: none)',
     "zenoh": "publish over Zenoh: false (default), true, or {connect = [ENDPOINT, ...]}",
 }
@@ -175,6 +178,7 @@ class Campaign:
     flush_steps: int = DEFAULT_FLUSH_STEPS
     zenoh: Any = None  # bridge.live.LiveOptions, or None: Zenoh off
     forecast: str | None = None  # RunSpec.forecast of every run
+    run_timeout: float | None = None  # [s] of wall time per run; not part of the run ids
     duplicates: int = 0  # matrix points that expanded to a run already planned
 
     def spec(self, run: PlannedRun, root: Path) -> RunSpec:
@@ -360,6 +364,7 @@ class _Settings:
     engine: Any  # EngineConfig
     zenoh: Any  # LiveOptions or None
     forecast: str | None
+    run_timeout: float | None
 
 
 def _positive_int_or_none(data: dict, key: str, default=None):
@@ -402,6 +407,13 @@ def _engine(data: dict, source: Path):
     return EngineConfig()
 
 
+def run_timeout_seconds(value: object) -> float:
+    """A run's wall-time limit, checked: seconds, finite and > 0 (ValueError otherwise)."""
+    if not _is_number(value) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"expected wall seconds > 0, got {value!r}")
+    return float(value)
+
+
 def _forecast(value: object) -> str | None:
     if value is not None and value not in FORECAST_MODELS:
         raise _Bad(("forecast",), f"expected one of {', '.join(FORECAST_MODELS)}, got {value!r}")
@@ -425,6 +437,14 @@ def _settings(data: dict, source: Path) -> _Settings:
     out = data.get("out")
     if out is not None and (not isinstance(out, str) or not out):
         raise _Bad(("out",), f"expected a folder path string, got {out!r}")
+    if "description" in data and not isinstance(data["description"], str):
+        raise _Bad(("description",), f"expected a string, got {_type_name(data['description'])}")
+    run_timeout = None
+    if "run_timeout" in data:
+        try:
+            run_timeout = run_timeout_seconds(data["run_timeout"])
+        except ValueError as exc:
+            raise _Bad(("run_timeout",), str(exc)) from None
     return _Settings(
         name=name.strip(),
         duration=duration,
@@ -437,6 +457,7 @@ def _settings(data: dict, source: Path) -> _Settings:
         engine=_engine(data, source),
         zenoh=_zenoh(data.get("zenoh", False), ("zenoh",)),
         forecast=_forecast(data.get("forecast")),
+        run_timeout=run_timeout,
     )
 
 
@@ -548,6 +569,7 @@ def _parse(data: dict, source: Path) -> Campaign:
         flush_steps=top.flush_steps,
         zenoh=top.zenoh,
         forecast=top.forecast,
+        run_timeout=top.run_timeout,
         duplicates=duplicates,
     )
 

@@ -177,25 +177,54 @@ class EngineCallbacks:
         self.started, self.step, self.finished = started, step, finished
 
 
+#: [s] a run told to stop (its time is up, or Ctrl-C) gets this long to record its own
+#: end before its process is killed: a run stops within a step, then writes what it holds
+STOP_GRACE_S = 10.0
+
+
+def timed_out_message(limit: float, killed_after: float | None = None) -> str:
+    """Why a run stopped for its time failed: interrupted, or killed ``killed_after``
+    seconds after an interrupt it did not heed."""
+    how = (
+        "interrupted"
+        if killed_after is None
+        else f"killed, as it did not stop within {killed_after:g} s of being interrupted"
+    )
+    return f"timed out: still running after {limit:g} s of wall time (run_timeout); {how}"
+
+
 @dataclass
 class _Worker:
     proc: Any
     conn: Any
     task: RunTask | None = None
     result: dict | None = None
+    deadline: float | None = None  # time.monotonic() when its run's time is up
+    kill_at: float | None = None  # set once interrupted for its time: when to kill it
+    killed: bool = False  # killed for its time, after the grace
 
 
 class _LocalPool:
     """A pool of ``workers`` spawned processes; each runs one run at a time and is
-    reused for the next, and a process that dies is replaced by a fresh one."""
+    reused for the next, and a process that dies is replaced by a fresh one. A run
+    still going after ``run_timeout`` seconds is interrupted, then killed if it does
+    not stop within ``grace`` seconds, and recorded failed."""
 
     def __init__(
-        self, tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks, lock_path=None
+        self,
+        tasks: Sequence[RunTask],
+        workers: int,
+        cb: EngineCallbacks,
+        lock_path=None,
+        run_timeout: float | None = None,
+        grace: float | None = None,
     ) -> None:
         import multiprocessing as mp
 
         self.ctx = mp.get_context("spawn")
         self.lock_path = lock_path
+        self.run_timeout = run_timeout
+        self.grace = STOP_GRACE_S if grace is None else grace
         self.pending = deque(tasks)
         self.workers, self.cb = workers, cb
         self.pool: dict[int, _Worker] = {}  # sentinel -> worker
@@ -213,8 +242,11 @@ class _LocalPool:
         return worker
 
     def assign(self, worker: _Worker) -> None:
+        worker.kill_at = None
         if self.pending:
             worker.task, worker.result = self.pending.popleft(), None
+            if self.run_timeout is not None:
+                worker.deadline = time.monotonic() + self.run_timeout
             worker.conn.send(worker.task)
             self.cb.started(worker.task, worker.proc.pid)
         else:
@@ -233,11 +265,39 @@ class _LocalPool:
                     self.cb.step(run_id, value)
                 else:
                     task, worker.task = worker.task, None
+                    if worker.kill_at is not None and value["status"] != "completed":
+                        wall_s = value.get("wall_s")
+                        value = self._timed_out(task, worker, wall_s=wall_s)
                     self.cb.finished(task, value)
                     if value["status"] == "completed":
                         self.assign(worker)
         except (EOFError, OSError):
             pass
+
+    def _timed_out(self, task: RunTask, worker: _Worker, wall_s=None) -> dict:
+        """The result of a run stopped for its time: failed, whatever it recorded itself."""
+        return {
+            "run_id": task.spec.run_id,
+            "status": "failed",
+            "error": timed_out_message(self.run_timeout, self.grace if worker.killed else None),
+            "died": True,  # the row is rewritten over the 'interrupted' the run wrote
+            "worker_pid": worker.proc.pid,
+            "wall_s": wall_s,
+        }
+
+    def enforce_deadlines(self) -> None:
+        """Interrupt each run whose time is up; kill those that ignored it for ``grace``."""
+        now = time.monotonic()
+        for worker in self.pool.values():
+            if worker.task is None or worker.deadline is None or now < worker.deadline:
+                continue
+            if worker.kill_at is None:
+                worker.kill_at = now + self.grace
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(worker.proc.pid, signal.SIGINT)
+            elif now >= worker.kill_at and not worker.killed:
+                worker.killed = True
+                worker.proc.kill()  # reaped by the loop, which records why
 
     def _lost(self, worker: _Worker, status: str, error: str) -> None:
         """The worker's run ended without a result of its own (it died or was stopped)."""
@@ -257,7 +317,10 @@ class _LocalPool:
         self.drain(worker)
         worker.proc.join()
         worker.conn.close()
-        if worker.task is not None:  # it died during a run
+        if worker.task is not None and worker.kill_at is not None:  # killed for its time
+            task, worker.task = worker.task, None
+            self.cb.finished(task, self._timed_out(task, worker))
+        elif worker.task is not None:  # it died during a run
             self._lost(worker, "failed", _death_reason(worker.proc.pid, worker.proc.exitcode))
         if self.pending and len(self.pool) < self.workers:
             self.assign(self.spawn())
@@ -278,6 +341,7 @@ class _LocalPool:
             for obj in ready:
                 if obj in self.pool:
                     self._reap(obj)
+            self.enforce_deadlines()
 
     def stop(self) -> None:
         """Ctrl-C or an error of our own: stop the runs in flight, record them as interrupted."""
@@ -285,7 +349,7 @@ class _LocalPool:
         for worker in self.pool.values():
             with contextlib.suppress(ProcessLookupError):
                 os.kill(worker.proc.pid, signal.SIGINT)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + STOP_GRACE_S
         for worker in self.pool.values():
             worker.proc.join(max(0.0, deadline - time.monotonic()))
             if worker.proc.is_alive():
@@ -296,10 +360,18 @@ class _LocalPool:
                 self._lost(worker, "interrupted", "campaign interrupted")
 
 
-def run_local(tasks: Sequence[RunTask], workers: int, cb: EngineCallbacks, lock_path=None) -> None:
+def run_local(
+    tasks: Sequence[RunTask],
+    workers: int,
+    cb: EngineCallbacks,
+    lock_path=None,
+    run_timeout: float | None = None,
+    grace: float | None = None,
+) -> None:
     """Run ``tasks`` on a pool of ``workers`` spawned local processes (:class:`_LocalPool`);
-    each holds the campaign's lock at ``lock_path`` (``bridge.campaign.lock``) shared."""
-    pool = _LocalPool(tasks, workers, cb, lock_path)
+    each holds the campaign's lock at ``lock_path`` (``bridge.campaign.lock``) shared.
+    A run still going after ``run_timeout`` wall seconds is stopped and recorded failed."""
+    pool = _LocalPool(tasks, workers, cb, lock_path, run_timeout, grace)
     try:
         pool.run()
     except BaseException:
@@ -316,7 +388,11 @@ def ray_available() -> bool:
 
 
 def run_ray(
-    tasks: Sequence[RunTask], workers: int | None, address: str | None, cb: EngineCallbacks
+    tasks: Sequence[RunTask],
+    workers: int | None,
+    address: str | None,
+    cb: EngineCallbacks,
+    run_timeout: float | None = None,
 ):
     import logging
 
@@ -343,11 +419,16 @@ def run_ray(
         remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_task)
         pending = deque(tasks)
         active: dict[Any, RunTask] = {}
+        deadline: dict[Any, float] = {}  # a run's time counts from when Ray is handed it
+        stopping: dict[Any, list] = {}  # cancelled for its time: [when to force, forced]
         try:
             while pending or active:
                 while pending and len(active) < workers:
                     task = pending.popleft()
-                    active[remote.remote(task)] = task
+                    ref = remote.remote(task)
+                    active[ref] = task
+                    if run_timeout is not None:
+                        deadline[ref] = time.monotonic() + run_timeout
                     cb.started(task, None)
                 ready, _ = ray.wait(list(active), num_returns=1, timeout=0.5)
                 for ref in ready:
@@ -362,7 +443,25 @@ def run_ray(
                             "error": f"{type(exc).__name__}: {first.strip()}"[:2000],
                             "died": True,
                         }
+                    if ref in stopping and result.get("status") != "completed":
+                        result = {
+                            "run_id": task.spec.run_id,
+                            "status": "failed",
+                            "error": timed_out_message(
+                                run_timeout, STOP_GRACE_S if stopping[ref][1] else None
+                            ),
+                            "died": True,
+                        }
                     cb.finished(task, result)
+                now = time.monotonic()
+                for ref in active:
+                    if ref in stopping:
+                        if not stopping[ref][1] and now >= stopping[ref][0]:
+                            ray.cancel(ref, force=True)  # it ignored the interrupt
+                            stopping[ref][1] = True
+                    elif ref in deadline and now >= deadline[ref]:
+                        ray.cancel(ref)  # a KeyboardInterrupt in the task: it records its end
+                        stopping[ref] = [now + STOP_GRACE_S, False]
         except BaseException:
             for ref, task in active.items():
                 with contextlib.suppress(Exception):

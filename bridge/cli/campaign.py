@@ -112,6 +112,14 @@ def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
         help="a Ray cluster to run on, e.g. auto or HOST:6379 (with --engine ray; "
         "default: a local Ray instance)",
     )
+    p.add_argument(
+        "--run-timeout",
+        type=_run_timeout,
+        default=None,
+        metavar="SECONDS",
+        help="wall seconds a run may take: one still going then is stopped and recorded "
+        "failed, and the campaign goes on (default: the file's run_timeout, else no limit)",
+    )
     p.add_argument("--force", action="store_true", help="redo every run, completed or not")
     p.add_argument("--dry-run", action="store_true", help="list the runs and what would run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -123,6 +131,22 @@ def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
         help="publish every run's live stream through the Zenoh router there (risknet "
         "router), replacing the file's zenoh setting; repeatable",
     )
+
+
+def _run_timeout(text: str) -> float:
+    from bridge.campaign.spec import run_timeout_seconds
+
+    try:
+        return run_timeout_seconds(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected wall seconds > 0, got {text!r}") from None
+
+
+def escape(text: str) -> str:
+    """``text`` printed as it is by rich (a name or an error may hold "[...]")."""
+    from rich.markup import escape as rich_escape  # rich loads only when printing
+
+    return rich_escape(text)
 
 
 def _params_label(run, defaults: Mapping) -> str:
@@ -164,7 +188,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         todo_ids = {r.run_id for r in todo}
         from rich.table import Table
 
-        title = f"campaign {campaign.name}: {len(campaign.runs)} runs"
+        title = f"campaign {escape(campaign.name)}: {len(campaign.runs)} runs"
         table = Table(title=title, title_justify="left")
         for col in ("run", "scenario", "params", "events", "seed", "sim s", "action"):
             table.add_column(col)
@@ -180,7 +204,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                 "run" if run.run_id in todo_ids else "skip (completed)",
             )
         out.print(table)
-        out.print(f"{len(todo)} to run, {len(skipped)} already completed in {root}")
+        out.print(f"{len(todo)} to run, {len(skipped)} already completed in {escape(str(root))}")
         if campaign.duplicates:
             out.print(_duplicates_line(campaign))
         return 0
@@ -208,8 +232,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         else:
             doing = f"{len(todo)} to run on the cluster's CPUs ({where})"
         out.print(
-            f"campaign {campaign.name}: {len(campaign.runs)} runs, {len(skipped)} already "
-            f"completed, {doing} -> {root}"
+            f"campaign {escape(campaign.name)}: {len(campaign.runs)} runs, {len(skipped)} "
+            f"already completed, {doing} -> {escape(str(root))}"
         )
         if campaign.duplicates:
             out.print(_duplicates_line(campaign))
@@ -225,8 +249,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             engine=args.engine,
             address=args.address,
             force=args.force,
-            progress=None if args.no_progress else _progress_bar(campaign.name),
+            progress=None if args.no_progress else _progress_bar(escape(campaign.name)),
             on_plan=announce,
+            run_timeout=args.run_timeout,
         )
     except CampaignError as exc:
         raise UserError(str(exc)) from None
@@ -271,7 +296,7 @@ def print_summary(console, result) -> None:
     failed = result.failed
     plural = "" if result.workers == 1 else "s"
     console.print(
-        f"campaign {c.name}: {len(c.runs)} runs, {len(result.completed)} completed, "
+        f"campaign {escape(c.name)}: {len(c.runs)} runs, {len(result.completed)} completed, "
         f"{len(failed)} failed or unfinished; this time ran {len(result.ran)}, skipped "
         f"{len(result.skipped)} already completed; {result.wall_s:.1f} s wall "
         f"({result.engine}, {result.workers or 'cluster'} worker{plural})"
@@ -307,10 +332,25 @@ def print_summary(console, result) -> None:
         console.print("Failed or unfinished runs (rerun the same command to redo them):")
         for run_id in failed:
             row = result.rows.get(run_id) or {}
-            console.print(f"  {run_id}: {row.get('status', 'missing')}: {row.get('error') or ''}")
+            status, error = row.get("status", "missing"), row.get("error") or ""
+            console.print(f"  {run_id}: {status}: {escape(error)}")
     root = result.root
-    console.print(f"Data: {root}  (runs.parquet, agents/, pairs/, collisions/, events/)")
-    console.print(
-        'Query it: duckdb -c "SELECT run_id, scenario, events, status, collisions FROM '
-        f"read_parquet('{root}/runs.parquet') WHERE campaign = '{c.name}'\""
+    tables = "runs.parquet, agents/, pairs/, collisions/, events/"
+    console.print(f"Data: {escape(str(root))}  ({tables})")
+    console.print(f"Query it: {escape(runs_query_command(root, c.name))}", soft_wrap=True)
+
+
+def _sql_text(value: str) -> str:
+    return "'" + value.replace("'", "''") + "'"
+
+
+def runs_query_command(root: Path, name: str) -> str:
+    """A duckdb command line listing the campaign's runs, quoted for a POSIX shell
+    whatever the name and the root hold (quotes, $, backslashes)."""
+    sql = (
+        "SELECT run_id, scenario, events, status, collisions FROM "
+        f"read_parquet({_sql_text(f'{root}/runs.parquet')}) WHERE campaign = {_sql_text(name)}"
     )
+    # inside double quotes the shell still reads \, ", $ and `
+    quoted = "".join("\\" + ch if ch in '\\"$`' else ch for ch in sql)
+    return f'duckdb -c "{quoted}"'

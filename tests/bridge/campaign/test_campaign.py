@@ -173,6 +173,21 @@ BAD = [
         6,
         "matrix[0].events[0][0]: event 'hard_brake': at=4 s is not before the end of the run",
     ),
+    (
+        'name = "x"\nseeds = [1]\nrun_timeout = 0\n[[matrix]]\nscenario = "highway"\n',
+        3,
+        "run_timeout: expected wall seconds > 0, got 0",
+    ),
+    (
+        'name = "x"\nseeds = [1]\nrun_timeout = "1h"\n[[matrix]]\nscenario = "highway"\n',
+        3,
+        "run_timeout: expected wall seconds > 0, got '1h'",
+    ),
+    (
+        'name = "x"\ndescription = 3\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n',
+        2,
+        "description: expected a string, got an integer",
+    ),
 ]
 
 
@@ -434,6 +449,63 @@ def test_a_sumo_error_inside_a_step_keeps_its_message_when_the_worker_exits(tmp_
 
 
 @pytest.mark.sumo
+def test_a_run_past_its_time_is_stopped_recorded_failed_and_the_campaign_goes_on(tmp_path):
+    """One worker: an hour-long highway run is stopped at --run-timeout (the file's
+    run_timeout loses), recorded failed with the reason, and the next run completes on a
+    fresh worker."""
+    text = (
+        'name = "slow"\nseeds = [1]\nrun_timeout = 600\n\n'
+        '[[matrix]]\nscenario = "highway"\nduration = 3600\n\n'
+        '[[matrix]]\nscenario = "intersection"\nduration = 2\n'
+    )
+    path = _write(tmp_path, text)
+    root = tmp_path / "data"
+    args = ("campaign", path, "--workers", "1", "--run-timeout", "12", "--out", root)
+    proc = risknet(*args, "--no-progress", check=False, timeout=240)
+    assert proc.returncode == 1, proc.stderr
+    rows = _rows(root)
+    slow = next(r for r in rows.values() if r["scenario"] == "highway")
+    short = next(r for r in rows.values() if r["scenario"] == "intersection")
+    assert slow["status"] == "failed"
+    assert slow["error"] == (
+        "timed out: still running after 12 s of wall time (run_timeout); interrupted"
+    )
+    assert 0 < slow["sim_time_s"] < 3600  # it ran, and what it wrote stays readable
+    agents = read_table(root, "agents").column("run").to_pylist()
+    assert agents.count(slow["run_id"]) == slow["agent_steps"]
+    assert short["status"] == "completed"
+    assert _worker_pid(short) != _worker_pid(slow)
+    assert "1 completed, 1 failed" in proc.stdout
+    assert "timed out" in proc.stdout
+
+
+def test_a_run_that_ignores_the_interrupt_is_killed_after_the_grace(tmp_path):
+    """A worker that cannot heed SIGINT (stopped here with SIGSTOP, as a SUMO step hung
+    in C++ would be deaf to it) is killed once the grace is over, and its run is
+    recorded as timed out, not as a crash."""
+    from bridge.campaign.workers import EngineCallbacks, RunTask, run_local
+    from bridge.sim.spec import RunSpec
+
+    spec = RunSpec(scenario="highway", seed=1, duration=3600, out=tmp_path / "data")
+    finished: list[dict] = []
+
+    def started(task, pid):
+        os.kill(pid, signal.SIGSTOP)
+
+    callbacks = EngineCallbacks(started, lambda *a: None, lambda t, r: finished.append(r))
+    began = time.monotonic()
+    run_local([RunTask(spec)], 1, callbacks, run_timeout=1.0, grace=1.0)
+    assert time.monotonic() - began >= 2.0  # the limit, then the grace
+    (result,) = finished
+    assert result["status"] == "failed"
+    assert result["error"] == (
+        "timed out: still running after 1 s of wall time (run_timeout); "
+        "killed, as it did not stop within 1 s of being interrupted"
+    )
+    assert _gone(result["worker_pid"])
+
+
+@pytest.mark.sumo
 @pytest.mark.ray
 def test_ray_engine_on_a_local_instance(tmp_path, capsys):
     pytest.importorskip("ray")
@@ -462,6 +534,31 @@ def test_ray_engine_on_a_local_instance(tmp_path, capsys):
     # resume needs no Ray instance when nothing is left to run
     assert main(["campaign", str(path), "--engine", "ray", "--out", str(root)]) == 0
     assert "nothing to run" in capsys.readouterr().out
+
+
+@pytest.mark.sumo
+@pytest.mark.ray
+def test_ray_cancels_a_run_past_its_time_and_records_it_failed(tmp_path):
+    pytest.importorskip("ray")
+    text = 'name = "slow"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nduration = 3600\n'
+    root = tmp_path / "data"
+    args = ("campaign", _write(tmp_path, text), "--engine", "ray", "--workers", "1")
+    proc = risknet(
+        *args,
+        "--run-timeout",
+        "6",
+        "--out",
+        root,
+        "--no-progress",
+        env={"RAY_AUTH_MODE": "disabled"},
+        check=False,
+        timeout=300,
+    )
+    assert proc.returncode == 1, proc.stderr
+    (row,) = _rows(root).values()
+    assert row["status"] == "failed"
+    assert row["error"].startswith("timed out: still running after 6 s of wall time"), row
+    assert row["finished_at"]
 
 
 def test_a_forced_redo_that_fails_before_its_first_row_leaves_no_completed_row(tmp_path):
@@ -511,3 +608,50 @@ def test_an_unreadable_runs_file_is_one_line_and_nothing_runs(tmp_path, capsys):
         assert len(err) == 1 and "runs.parquet: cannot read it" in err[0], err
     assert sorted(p.name for p in root.iterdir()) == ["runs.parquet"]
     assert (root / "runs.parquet").read_bytes() == b"not parquet"
+
+
+def test_the_printed_query_runs_in_a_shell_whatever_the_name_and_root_hold(tmp_path):
+    """The summary's duckdb line is copied into a shell: a name or a root with quotes,
+    $, backquotes, backslashes or rich's [markup] must come out as written."""
+    import io
+
+    import duckdb  # noqa: F401  (the fake duckdb below runs the SQL with it)
+    import pyarrow as pa
+    from rich.console import Console
+
+    from bridge.campaign.runner import CampaignResult
+    from bridge.cli.campaign import print_summary, runs_query_command
+
+    name = 'it\'s $HOME "x" `y` \\z [bold]b[/bold]'
+    root = tmp_path / "d'$a\"`b"
+    root.mkdir()
+    runs = {
+        "run_id": ["r1", "r2"],
+        "scenario": ["highway"] * 2,
+        "events": ["(none)"] * 2,
+        "status": ["completed", "failed"],
+        "collisions": [0, 3],
+        "campaign": [name, "other"],
+    }
+    pq.write_table(pa.table(runs), root / "runs.parquet")
+    fake = tmp_path / "bin" / "duckdb"
+    fake.parent.mkdir()
+    fake.write_text(
+        f"#!/bin/sh\nexec {sys.executable} -c "
+        "'import sys, duckdb; print(duckdb.sql(sys.argv[2]).fetchall())' \"$@\"\n"
+    )
+    fake.chmod(0o755)
+    path = _write(tmp_path, f"name = {json.dumps(name)}\n" + FOUR_RUNS.split("\n", 1)[1])
+    campaign = load_campaign(path)
+    result = CampaignResult(campaign, root, "local", 1, [], [], {}, 1.0)
+    out = io.StringIO()
+    print_summary(Console(file=out, width=80), result)
+    printed = out.getvalue()
+    assert f"campaign {name}: 4 runs" in printed
+    (line,) = [ln for ln in printed.splitlines() if ln.startswith("Query it: ")]
+    command = line.removeprefix("Query it: ")
+    assert command == runs_query_command(root, name)
+    env = {**os.environ, "PATH": f"{fake.parent}{os.pathsep}{os.environ['PATH']}"}
+    got = subprocess.run(["sh", "-c", command], capture_output=True, text=True, env=env)
+    assert got.returncode == 0, got.stderr
+    assert got.stdout.strip() == "[('r1', 'highway', '(none)', 'completed', 0)]"
