@@ -18,7 +18,13 @@ from typing import Any
 
 import sumo_scenarios
 from bridge.live.options import LiveOptions, ZenohConfigError
-from bridge.sim.spec import DEFAULT_DURATION_S, DEFAULT_STEP_LENGTH_S, FORECAST_MODELS, RunSpec
+from bridge.sim.spec import (
+    DEFAULT_DURATION_S,
+    DEFAULT_STEP_LENGTH_S,
+    FORECAST_MODELS,
+    RunSpec,
+    check_forecast_params,
+)
 from bridge.store.layout import DEFAULT_FLUSH_STEPS
 
 #: a fired event "made a conflict" when its actor-target TTC fell below this, or they touched
@@ -542,6 +548,11 @@ def _parse(data: dict, source: Path) -> Campaign:
         raise _Bad((), "no [[matrix]] entry: a campaign needs at least one")
     if not isinstance(matrix, list) or not matrix or not all(isinstance(m, dict) for m in matrix):
         raise _Bad(("matrix",), "expected one or more [[matrix]] tables")
+    if top.forecast is not None:  # as RunSpec checks it, but before any run starts
+        try:
+            check_forecast_params(top.engine.forecast)
+        except ValueError as exc:
+            raise _Bad(("config" if "config" in data else "engine",), str(exc)) from None
     engine_dict = top.engine.to_dict()
     if top.forecast is None:  # run ids of campaigns without forecasts stay as they were
         engine_dict.pop("forecast", None)

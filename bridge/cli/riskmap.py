@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,7 +30,12 @@ def add_riskmap_arguments(p: argparse.ArgumentParser) -> None:
         "--out", metavar="FIG.png", help="where to write the figure (default riskmap.png)"
     )
     p.add_argument("--json", action="store_true", help="print R_i and the map's integral as JSON")
-    p.add_argument("--forecast-model", choices=FORECAST_MODELS, default="learned")
+    p.add_argument(
+        "--forecast-model",
+        choices=FORECAST_MODELS,
+        default=None,
+        help="the forecast model (default: the run's own, else learned)",
+    )
     p.add_argument("--forecast-checkpoint", metavar="FILE.pt")
     p.add_argument(
         "--cell", type=float, default=0.5, metavar="M", help="grid cell [m], 0.05-100 (0.5)"
@@ -62,25 +68,32 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
                         cell_m=args.cell)  # fmt: skip
     except ValueError as exc:  # a map too large to compute at that --cell
         raise UserError(f"--cell {args.cell:g}: {exc}") from None
-    r_i = float(m.risk["agent_risk_forecast"][ego])
     mine = np.flatnonzero(m.pairs.i == ego)
-    others = {str(m.frame.agent_id[m.pairs.j[k]]): float(m.risk["risk_forecast"][k]) for k in mine}
+    pair_risk = m.risk["risk_forecast"][mine]
+    # no pair of the ego forecast (too little history yet): R_i is undefined, not 0
+    forecast = bool(np.isfinite(pair_risk).any())
+    r_i = float(m.risk["agent_risk_forecast"][ego]) if forecast else None
+    others = {
+        str(m.frame.agent_id[m.pairs.j[k]]): float(v) if math.isfinite(v) else None
+        for k, v in zip(mine, pair_risk.tolist(), strict=True)
+    }
     summary = {
         "run": m.run_id,
         "time": m.frame.time,
         "ego": str(m.frame.agent_id[ego]),
-        "model": args.forecast_model,
+        "model": m.model,
         "risk_forecast": r_i,  # R_i, eq. (30)
         "grid_integral": grid.total(),
-        "relative_difference": abs(grid.total() - r_i) / r_i if r_i > 0 else None,
+        "relative_difference": abs(grid.total() - r_i) / r_i if r_i else None,
         "grid": {"cell_m": args.cell, "nx": len(grid.x_m), "ny": len(grid.y_m)},
-        "pairs": dict(sorted(others.items(), key=lambda kv: -np.nan_to_num(kv[1]))),
+        "pairs": dict(sorted(others.items(), key=lambda kv: -(kv[1] or 0.0))),
     }
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2, allow_nan=False))
         return 0
     draw(m, ego, grid, out)
-    print(f"riskmap: {summary['ego']} at t = {m.frame.time:g} s: R_i {r_i:.4g}, "
+    shown = "undefined (no pair forecast yet)" if r_i is None else f"{r_i:.4g}"
+    print(f"riskmap: {summary['ego']} at t = {m.frame.time:g} s: R_i {shown}, "
           f"map integral {grid.total():.4g} -> {out}")  # fmt: skip
     return 0
 

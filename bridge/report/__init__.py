@@ -15,8 +15,10 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import pyarrow as pa
+
 from bridge.report.errors import ReportError
-from bridge.store.layout import unwritable_dir
+from bridge.store.layout import INPUTS_DIR, RUNS_FILE, unwritable_dir
 
 __all__ = ["ReportError", "ReportResult", "build_report"]
 
@@ -69,6 +71,22 @@ def _figures(out_dir: Path, s, c) -> dict[str, str]:
     return made
 
 
+def _inside_a_table(root: Path, out_dir: Path) -> str | None:
+    """Why ``out_dir`` must not hold a report: it lies in one of the dataset's tables
+    (a folder of ``scenario=`` partitions, ``_inputs``, ``runs.parquet``), where its
+    files would be read as part files by the next reader."""
+    try:
+        inside = out_dir.resolve().relative_to(root.resolve())
+    except ValueError:
+        return None
+    if not inside.parts:
+        return None
+    top = root / inside.parts[0]
+    if top.name in (INPUTS_DIR, RUNS_FILE) or (top.is_dir() and any(top.glob("scenario=*"))):
+        return f"it lies inside the dataset's table {top.name}/; write the report elsewhere"
+    return None
+
+
 def build_report(
     root: str | Path,
     out_dir: str | Path | None = None,
@@ -96,16 +114,22 @@ def build_report(
 
     chosen = resolve_measures(measures)  # names and the file first: no reading needed
     overrides = load_thresholds(thresholds_file, chosen) if thresholds_file else {}
-    d = open_dataset(root)
+    try:
+        d = open_dataset(root)
+    except (OSError, pa.ArrowException) as exc:
+        raise ReportError(f"{root}: cannot read it ({' '.join(str(exc).split())})") from None
     chosen = resolve_measures(measures, d.pair_columns)
     names = [m.name for m in chosen]
     fixed = {(m, v) for m, v in conventional_thresholds(names, overrides).items() if v is not None}
     fixed.add((REFERENCE_MEASURE, REFERENCE_THRESHOLD_S))
     out_dir = Path(out_dir) if out_dir is not None else Path(root) / "report"
-    problem = unwritable_dir(out_dir)  # checked now, made once there is something to write
-    if problem is not None:
+    problem = unwritable_dir(out_dir) or _inside_a_table(Path(root), out_dir)
+    if problem is not None:  # checked now, made once there is something to write
         raise ReportError(f"--out {out_dir}: {problem}")
-    c = collect(d, chosen, sorted(fixed), progress)
+    try:
+        c = collect(d, chosen, sorted(fixed), progress)
+    except (OSError, pa.ArrowException) as exc:  # a file in a table that is no part file
+        raise ReportError(f"{root}: cannot read it ({' '.join(str(exc).split())})") from None
     if not c.traces:
         skipped = sum(c.skipped.values())
         raise ReportError(f"{root}: no event fired in its {len(d.event_runs)} event runs "

@@ -213,7 +213,9 @@ def detect(
         return Detection(False, math.nan, math.nan, 0)
     first = int(np.flatnonzero(alarm)[0])
     first_time = float(time[first])
-    steps = round((conflict_time - first_time) / step_length_s) + 1
+    # the steps of the grid from the first alarm up to the last one at or before the
+    # conflict (which may fall between two steps of a coarser grid, e.g. the forecast's)
+    steps = math.floor((conflict_time - first_time) / step_length_s + TIME_EPS_S) + 1
     alarm_steps = step[alarm]  # every alarm step in the window is at or after the first
     gaps = np.diff(alarm_steps)
     return Detection(

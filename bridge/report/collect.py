@@ -135,6 +135,7 @@ def _rows_of_pair(series: PairSeries, key: int) -> np.ndarray:
 
 
 def _event_traces(d: Dataset, run: RunInfo, measures: list[ReportMeasure], out: Collected):
+    d.check_complete(run)
     events = d.read("events", run, _EVENT_COLUMNS)
     if events is None or events.num_rows == 0:
         return
@@ -225,6 +226,7 @@ def _heatmap(d: Dataset, run: RunInfo) -> Heatmap | None:
 
 
 def _control(d: Dataset, run: RunInfo, kinds: set[str], out: Collected) -> None:
+    d.check_complete(run)
     columns = ["step", "time", "ego_id", "other_id", *_measure_columns(out.measures)]
     series, _ = _series(d.read("pairs", run, columns), out.measures)
     join = join_steps(run.step_length_s)

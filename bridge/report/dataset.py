@@ -2,8 +2,9 @@
 and reading one run's rows of a table at a time.
 
 A *control* of an event run is a completed run of the same family, scenario
-parameters and seed with no events: the same demand, so until the event's
-first command the same traffic. Tables are read through ``pyarrow.dataset``
+parameters and seed with no events, scored alike (step length, engine
+parameters, forecast, SUMO options): the same demand, so until the event's
+first command the same traffic, and the same measures. Tables are read through ``pyarrow.dataset``
 with a filter on the run's hive partition, so a report holds one run's rows
 at a time.
 """
@@ -37,10 +38,15 @@ class RunInfo:
     sim_time_s: float
     agent_steps: int
     event_kinds: tuple[str, ...]
+    # how the run was scored (step length, engine parameters, forecast, SUMO options):
+    # a control scored otherwise is no reference (a control without --forecast has
+    # no risk_forecast at all)
+    scoring: str = ""
+    pairs_scored: int | None = None
 
     @property
     def match_key(self) -> tuple:
-        return (self.scenario, self.params, self.seed)
+        return (self.scenario, self.params, self.seed, self.scoring)
 
 
 @dataclass
@@ -76,12 +82,39 @@ class Dataset:
             only = only & where
         return table.to_table(columns=present, filter=only)
 
+    def check_complete(self, run: RunInfo) -> None:
+        """Refuse a run whose pairs rows are not all there (a part file deleted or
+        moved): its hours would count with too few alarms in them."""
+        table = self.table("pairs")
+        if run.pairs_scored is None or table is None:
+            return
+        only = (pc.field("scenario") == run.scenario) & (pc.field("run") == run.run_id)
+        found = table.count_rows(filter=only)
+        if found != run.pairs_scored:
+            raise ReportError(
+                f"{self.root}: run {run.run_id}: pairs/ holds {found:,} of the "
+                f"{run.pairs_scored:,} rows runs.parquet says it scored (a part file "
+                "deleted or moved?); restore them or remove the run's row"
+            )
+
 
 def _canonical(params: str | None) -> str:
     try:
         return json.dumps(json.loads(params or "{}"), sort_keys=True)
     except ValueError:
         return params or ""
+
+
+def _scoring(row: dict) -> str:
+    return json.dumps(
+        {
+            "step_length_s": float(row["step_length_s"]),
+            "engine": _canonical(row.get("engine_config")),
+            "forecast": row.get("forecast") or "",
+            "sumo_args": row.get("sumo_args") or "",
+        },
+        sort_keys=True,
+    )
 
 
 def _kinds(events: str | None) -> tuple[str, ...]:
@@ -113,6 +146,8 @@ def open_dataset(root: str | Path) -> Dataset:
             sim_time_s=float(r["sim_time_s"] or 0.0),
             agent_steps=int(r["agent_steps"] or 0),
             event_kinds=_kinds(r["events"]),
+            scoring=_scoring(r),
+            pairs_scored=None if r.get("pairs_scored") is None else int(r["pairs_scored"]),
         )
         for r in rows
         if r["status"] == "completed"
@@ -133,7 +168,8 @@ def open_dataset(root: str | Path) -> Dataset:
     if not used:
         raise ReportError(
             f"{root}: {len(with_events)} event runs but no control runs (completed runs "
-            "of the same family, parameters and seed without events)"
+            "of the same family, parameters and seed without events, scored alike: the "
+            "same step length, engine parameters, forecast and SUMO options)"
         )
     pair_columns = set(ds.dataset(root / "pairs", format="parquet").schema.names)
     return Dataset(

@@ -40,6 +40,7 @@ class Moment:
     forecast: object  # risknet.probabilistic.ModeForecast
     risk: dict  # forecast_risk(...): risk_forecast [P], agent_risk_forecast [N], ...
     engine: object  # EngineConfig of the run
+    model: str = "learned"  # the forecast model used here
 
     def ego_row(self, ego_id: str | None) -> int:
         """The row of ``ego_id``, or of the agent with the highest R_i when None."""
@@ -96,8 +97,9 @@ def _frames(table) -> list[Frame]:
     return frames
 
 
-def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=None) -> Moment:
-    """Recompute the forecast of ``run_id`` at ``time_s`` (a multiple of 0.2 s)."""
+def moment(root, run_id: str, time_s: float, model: str | None = None, checkpoint=None) -> Moment:
+    """Recompute the forecast of ``run_id`` at ``time_s`` (a multiple of 0.2 s) with
+    ``model``; None: the run's own model (``runs.parquet``'s ``forecast``), else learned."""
     from risknet.config import ConfigError, config_from_dict
     from risknet.probabilistic import forecast_risk
 
@@ -108,6 +110,8 @@ def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=
     if not on_grid(time_s):
         raise RiskMapError(f"--time {time_s:g}: forecasts are made every {DT:g} s")
     scenario = row["scenario"]
+    if model is None:  # "cv", "ca", "learned" or "learned:<checkpoint hash>"
+        model = (row.get("forecast") or "learned").split(":", 1)[0]
     try:
         engine = config_from_dict(json.loads(row["engine_config"] or "{}"), source=RUNS_FILE)
     except ConfigError as exc:
@@ -123,7 +127,10 @@ def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=
     if not frames or abs(frames[-1].time - time_s) > 1e-6:
         raise RiskMapError(f"--time {time_s:g}: run {run_id} has no step at that time")
     frame = frames[-1]
-    pairs_ds = ds.dataset(partition_dir(root, "pairs", scenario, run_id), format="parquet")
+    pairs_folder = partition_dir(root, "pairs", scenario, run_id)
+    if not pairs_folder.is_dir():
+        raise RiskMapError(f"{pairs_folder}: missing (the run's pairs table)")
+    pairs_ds = ds.dataset(pairs_folder, format="parquet")
     at = (pc.field("time") >= time_s - 1e-6) & (pc.field("time") <= time_s + 1e-6)
     stored = pairs_ds.to_table(columns=["ego_id", "other_id"], filter=at).to_pydict()
     index = {str(a): k for k, a in enumerate(frame.agent_id)}
@@ -133,4 +140,4 @@ def moment(root, run_id: str, time_s: float, model: str = "learned", checkpoint=
     )
     forecast = Forecaster(model, scenario, checkpoint)(frames)
     risk = forecast_risk(frame, pairs, forecast, engine.field, engine.forecast)
-    return Moment(run_id, scenario, frame, pairs, forecast, risk, engine)
+    return Moment(run_id, scenario, frame, pairs, forecast, risk, engine, model)

@@ -85,12 +85,32 @@ class RunSpec:
                 raise ValueError(
                     f"forecasting needs a step length that divides 0.2 s, got {self.step_length}"
                 )
+            if self.engine is not None:
+                check_forecast_params(self.engine.forecast)
         elif self.store_forecasts:
             raise ValueError("store_forecasts needs a forecast model")
         if isinstance(self.flush_steps, bool) or not (
             isinstance(self.flush_steps, int) and self.flush_steps > 0
         ):
             raise ValueError(f"flush_steps must be a positive integer, got {self.flush_steps!r}")
+
+
+def check_forecast_params(params) -> None:
+    """The run's forecasts come every 0.2 s, 25 steps (5 s) ahead (the predictor's grid,
+    and the cv/ca models made on it): engine parameters asking other steps are refused
+    here, not at the first forecast step."""
+    from risknet.predict.dataset import DT, HORIZON
+
+    if not math.isclose(params.dt_s, DT):
+        raise ValueError(
+            f"forecast.dt_s = {params.dt_s:g} s: a run's forecasts are made every {DT:g} s "
+            "(the predictor's step); leave it at that"
+        )
+    if params.steps > HORIZON:
+        raise ValueError(
+            f"forecast.steps = {params.steps}: a run's forecasts reach {HORIZON} steps "
+            f"({HORIZON * DT:g} s) ahead; ask at most {HORIZON}"
+        )
 
 
 __all__ = [

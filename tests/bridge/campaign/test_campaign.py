@@ -184,6 +184,12 @@ BAD = [
         "run_timeout: expected wall seconds > 0, got '1h'",
     ),
     (
+        'name = "x"\nseeds = [1]\nforecast = "cv"\n[engine.forecast]\nsteps = 40\n'
+        '[[matrix]]\nscenario = "highway"\n',
+        4,
+        "engine: forecast.steps = 40: a run's forecasts reach 25 steps",
+    ),
+    (
         'name = "x"\ndescription = 3\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n',
         2,
         "description: expected a string, got an integer",

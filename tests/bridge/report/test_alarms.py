@@ -207,3 +207,18 @@ def test_a_forecast_measures_steady_share_counts_its_own_steps():
     assert d.steady_share == pytest.approx(1.0)  # 11 of the 11 forecasts in 6.0..8.0 s
     (d,) = _detections([trace], "ttc", 1.0)  # a measure of every step: 21 of 21 steps
     assert d.steady_share == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("conflict", [7.9, 8.1, 12.3, 12.5, 12.7])
+def test_a_conflict_between_two_forecasts_adds_no_step_to_the_steady_share(conflict):
+    # The forecast grid is 0.2 s; a conflict on an odd tenth lies between two of its
+    # steps. In alarm at every forecast from 6 s on, the share is 1 whatever the tenth.
+    from bridge.report.alarms import detect
+
+    time = np.round(np.arange(200) * 0.1, 10)
+    step = np.arange(200)
+    forecast = np.full(200, -np.inf)
+    forecast[60::2] = 1.0
+    d = detect(time, step, forecast, 1.0, 5.0, conflict, 0.2, 1)
+    assert d.detected and d.lead_time_s == pytest.approx(conflict - 6.0)
+    assert d.steady_share == pytest.approx(1.0)

@@ -10,16 +10,21 @@ from helpers import risknet
 from bridge.store.runs import RunRecord, upsert_run
 
 
-def tiny_dataset(root, runs):
-    """runs.parquet with ``runs`` = [(run_id, events JSON)], and an empty pairs/ folder."""
-    for run_id, events in runs:
+def tiny_dataset(root, runs, **record):
+    """runs.parquet with ``runs`` = [(run_id, events JSON)] or [(run_id, events JSON,
+    {RunRecord field: value})], and an empty pairs/ folder."""
+    for run_id, events, *extra in runs:
+        fields = {"duration_s": 10.0, "step_length_s": 0.1, **record, **(extra[0] if extra else {})}
         upsert_run(root, RunRecord(
             run_id=run_id, scenario="highway", params="{}", seed=1, events=events,
-            duration_s=10.0, step_length_s=0.1, status="completed", started_at="",
+            status="completed", started_at="", **fields,
         ))  # fmt: skip
     part = root / "pairs" / "scenario=highway" / f"run={runs[0][0]}"
     part.mkdir(parents=True)
-    pq.write_table(pa.table({"step": pa.array([], pa.int32())}), part / "part-00000.parquet")
+    empty = {"step": pa.int32(), "time": pa.float64(), "ego_id": pa.string(),
+             "other_id": pa.string(), "field": pa.float32(), "ttc_2d": pa.float32()}  # fmt: skip
+    columns = {name: pa.array([], kind) for name, kind in empty.items()}
+    pq.write_table(pa.table(columns), part / "part-00000.parquet")
     return root
 
 
@@ -49,6 +54,36 @@ def test_a_dataset_without_controls_or_without_events(tmp_path):
     assert "no control runs" in refused(events_only)
     controls_only = tiny_dataset(tmp_path / "b", [("control", "[]")])
     assert "no completed runs with events" in refused(controls_only)
+
+
+def test_a_control_scored_otherwise_is_no_control(tmp_path):
+    """A control run without the event run's forecast has no risk_forecast at all (its
+    threshold would fall below every value); one with other engine parameters or another
+    step length scores other measures. None of them is matched."""
+    for n, other in enumerate(
+        [
+            {"forecast": ""},
+            {"forecast": "cv", "engine_config": '{"field": {"k": 2.0}}'},
+            {"forecast": "cv", "step_length_s": 0.2},
+            {"forecast": "cv", "sumo_args": "--lateral-resolution 0.8"},
+        ]
+    ):
+        runs = [("with-event", EVENT, {"forecast": "cv"}), ("control", "[]", other)]
+        root = tiny_dataset(tmp_path / f"d{n}", runs)
+        assert "no control runs" in refused(root)
+        assert "scored alike" in refused(root)
+
+
+def test_a_run_whose_pairs_rows_are_missing_is_refused(tmp_path):
+    """runs.parquet says the control scored 5 pairs; pairs/ holds none of them (a part file
+    deleted): its hours would count as hours without false alarms."""
+    root = tiny_dataset(
+        tmp_path / "d", [("with-event", EVENT, {"pairs_scored": 0}), ("control", "[]")],
+        pairs_scored=5,
+    )  # fmt: skip
+    line = refused(root, "--measures", "field", "--out", tmp_path / "report", "--no-progress")
+    assert "run control: pairs/ holds 0 of the 5 rows runs.parquet says it scored" in line
+    assert not (tmp_path / "report").exists()
 
 
 def test_an_unknown_measure(dataset):
@@ -98,3 +133,15 @@ def test_a_fired_event_never_measured_is_skipped_and_nothing_is_written(dataset)
     message = refused(dataset, "--measures", "field", "--no-progress")
     assert "no event fired in its 1 event runs (1 skipped)" in message
     assert not (dataset / "report").exists()
+
+
+def test_a_report_inside_a_table_or_a_stray_file_in_one(dataset):
+    """--out inside pairs/ would put report files where every reader takes them for part
+    files; a file that is not Parquet in a table (put there by hand) is one line."""
+    for inside in (dataset / "pairs", dataset / "pairs" / "scenario=highway" / "r"):
+        line = refused(dataset, "--measures", "field", "--out", inside)
+        assert "inside the dataset's table pairs/" in line
+    assert sorted(p.name for p in (dataset / "pairs").iterdir()) == ["scenario=highway"]
+    (dataset / "pairs" / "notes.txt").write_text("not a part file\n")
+    line = refused(dataset, "--measures", "field", "--no-progress")
+    assert "cannot read it" in line and "notes.txt" in line

@@ -97,9 +97,9 @@ def test_riskmap_recomputes_the_forecast_and_integrates_to_r_i(tmp_path):
     out = tmp_path / "data"
     risknet("run", "highway", "--duration", 4, "--out", out, "--no-progress", "--no-zenoh",
             "--forecast", "--forecast-model", "cv", "--run-id", "rm")  # fmt: skip
-    proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
-                   "--json")  # fmt: skip
+    proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--json")  # the run's cv
     summary = json.loads(proc.stdout)
+    assert summary["model"] == "cv"
     pairs = read_table(out, "pairs").to_pandas()
     at = pairs[(pairs["time"] - 3.0).abs() < 1e-6]
     stored = at[at["ego_id"].astype(str) == summary["ego"]]["risk_forecast"].sum()
@@ -125,7 +125,18 @@ def test_riskmap_recomputes_the_forecast_and_integrates_to_r_i(tmp_path):
                        check=False)  # fmt: skip
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
         assert message in proc.stderr, proc.stderr
+    # at 0.2 s no agent has the history of a learned forecast: R_i and every pair's
+    # risk are null in the JSON (NaN is no JSON), not 0 and NaN
+    proc = risknet("riskmap", out, "--run", "rm", "--time", 0.2, "--forecast-model", "learned",
+                   "--json")  # fmt: skip
+    early = json.loads(proc.stdout, parse_constant=lambda name: pytest.fail(name))
+    assert early["risk_forecast"] is None and early["relative_difference"] is None
+    assert early["pairs"] and set(early["pairs"].values()) == {None}
     # a run whose row is there but whose tables are not
+    shutil.rmtree(out / "pairs")
+    proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
+                   "--json", check=False)  # fmt: skip
+    assert proc.returncode == 2 and "missing (the run's pairs table)" in proc.stderr
     shutil.rmtree(out / "agents")
     proc = risknet("riskmap", out, "--run", "rm", "--time", 3.0, "--forecast-model", "cv",
                    "--json", check=False)  # fmt: skip
@@ -146,6 +157,10 @@ def test_riskmap_on_a_runs_file_that_cannot_be_read_is_one_line(tmp_path):
         (["run", "highway", "--set", "forecast.omega=x"], "omega"),
         (["run", "highway", "--store-forecasts"], "store_forecasts needs a forecast model"),
         (["run", "highway", "--forecast", "--step-length", "0.15"], "divides 0.2 s"),
+        # the run's forecasts are 25 steps of 0.2 s: refused before the run, not at
+        # its first forecast step with a traceback and a failed row
+        (["run", "highway", "--forecast", "--set", "forecast.steps=30"], "ask at most 25"),
+        (["run", "highway", "--forecast", "--set", "forecast.dt_s=0.1"], "made every 0.2 s"),
     ],
 )
 def test_bad_forecast_options_are_one_line_and_exit_2(tmp_path, args, message):
