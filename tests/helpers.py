@@ -42,10 +42,11 @@ def sorted_table(root, table, keys):
     return frame.sort_values(keys).reset_index(drop=True)
 
 
-def kill_run_when(args, ready, what: str, timeout: float = 120.0) -> None:
+def kill_run_when(args, ready, what: str, timeout: float = 120.0, how: int = signal.SIGKILL) -> int:
     """Start `python -m bridge.cli ARGS`, wait until ``ready()`` holds (polled), then
-    SIGKILL it: a real crash at a chosen moment. Fails if the command exits first
-    or ``ready`` never holds within ``timeout`` seconds (``what`` names it)."""
+    send it ``how`` (SIGKILL: a real crash at a chosen moment); its exit code. Fails if
+    the command exits first or ``ready`` never holds within ``timeout`` seconds (``what``
+    names it)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "bridge.cli", *map(str, args)],
         stdout=subprocess.DEVNULL,
@@ -59,9 +60,11 @@ def kill_run_when(args, ready, what: str, timeout: float = 120.0) -> None:
             if time.monotonic() > deadline:
                 raise AssertionError(f"no {what} within {timeout:g} s")
             time.sleep(0.1)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        os.kill(proc.pid, how)
+        proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    if how == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    return proc.returncode

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -163,10 +162,6 @@ def _duplicates_line(campaign) -> str:
     )
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def cmd_campaign(args: argparse.Namespace) -> int:
     import sumo_scenarios
     from bridge.campaign.runner import default_workers, run_campaign
@@ -238,9 +233,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         if campaign.duplicates:
             out.print(_duplicates_line(campaign))
 
-    # SIGTERM (a scheduler's stop, kill) ends the campaign as Ctrl-C does: the runs in
-    # flight are stopped and recorded as interrupted, not left to workers of no one
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    # SIGTERM ends the campaign as Ctrl-C does (bridge.cli.terminate_as_interrupt): the
+    # runs in flight are stopped and recorded as interrupted, not left to workers of no one
     try:
         result = run_campaign(
             campaign,
@@ -255,8 +249,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         )
     except CampaignError as exc:
         raise UserError(str(exc)) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print_summary(out, result)
     return 1 if result.failed else 0
 

@@ -123,23 +123,31 @@ class RunSummary:
 
 @contextlib.contextmanager
 def interrupts_held():
-    """Hold SIGINT back for the ``with`` block, then raise the KeyboardInterrupt it would
-    have raised. A run's wrap-up (closing its files, its final row) must not be cut
-    short by a second interrupt: its row would stay 'running', and a Parquet writer's
-    thread, half started, kept the process from exiting (a campaign worker whose
-    parent was killed met both: bridge/campaign/workers.py). Outside the main thread,
-    where Python runs signal handlers, nothing changes."""
+    """Hold SIGINT (and SIGTERM, where the command turned it into an interrupt: bridge.cli)
+    back for the ``with`` block, then raise the KeyboardInterrupt it would have raised.
+    A run's wrap-up (closing its files, its final row) must not be cut short by a second
+    interrupt: its row would stay 'running', and a Parquet writer's thread, half
+    started, kept the process from exiting (a campaign worker whose parent was killed
+    met both: bridge/campaign/workers.py). Outside the main thread, where Python runs
+    signal handlers, nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    held = {
+        signum: signal.getsignal(signum)
+        for signum in (signal.SIGINT, signal.SIGTERM)
+        if callable(signal.getsignal(signum))  # a Python handler, not the default
+    }
+    for signum in held:
+        signal.signal(signum, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught and callable(previous):  # Python's own raises KeyboardInterrupt
-        previous(signal.SIGINT, None)
+        for signum, previous in held.items():
+            signal.signal(signum, previous)
+    if caught:  # the first one, as it would have come
+        held[caught[0]](caught[0], None)
 
 
 def new_run_id(scenario: str, seed: int) -> str:

@@ -1,6 +1,7 @@
 """Real SUMO runs through the whole pipeline: scenario -> libsumo -> field -> Parquet."""
 
 import json
+import signal
 
 import duckdb
 import numpy as np
@@ -165,6 +166,30 @@ def test_sigkill_leaves_a_readable_dataset(tmp_path):
     runs = pq.read_table(root / "runs.parquet").to_pylist()
     assert [r["status"] for r in runs] == ["running"]  # the row says it did not complete
     assert runs[0]["finished_at"] is None
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_stopped_run_records_itself_interrupted_and_keeps_every_step(tmp_path, how):
+    """SIGTERM is what timeout, docker stop and batch schedulers send: the run stops as on
+    Ctrl-C, every step it scored is written and its row says so (it stayed 'running',
+    with its last steps and its end-of-run tables lost)."""
+    root = tmp_path / "stopped"
+    parts = root / "pairs" / "scenario=highway"
+    code = kill_run_when(
+        ["run", "highway", "--duration", 600, "--out", root, "--no-progress",
+         "--flush-steps", 10, "--no-zenoh"],
+        lambda: len(list(parts.glob("run=*/part-*.parquet"))) >= 1, "a finished part file",
+        how=how,
+    )  # fmt: skip
+    assert code == 130
+    (row,) = pq.read_table(root / "runs.parquet").to_pylist()
+    assert row["status"] == "interrupted" and row["finished_at"]
+    assert row["steps"] > 0 and row["sim_time_s"] == pytest.approx(row["steps"] * 0.1)
+    assert read_table(root, "agents").num_rows == row["agent_steps"]
+    assert read_table(root, "pairs").num_rows == row["pairs_scored"]
+    for table in ("events", "collisions"):
+        assert (root / table).is_dir(), table
+    assert not (root / "encounters").exists()  # written for completed runs only
 
 
 def test_sumo_args_reach_sumo(tmp_path):

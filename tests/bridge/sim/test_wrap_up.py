@@ -188,3 +188,16 @@ def test_outside_the_main_thread_nothing_changes():
     thread.start()
     thread.join()
     assert seen == [signal.getsignal(signal.SIGINT)]
+
+
+def test_a_terminate_the_command_turned_into_an_interrupt_is_held_too():
+    from bridge.cli import terminate_as_interrupt
+
+    done = []
+    with terminate_as_interrupt():
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_held():
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+                done.append("the rest of the wrap-up")
+    assert done == ["the rest of the wrap-up"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
