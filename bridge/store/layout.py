@@ -31,18 +31,36 @@ INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs sk
 
 
 # A run id names a folder (``run=R``, ``_inputs/R``) and a Zenoh key chunk
-# (``risknet/R/...``): no separators, wildcards or ``=``, and not hidden. Not digits
-# only either: hive partitioning reads ``run=007`` as the integer 7 (pyarrow), so the
-# partition would no longer join with runs.parquet's string run_id.
+# (``risknet/R/...``): no separators, wildcards or ``=``, and not hidden. Not a number
+# or a date either: hive partitioning infers the type of ``run=R`` from its text
+# (pyarrow reads ``run=007`` as the integer 7; polars ``run=1e3`` as 1000.0 and DuckDB
+# and polars ``run=2026-01-15`` as a date), so the partition would no longer join with
+# runs.parquet's string run_id.
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_DATE = re.compile(r"\d{1,4}-\d{1,2}-\d{1,2}")
+
+
+def _reads_as_a_number_or_date(text: str) -> bool:
+    if _DATE.fullmatch(text):
+        return True
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def check_run_id(run_id: str) -> str:
     """``run_id`` if it can name a run, else ValueError with the rule."""
-    if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id) or run_id.isdigit():
+    if (
+        not isinstance(run_id, str)
+        or not _RUN_ID.fullmatch(run_id)
+        or _reads_as_a_number_or_date(run_id)
+    ):
         raise ValueError(
             f"run id {run_id!r}: use 1-128 letters, digits, '.', '_' or '-', "
-            "starting with a letter or digit, not digits only"
+            "starting with a letter or digit, and not a number or a date (readers "
+            "would type the partition as one)"
         )
     return run_id
 
