@@ -36,14 +36,14 @@ TOLERANCE_M = 0.1
 def _stats(diff: np.ndarray) -> dict:
     diff = diff[np.isfinite(diff)]
     if diff.size == 0:
-        return {"n": 0}
-    a = np.abs(diff)
-    return {
-        "n": int(diff.size),
-        "median_abs": float(np.median(a)),
-        "p95_abs": float(np.quantile(a, 0.95)),
-        "max_abs": float(a.max()),
-    }
+        return {"    n": 0}
+        a = np.abs(diff)
+        return {
+            "n": int(diff.size),
+            "median_abs": float(np.median(a)),
+            "p95_abs": float(np.quantile(a, 0.95)),
+            "max_abs": float(a.max()),
+        }
 
 
 def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -> dict:
@@ -82,17 +82,18 @@ def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -
         thw_same_gap = (dhw - reference) / speed
         ttc_same_gap = (dhw - reference) / closing
     both_ttc = has & (ttc > 0) & np.isfinite(ours_ttc)
-    return {
-        "pairs": int(row.size),
-        "with_dhw": int(has.sum()),
-        "dhw_reading_fits": {
-            name: float(np.mean(np.abs(d[has]) <= TOLERANCE_M)) if has.any() else None
-            for name, d in readings.items()
-        },
-        "thw_ours_minus_highd_s": _stats((ours_thw - thw)[has & (thw > 0)]),
-        "thw_ours_minus_highd_same_gap_s": _stats((ours_thw - thw_same_gap)[has & (speed > 0)]),
-        "ttc_ours_minus_highd_s": _stats((ours_ttc - ttc)[both_ttc]),
-        "ttc_ours_minus_highd_same_gap_s": _stats((ours_ttc - ttc_same_gap)[both_ttc]),
-        "ttc_defined_ours_not_highd": int((has & (ttc <= 0) & np.isfinite(ours_ttc)).sum()),
-        "ttc_defined_highd_not_ours": int((has & (ttc > 0) & ~np.isfinite(ours_ttc)).sum()),
-    }
+    with np.errstate(invalid="ignore"):  # inf - inf on rows the masks then leave out
+        return {
+            "pairs": int(row.size),
+            "with_dhw": int(has.sum()),
+            "dhw_reading_fits": {
+                name: float(np.mean(np.abs(d[has]) <= TOLERANCE_M)) if has.any() else None
+                for name, d in readings.items()
+            },
+            "thw_ours_minus_highd_s": _stats((ours_thw - thw)[has & (thw > 0)]),
+            "thw_ours_minus_highd_same_gap_s": _stats((ours_thw - thw_same_gap)[has & (speed > 0)]),
+            "ttc_ours_minus_highd_s": _stats((ours_ttc - ttc)[both_ttc]),
+            "ttc_ours_minus_highd_same_gap_s": _stats((ours_ttc - ttc_same_gap)[both_ttc]),
+            "ttc_defined_ours_not_highd": int((has & (ttc <= 0) & np.isfinite(ours_ttc)).sum()),
+            "ttc_defined_highd_not_ours": int((has & (ttc > 0) & ~np.isfinite(ours_ttc)).sum()),
+        }

@@ -114,8 +114,10 @@ def _convert(tracks, kind: np.ndarray, direction: np.ndarray) -> dict[str, np.nd
     fill_sizes(kind, length, width)
     x = col["x"] + 0.5 * length
     y = -(col["y"] + 0.5 * width)
-    vx, vy = col["xVelocity"], -col["yVelocity"]
-    ax, ay = col["xAcceleration"], -col["yAcceleration"]
+    # y points down in highD; "0.0 -" and not a bare minus, so a lateral speed of 0 stays
+    # +0.0: arctan2(-0.0, -30) is -pi, off the (-pi, pi] the other readers give
+    vx, vy = col["xVelocity"], 0.0 - col["yVelocity"]
+    ax, ay = col["xAcceleration"], 0.0 - col["yAcceleration"]
     moving = np.hypot(vx, vy) > 0
     heading = np.where(moving, np.arctan2(vy, vx), np.where(direction == 1, np.pi, 0.0))
     accel = ax * np.cos(heading) + ay * np.sin(heading)

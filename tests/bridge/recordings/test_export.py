@@ -39,8 +39,9 @@ def _export(root: Path, run_id: str, fmt: str) -> Path:
 def test_round_trip_highd_export_replays_to_the_same_scores(sumo_run):
     root, run_id, _ = sumo_run
     out = _export(root, run_id, "highd")
-    risknet("replay", str(out), "--format", "highd", "--out", str(root / "replayed"),
-            "--no-zenoh", "--no-progress")  # fmt: skip
+    proc = risknet("replay", str(out), "--format", "highd", "--out", str(root / "replayed"),
+                   "--no-zenoh", "--no-progress", "--compare")  # fmt: skip
+    assert "Warning" not in proc.stderr, proc.stderr  # inf - inf in the comparison
     ids = pd.read_csv(out / "data" / "01_risknetIds.csv")
     name = dict(zip(ids["id"].astype(str), ids["agent_id"], strict=True))
     original = read_table(root / "data", "pairs").to_pandas()

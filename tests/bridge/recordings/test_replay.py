@@ -37,6 +37,21 @@ def test_highd_rows_become_centred_frames_with_y_up_and_the_recorded_leader(tmp_
     assert own["dhw"][0] == pytest.approx(30.0)
 
 
+def test_a_highd_vehicle_driving_left_straight_heads_pi_not_minus_pi():
+    """Direction 1 drives -x; its lateral speed of 0 flipped to y up must stay +0.0, or
+    arctan2 gives -pi (outside the (-pi, pi] every other reader keeps)."""
+    from bridge.recordings.highd import _NUMERIC_TRACKS, _convert
+
+    tracks = pd.DataFrame({name: [0.0, 0.0] for name in _NUMERIC_TRACKS})
+    tracks["id"], tracks["frame"] = [1, 1], [1, 2]
+    tracks["width"], tracks["height"] = 4.5, 1.8
+    tracks["xVelocity"], tracks["yVelocity"] = [-30.0, 0.0], [0.0, 0.0]  # moving, standing
+    tracks["precedingId"] = 0
+    out = _convert(tracks, np.zeros(2, np.int8), np.array([1, 1]))
+    assert out["heading"].tolist() == [np.pi, np.pi]
+    assert not np.signbit(out["vy"]).any()
+
+
 def test_replay_writes_the_dataset_and_the_engine_scores_the_pair(tmp_path):
     write_highd(tmp_path / "rec", highd_vehicles(n_frames=25, count=2), recording=7)
     out = tmp_path / "out"
