@@ -36,14 +36,14 @@ TOLERANCE_M = 0.1
 def _stats(diff: np.ndarray) -> dict:
     diff = diff[np.isfinite(diff)]
     if diff.size == 0:
-        return {"    n": 0}
-        a = np.abs(diff)
-        return {
-            "n": int(diff.size),
-            "median_abs": float(np.median(a)),
-            "p95_abs": float(np.quantile(a, 0.95)),
-            "max_abs": float(a.max()),
-        }
+        return {"n": 0}
+    a = np.abs(diff)
+    return {
+        "n": int(diff.size),
+        "median_abs": float(np.median(a)),
+        "p95_abs": float(np.quantile(a, 0.95)),
+        "max_abs": float(a.max()),
+    }
 
 
 def compare_highd(rec: Recording, own: dict, root, scenario: str, run_id: str) -> dict:

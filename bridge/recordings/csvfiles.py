@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bridge.recordings.errors import RecordingError
+from bridge.recordings.errors import RecordingError, line_of
 
 SUFFIXES = {
     "tracks": "_tracks.csv",
@@ -132,17 +132,18 @@ def _numbers(path: Path, table: pd.DataFrame, name: str, whole: bool) -> np.ndar
         raw = column.iloc[row]
         if pd.isna(raw):
             raise RecordingError(
-                f"{path}, line {row + 2}: column {name!r} is empty (a truncated row?)"
+                f"{path}, line {line_of(path, row)}: column {name!r} is empty (a truncated row?)"
             )
         raise RecordingError(
-            f"{path}, line {row + 2}: column {name!r} is not a finite number: {str(raw)!r}"
+            f"{path}, line {line_of(path, row)}: column {name!r} is not a finite number: "
+            f"{str(raw)!r}"
         )
     if whole:  # an id or a frame number: 1.5 would be cut to 1 without a word
         broken = np.flatnonzero(values != np.round(values))
         if broken.size:
             row = int(broken[0])
             raise RecordingError(
-                f"{path}, line {row + 2}: column {name!r} is not a whole number: "
+                f"{path}, line {line_of(path, row)}: column {name!r} is not a whole number: "
                 f"{str(column.iloc[row])!r}"
             )
         # ids and frames index arrays and build int64 keys: one below -1 (the drone
@@ -152,7 +153,7 @@ def _numbers(path: Path, table: pd.DataFrame, name: str, whole: bool) -> np.ndar
         if outside.size:
             row = int(outside[0])
             raise RecordingError(
-                f"{path}, line {row + 2}: column {name!r} must be from -1 to 2^53: "
+                f"{path}, line {line_of(path, row)}: column {name!r} must be from -1 to 2^53: "
                 f"{str(column.iloc[row])!r}"
             )
     return values
@@ -193,16 +194,17 @@ def meta_rows(files: RecordingFiles, tracks: pd.DataFrame, meta: pd.DataFrame, c
     if twice.size:
         first, again = sorted((int(order[twice[0]]), int(order[twice[0] + 1])))
         raise RecordingError(
-            f"{files.tracks_meta}, line {again + 2}: {column} {int(sorted_ids[twice[0]])} "
-            f"appears twice (also on line {first + 2})"
+            f"{files.tracks_meta}, line {line_of(files.tracks_meta, again)}: {column} "
+            f"{int(sorted_ids[twice[0]])} appears twice (also on line "
+            f"{line_of(files.tracks_meta, first)})"
         )
     pos = np.clip(np.searchsorted(sorted_ids, ids), 0, max(meta_ids.size - 1, 0))
     row = order[pos] if meta_ids.size else np.zeros_like(ids)
     unknown = np.flatnonzero(meta_ids[row] != ids) if meta_ids.size else np.arange(ids.size)
     if unknown.size:
         raise RecordingError(
-            f"{files.tracks}, line {int(unknown[0]) + 2}: {column} {int(ids[unknown[0]])} is "
-            f"not in {files.tracks_meta.name}"
+            f"{files.tracks}, line {line_of(files.tracks, int(unknown[0]))}: {column} "
+            f"{int(ids[unknown[0]])} is not in {files.tracks_meta.name}"
         )
     return row
 

@@ -26,7 +26,7 @@ from bridge.recordings.csvfiles import (
     one_row,
     read_table,
 )
-from bridge.recordings.errors import RecordingError
+from bridge.recordings.errors import RecordingError, line_of
 from bridge.recordings.kinds import fill_sizes, kinds_of_classes
 from bridge.recordings.recording import Recording, find_rows, sort_by_frame
 
@@ -75,7 +75,8 @@ def read_highd(path, recording: int | None = None) -> tuple[Recording, dict]:
     odd = np.flatnonzero((direction_by_row != 1) & (direction_by_row != 2))
     if odd.size:
         raise RecordingError(
-            f"{files.tracks_meta}, line {int(odd[0]) + 2}: drivingDirection "
+            f"{files.tracks_meta}, line {line_of(files.tracks_meta, int(odd[0]))}: "
+            "drivingDirection "
             f"{int(direction_by_row[odd[0]])} (expected 1, moving -x, or 2, moving +x)"
         )
     row_of = meta_rows(files, tracks, tracks_meta, "id")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.recordings.errors import RecordingError
+from bridge.recordings.errors import RecordingError, line_of
 from risknet.frame import AgentKind
 
 CLASS_TO_KIND: dict[str, AgentKind] = {
@@ -49,7 +49,8 @@ def kinds_of_classes(path, classes: np.ndarray) -> np.ndarray:
     bad = np.flatnonzero(kinds < 0)
     if bad.size:
         raise RecordingError(
-            f"{path}, line {int(bad[0]) + 2}: unknown class {str(classes[bad[0]])!r} in "
+            f"{path}, line {line_of(path, int(bad[0]))}: unknown class "
+            f"{str(classes[bad[0]])!r} in "
             f"column 'class' (known: {', '.join(sorted(CLASS_TO_KIND))})"
         )
     return kinds.astype(np.int8)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.recordings.errors import RecordingError
+from bridge.recordings.errors import RecordingError, line_of
 from risknet.frame import AgentKind, Frame, mass_for_kinds
 
 #: a leader in the corridor: heading within this angle of the follower's [rad] ...
@@ -72,8 +72,8 @@ def sort_by_frame(path, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]
         k = dup[0]
         first, again = sorted((int(order[k]), int(order[k + 1])))
         raise RecordingError(
-            f"{path}, line {again + 2}: track {int(track[k])} appears twice in frame "
-            f"{int(frame[k])} (also on line {first + 2})"
+            f"{path}, line {line_of(path, again)}: track {int(track[k])} appears twice in "
+            f"frame {int(frame[k])} (also on line {line_of(path, first)})"
         )
     return {name: values[order] for name, values in columns.items()}
 

@@ -197,6 +197,15 @@ READER_REFUSALS = {
         "01_tracks.csv", "\n2,1,", "\n1,1,",
         "01_tracks.csv, line 3: track 1 appears twice in frame 1 (also on line 2)",
     ),
+    # pandas skips blank lines: the line named is still the file's own
+    "fractional frame after blank lines": (
+        "01_tracks.csv", "\n1,1,", "\n\n  \n1.5,1,",
+        "01_tracks.csv, line 4: column 'frame' is not a whole number: '1.5'",
+    ),
+    "twice in a frame after a blank line": (
+        "01_tracks.csv", "\n2,1,", "\n\n1,1,",
+        "01_tracks.csv, line 4: track 1 appears twice in frame 1 (also on line 2)",
+    ),
     "meta id twice": (
         "01_tracksMeta.csv", "\n2,4.5,", "\n1,4.5,",
         "01_tracksMeta.csv, line 3: id 1 appears twice (also on line 2)",
