@@ -188,8 +188,9 @@ class Event:
         """Choose actor/target (and others) from live traffic; True when found."""
         raise NotImplementedError
 
-    def setup(self, lib, view: View, t: float) -> str | None:
-        """One setup step; return "start" to begin the manoeuvre, "abort" to give up."""
+    def setup(self, lib, view: View, t: float) -> str | tuple[str, str] | None:
+        """One setup step; return "start" to begin the manoeuvre, "abort" (or ("abort",
+        why)) to give up on the pair."""
         return "start"
 
     def begin(self, lib, view: View, t: float) -> None:
@@ -219,10 +220,13 @@ class Event:
         if self.phase == "setup":
             missing = self._missing(view)
             verdict = "abort" if missing else self.setup(lib, view, t)
+            reason = f"{missing} left the network" if missing else "setup timed out"
+            if isinstance(verdict, tuple):  # ("abort", why): the setup gave up itself
+                verdict, reason = verdict
             if verdict is None and t - self.selected_time > self.setup_timeout:
                 verdict = "abort"
             if verdict == "abort":
-                self.release(lib, f"{missing} left the network" if missing else "setup timed out")
+                self.release(lib, reason)
                 return
             if verdict == "start":
                 self.phase = "active"

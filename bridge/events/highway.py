@@ -157,16 +157,53 @@ class _PositionedLaneChange(_HighwayEvent):
         force_lane_change(lib, vid or self.actor, lane_index, float(self.p["lateral_speed"]))
 
 
+#: [m/s] a cut-in ego slower than its speed when chosen by this gave up free flow (a
+#: jam ahead): the attempt is dropped, as a cut-in in front of a queue is none
+EGO_SLOWED_MPS = 3.0
+
+
 class CutIn(_PositionedLaneChange):
+    """The cutting car changes lanes ``gap`` metres in front of the ego while already
+    ``speed_diff`` slower. Setup holds the ego at its free-flow speed (an actor slowing on
+    its left would otherwise brake it too, by SUMO's rule against overtaking on the
+    right), brings the actor ``lead`` metres beyond the spot at the ego's speed, then
+    lets it fall back at ``speed_diff`` below the ego until the gap has closed to
+    ``gap``: both hold when the change starts."""
+
     kind = "cut_in"
+    setup_timeout = 20.0  # [s] ahead of the spot, then back to it
+
+    def _lead(self, lib, vid: str) -> float:
+        """[m] beyond the spot, so that slowing by speed_diff (at the actor's deceleration)
+        and one more second at the difference end at the spot."""
+        dv = float(self.p["speed_diff"])
+        return dv * (0.5 * dv / lib.vehicle.getDecel(vid) + 1.0)
 
     def setup(self, lib, view, t):
-        verdict = super().setup(lib, view, t)
-        if verdict == "start" and view.get(self.target)["accel"] < -1.0:
-            return None  # wait until the ego is not braking anyway
-        return verdict
+        ego, actor = view.get(self.target), view.get(self.actor)
+        if self.held_speed is None:
+            self.held_speed = ego["speed"]
+        lib.vehicle.setSpeed(self.target, self.held_speed)  # still within safe speeds
+        if ego["speed"] < self.held_speed - EGO_SLOWED_MPS:
+            return ("abort", f"the ego was slowed by traffic ahead ({ego['speed']:.1f} m/s)")
+        dv = float(self.p["speed_diff"])
+        err = self._error(ego, actor)  # > 0: the actor's rear is behind the spot
+        if self.falling_back:
+            if err >= 0.0 and ego["accel"] >= -1.0:
+                return "start"
+            lib.vehicle.setSpeed(self.actor, max(0.0, ego["speed"] - dv))
+            return None
+        to_gain = err + self._lead(lib, self.actor)  # > 0: it must gain on the ego
+        if abs(to_gain) <= self.offset_tolerance and abs(actor["speed"] - ego["speed"]) < 1.0:
+            self.falling_back = True
+            lib.vehicle.setSpeed(self.actor, max(0.0, ego["speed"] - dv))
+            return None
+        v = ego["speed"] + max(-6.0, min(6.0, 0.8 * to_gain))
+        lib.vehicle.setSpeed(self.actor, max(0.0, v))
+        return None
 
     def select(self, lib, view, t):
+        self.held_speed, self.falling_back = None, False  # per attempt
         cands = self._candidates(lib, view)
         by_lane: dict[str, list[dict]] = {}
         for a in cands:
@@ -180,20 +217,26 @@ class CutIn(_PositionedLaneChange):
             edge, k = _split(ego["lane"])
             if ego["speed"] < 20.0 or ego["accel"] < -1.0:
                 continue  # free flow: not in a braking wave
-            if self._leader_gap(lib, ego["id"]) < gap + 25.0:
-                continue  # the spot in front of the ego must be free
+            # the spot in front of the ego must be free, and stay so while the ego is
+            # held at its speed: its leader 2 s beyond it
+            if self._leader_gap(lib, ego["id"]) < gap + 25.0 + 2.0 * ego["speed"]:
+                continue
             for side in (k - 1, k + 1):
                 for actor in by_lane.get(f"{edge}_{side}", []):
                     if actor["kind"] != int(AgentKind.CAR):
                         continue
-                    err = self._error(ego, actor)
-                    if abs(err) <= 40.0 and self._leader_gap(lib, actor["id"]) >= err + 15.0:
-                        pairs.append((ego, actor))
+                    to_gain = self._error(ego, actor) + self._lead(lib, actor["id"])
+                    if abs(to_gain) > 40.0 or self._leader_gap(lib, actor["id"]) < to_gain + 15:
+                        continue
+                    if to_gain > 0 and lib.vehicle.getAllowedSpeed(actor["id"]) < ego["speed"] + 1:
+                        continue  # it must gain on the ego, and its speed limit forbids it
+                    pairs.append((ego, actor))
         return self._engage(lib, pairs)
 
     def begin(self, lib, view, t):
         ego = view.get(self.target)
         self.speed = max(0.0, ego["speed"] - float(self.p["speed_diff"]))
+        lib.vehicle.setSpeed(self.target, -1)  # from here the ego drives itself
         _set_reaction(self, lib, self.target)
         self._change(lib, self.lane_index)
         lib.vehicle.setSpeed(self.actor, self.speed)

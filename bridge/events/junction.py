@@ -371,6 +371,12 @@ class FailedYield(_JunctionEvent):
         return self._route_distance(self.actor)
 
 
+#: [m] to the stop line: a red-light runner is chosen within RUNNER_RANGE_M of it, its
+#: foe on green within FOE_RANGE_M (about 8 s at the default 13.9 m/s, the longest time
+#: to the conflict point a pair may have)
+RUNNER_RANGE_M, FOE_RANGE_M = 80.0, 120.0
+
+
 class RedLightRun(_JunctionEvent):
     kind = "red_light_run"
     speed_mode = 39  # ignore right of way and red lights
@@ -378,13 +384,15 @@ class RedLightRun(_JunctionEvent):
     def select(self, lib, view, t):
         limit = float(self.ctx.scenario_params.get("speed_limit", 13.89))
         self.v_max = 1.2 * limit
+        self.time_left = self.ctx.duration - t
         edges = self._approaches().in_edges(("signal",))
-        # a runner approaching the red, or one that jumps it from the stop line
-        cars = self._approaching(lib, view, edges, 0.0, (0.0, 80.0))
+        # a runner approaching the red, or one that jumps it from the stop line; foes
+        # from further away, so that one standing there has the time to drive off
+        cars = self._approaching(lib, view, edges, 0.0, (0.0, FOE_RANGE_M))
         sh = self._shapes(lib)
         state = {a["id"]: _signal(lib, a["id"]) for a in cars}
         pairs = []
-        for actor in cars:
+        for actor in (a for a in cars if a["d_stop"] <= RUNNER_RANGE_M):
             if state.get(actor["id"]) not in ("r", "y", "u"):
                 continue
             arm = actor["arm"]
@@ -413,8 +421,51 @@ class RedLightRun(_JunctionEvent):
         self._set_pair(lib, *choice)
         return True
 
+    #: [m/s] below this at the start the runner jumps the red from the stop line
+    STANDING_MPS = 1.0
+
+    def _can_meet(self, sh, actor: dict, foe: dict, point) -> bool:
+        if foe["speed"] < 4.0:
+            return False
+        stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
+        d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
+        d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
+        t_f = d_f / foe["speed"]
+        if t_f + 1.0 > self.time_left:
+            return False  # they would meet after the run's end
+        if actor["speed"] >= self.STANDING_MPS:
+            return super()._can_meet(sh, actor, foe, point)
+        # from the stop line at full acceleration (see control): the point must be
+        # reachable before the foe has passed it
+        flat_out = math.sqrt(2.0 * d_a / self._lib.vehicle.getAccel(actor["id"]))
+        # in time for the foe's front, or at least before its rear has passed the point
+        late = foe["length"] / foe["speed"]
+        return 1.0 <= t_f <= 8.0 and flat_out <= t_f + float(self.p["time_gap"]) + late
+
+    def control(self, lib, view, t):
+        if not self.jumping:
+            return super().control(lib, view, t)
+        # A runner standing at the line waits, then drives off at full acceleration so as
+        # to reach the point with the foe: steered to the meeting time as a moving runner
+        # is, it would creep across at 2 m/s
+        d_a = self._actor_distance(view)
+        if d_a < -1.0:
+            lib.vehicle.setSpeed(self.actor, -1)
+            return True
+        if not self.launched:
+            b = view.get(self.target)
+            t_f = max(self._foe_distance(view), 0.0) / max(b["speed"], 1.0)
+            flat_out = math.sqrt(2.0 * max(d_a, 0.0) / lib.vehicle.getAccel(self.actor))
+            self.launched = flat_out >= t_f + float(self.p["time_gap"])
+        lib.vehicle.setSpeed(self.actor, self.v_max if self.launched else 0.0)
+        return False
+
     def begin(self, lib, view, t):
+        self.jumping = view.get(self.actor)["speed"] < self.STANDING_MPS
+        self.launched = False
         super().begin(lib, view, t)
+        if self.jumping:
+            self.notes.append("the runner stood at the line and jumps the red")
         # as SUMO gives it when the run starts, which may have moved on since the
         # selection (red, yellow or red-yellow then)
         state = _signal(lib, self.actor)

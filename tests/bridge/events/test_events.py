@@ -238,6 +238,49 @@ def test_smaller_cut_in_gap_gives_smaller_min_ttc(tmp_path):
 
 
 @pytest.mark.sumo
+def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_speed(tmp_path):
+    """When the change starts the cutting car is already speed_diff slower than the ego
+    and gap metres in front of it, and the ego drives at the speed it had when chosen
+    (the cutter's slowing on its left had braked it by up to 18 m/s)."""
+    risknet(
+        "run", "highway", "--duration", 30, "--seed", 2, "--out", tmp_path, "--no-progress",
+        "--no-zenoh", "--event", "cut_in:speed_diff=6,gap=8",
+    )  # fmt: skip
+    (row,) = _events(tmp_path).to_dict("records")
+    assert row["status"] == "fired"
+    agents = read_table(tmp_path, "agents").to_pandas()
+    agents["agent_id"] = agents["agent_id"].astype(str)
+
+    def state(vid: str, time: float):
+        mine = agents[(agents.agent_id == vid) & ((agents.time - time).abs() < 1e-6)]
+        return mine.iloc[0]
+
+    ego, actor = state(row["target"], row["start_time"]), state(row["actor"], row["start_time"])
+    assert ego.speed - actor.speed == pytest.approx(6.0, abs=0.2)
+    gap = actor.lane_pos - actor.length - ego.lane_pos  # rear of the cutter to the ego's front
+    assert 8.0 - 6.0 * 0.1 - 0.1 <= gap <= 8.1  # the closing of one step at most
+    assert state(row["target"], row["selected_time"]).speed - ego.speed < 0.5
+
+
+@pytest.mark.sumo
+def test_a_red_light_runner_standing_at_the_line_drives_off_and_meets_its_foe(tmp_path):
+    """A runner chosen at a standstill waits, then drives off at full acceleration to meet
+    the foe (steered to the meeting time, it had crept across at 2 m/s)."""
+    risknet(
+        "run", "city", "--duration", 20, "--seed", 4, "--out", tmp_path, "--no-progress",
+        "--no-zenoh", "--event", "red_light_run",
+    )  # fmt: skip
+    (row,) = _events(tmp_path).to_dict("records")
+    assert row["status"] == "fired" and "stood at the line and jumps the red" in row["notes"]
+    assert "red ('r')" in row["notes"]
+    assert row["collision"] or row["min_ttc"] < 1.5
+    agents = read_table(tmp_path, "agents").to_pandas()
+    runner = agents[agents["agent_id"].astype(str) == row["actor"]]
+    during = runner[(runner.time >= row["start_time"]) & (runner.time <= row["conflict_time"])]
+    assert during.speed.iloc[0] < 1.0 and during.speed.max() > 5.0
+
+
+@pytest.mark.sumo
 def test_collision_is_linked_to_its_event_and_skips_are_logged(tmp_path):
     risknet(
         "run", "highway", "--duration", 30, "--seed", 1, "--out", tmp_path, "--no-progress",
