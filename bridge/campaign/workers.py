@@ -98,6 +98,10 @@ def _interrupt_when_orphaned(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     """Run the tasks the parent sends, one SUMO session at a time, until told to stop.
 
@@ -106,6 +110,9 @@ def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     holds the campaign's lock, shared, for its life (``bridge.campaign.lock``),
     and is interrupted when the campaign's process dies.
     """
+    # SIGTERM (a scheduler or systemd signalling the whole process group) stops the run
+    # as the campaign's own interrupt does: it records itself, nothing is lost
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         if parent_pid is not None:
             _interrupt_when_orphaned(parent_pid)
@@ -269,8 +276,14 @@ class _LocalPool:
                         wall_s = value.get("wall_s")
                         value = self._timed_out(task, worker, wall_s=wall_s)
                     self.cb.finished(task, value)
-                    if value["status"] == "completed":
+                    if value["status"] == "completed" and worker.kill_at is None:
                         self.assign(worker)
+                    elif value["status"] == "completed":
+                        # it finished as it was interrupted for its time: the interrupt
+                        # may still be on its way, and would end the next run it took
+                        worker.task = None
+                        with contextlib.suppress(OSError):
+                            worker.conn.send(None)
         except (EOFError, OSError):
             pass
 

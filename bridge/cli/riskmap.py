@@ -70,8 +70,9 @@ def cmd_riskmap(args: argparse.Namespace) -> int:
         raise UserError(f"--cell {args.cell:g}: {exc}") from None
     mine = np.flatnonzero(m.pairs.i == ego)
     pair_risk = m.risk["risk_forecast"][mine]
-    # no pair of the ego forecast (too little history yet): R_i is undefined, not 0
-    forecast = bool(np.isfinite(pair_risk).any())
+    # pairs, none of them forecast (too little history yet): R_i is undefined, not 0;
+    # an ego without pairs has a risk of 0
+    forecast = mine.size == 0 or bool(np.isfinite(pair_risk).any())
     r_i = float(m.risk["agent_risk_forecast"][ego]) if forecast else None
     others = {
         str(m.frame.agent_id[m.pairs.j[k]]): float(v) if math.isfinite(v) else None

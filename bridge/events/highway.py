@@ -16,7 +16,7 @@ in highD do.
 
 from __future__ import annotations
 
-from bridge.events.base import Event, View
+from bridge.events.base import DEFAULT_SPEED_MODE, Event, View
 from risknet.frame import AgentKind
 
 EDGES = ("eb", "wb")
@@ -183,7 +183,10 @@ class CutIn(_PositionedLaneChange):
         ego, actor = view.get(self.target), view.get(self.actor)
         if self.held_speed is None:
             self.held_speed = ego["speed"]
-        lib.vehicle.setSpeed(self.target, self.held_speed)  # still within safe speeds
+            # an ego driven from outside (bridge.control: its own speed mode) is left alone
+            self.hold_ego = lib.vehicle.getSpeedMode(self.target) == DEFAULT_SPEED_MODE
+        if self.hold_ego:
+            lib.vehicle.setSpeed(self.target, self.held_speed)  # still within safe speeds
         if ego["speed"] < self.held_speed - EGO_SLOWED_MPS:
             return ("abort", f"the ego was slowed by traffic ahead ({ego['speed']:.1f} m/s)")
         dv = float(self.p["speed_diff"])
@@ -191,8 +194,11 @@ class CutIn(_PositionedLaneChange):
         if self.falling_back:
             if err >= 0.0 and ego["accel"] >= -1.0:
                 return "start"
-            lib.vehicle.setSpeed(self.actor, max(0.0, ego["speed"] - dv))
-            return None
+            if err > self.offset_tolerance:  # overshot while the ego braked: again
+                self.falling_back = False
+            else:
+                lib.vehicle.setSpeed(self.actor, max(0.0, ego["speed"] - dv))
+                return None
         to_gain = err + self._lead(lib, self.actor)  # > 0: it must gain on the ego
         if abs(to_gain) <= self.offset_tolerance and abs(actor["speed"] - ego["speed"]) < 1.0:
             self.falling_back = True
@@ -203,7 +209,7 @@ class CutIn(_PositionedLaneChange):
         return None
 
     def select(self, lib, view, t):
-        self.held_speed, self.falling_back = None, False  # per attempt
+        self.held_speed, self.falling_back, self.hold_ego = None, False, False  # per attempt
         cands = self._candidates(lib, view)
         by_lane: dict[str, list[dict]] = {}
         for a in cands:
@@ -236,7 +242,8 @@ class CutIn(_PositionedLaneChange):
     def begin(self, lib, view, t):
         ego = view.get(self.target)
         self.speed = max(0.0, ego["speed"] - float(self.p["speed_diff"]))
-        lib.vehicle.setSpeed(self.target, -1)  # from here the ego drives itself
+        if self.hold_ego:
+            lib.vehicle.setSpeed(self.target, -1)  # from here the ego drives itself
         _set_reaction(self, lib, self.target)
         self._change(lib, self.lane_index)
         lib.vehicle.setSpeed(self.actor, self.speed)

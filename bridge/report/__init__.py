@@ -18,7 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from bridge.report.errors import ReportError
-from bridge.store.layout import INPUTS_DIR, RUNS_FILE, unwritable_dir
+from bridge.store.layout import INPUTS_DIR, RUNS_FILE, TABLES, unwritable_dir
 
 __all__ = ["ReportError", "ReportResult", "build_report"]
 
@@ -82,7 +82,9 @@ def _inside_a_table(root: Path, out_dir: Path) -> str | None:
     if not inside.parts:
         return None
     top = root / inside.parts[0]
-    if top.name in (INPUTS_DIR, RUNS_FILE) or (top.is_dir() and any(top.glob("scenario=*"))):
+    if top.name in (INPUTS_DIR, RUNS_FILE, *TABLES) or (
+        top.is_dir() and any(top.glob("scenario=*"))
+    ):
         return f"it lies inside the dataset's table {top.name}/; write the report elsewhere"
     return None
 

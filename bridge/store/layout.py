@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 DEFAULT_FLUSH_STEPS = 200
 
 RUNS_FILE = "runs.parquet"
+#: the tables a run or a replay writes, each a folder of scenario=/run= partitions
+TABLES = ("agents", "pairs", "collisions", "events", "encounters", "forecasts")
 INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs skip it
 
 
@@ -38,10 +40,13 @@ INPUTS_DIR = "_inputs"  # underscore: pyarrow.dataset and the *.parquet globs sk
 # runs.parquet's string run_id.
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _DATE = re.compile(r"\d{1,4}-\d{1,2}-\d{1,2}")
+_BASED_INTEGER = re.compile(r"0[xXoObB][0-9A-Fa-f_]+")  # pyarrow and DuckDB read 0x1A as 26
 
 
 def _reads_as_a_number_or_date(text: str) -> bool:
-    if _DATE.fullmatch(text):
+    if _DATE.fullmatch(text) or _BASED_INTEGER.fullmatch(text):
+        return True
+    if text.lower() in ("true", "false"):  # polars reads a boolean
         return True
     try:
         float(text)
@@ -59,8 +64,8 @@ def check_run_id(run_id: str) -> str:
     ):
         raise ValueError(
             f"run id {run_id!r}: use 1-128 letters, digits, '.', '_' or '-', "
-            "starting with a letter or digit, and not a number or a date (readers "
-            "would type the partition as one)"
+            "starting with a letter or digit, and not a number, a boolean or a date "
+            "(readers would type the partition as one)"
         )
     return run_id
 

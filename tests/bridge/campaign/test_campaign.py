@@ -347,6 +347,27 @@ def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_pat
 ONE_LONG_RUN = 'name = "long"\nduration = 600\nseeds = [1]\n[[matrix]]\nscenario = "highway"\n'
 
 
+@pytest.mark.sumo
+def test_a_sigterm_to_a_worker_stops_its_run_as_an_interrupt(tmp_path):
+    """A scheduler or systemd signals the whole process group: the worker's run records
+    itself interrupted with every step written, not killed with its last steps lost."""
+    root = tmp_path / "data"
+    proc = _start_campaign(_write(tmp_path, ONE_LONG_RUN), root, workers=1)
+    try:
+        row = _wait_for_running_row(root, proc)
+        agents = root / "agents"
+        _poll(lambda: any(agents.rglob("part-*.parquet")), 120, "no part file written")
+        os.kill(_worker_pid(row), signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    (after,) = _rows(root).values()
+    assert after["status"] == "interrupted", after
+    assert read_table(root, "agents").num_rows == after["agent_steps"] > 0
+
+
 def _gone(pid: int) -> bool:
     """Whether process ``pid`` has ended (it is not our child: no wait() for it)."""
     try:

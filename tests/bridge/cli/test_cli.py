@@ -28,10 +28,12 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--run-id", "r*"], "run id 'r*'"),
         (["run", "highway", "--run-id", ".hidden"], "run id '.hidden'"),
         # hive partitioning would read run=007 as the integer 7
-        (["run", "highway", "--run-id", "007"], "not a number or a date"),
-        (["run", "highway", "--run-id", "1e3"], "not a number or a date"),
-        (["run", "highway", "--run-id", "1.5"], "not a number or a date"),
-        (["run", "highway", "--run-id", "2026-01-15"], "not a number or a date"),
+        (["run", "highway", "--run-id", "007"], "not a number, a boolean or a date"),
+        (["run", "highway", "--run-id", "1e3"], "not a number, a boolean or a date"),
+        (["run", "highway", "--run-id", "1.5"], "not a number, a boolean or a date"),
+        (["run", "highway", "--run-id", "2026-01-15"], "not a number, a boolean or a date"),
+        (["run", "highway", "--run-id", "0x1A"], "not a number, a boolean or a date"),
+        (["run", "highway", "--run-id", "True"], "not a number, a boolean or a date"),
         # SUMO's --seed is a C int: refused before the build, not by SUMO mid-header
         (["run", "highway", "--seed", "99999999999"], "bad seed 99999999999"),
         (["run"], "scenario"),

@@ -138,9 +138,11 @@ def test_a_fired_event_never_measured_is_skipped_and_nothing_is_written(dataset)
 def test_a_report_inside_a_table_or_a_stray_file_in_one(dataset):
     """--out inside pairs/ would put report files where every reader takes them for part
     files; a file that is not Parquet in a table (put there by hand) is one line."""
-    for inside in (dataset / "pairs", dataset / "pairs" / "scenario=highway" / "r"):
+    # encounters/ does not exist yet: the next run would write its partitions beside it
+    for inside in (dataset / "pairs", dataset / "pairs" / "scenario=highway" / "r",
+                   dataset / "encounters"):  # fmt: skip
         line = refused(dataset, "--measures", "field", "--out", inside)
-        assert "inside the dataset's table pairs/" in line
+        assert f"inside the dataset's table {inside.relative_to(dataset).parts[0]}/" in line
     assert sorted(p.name for p in (dataset / "pairs").iterdir()) == ["scenario=highway"]
     (dataset / "pairs" / "notes.txt").write_text("not a part file\n")
     line = refused(dataset, "--measures", "field", "--no-progress")
