@@ -184,7 +184,9 @@ def test_a_stopped_run_records_itself_interrupted_and_keeps_every_step(tmp_path,
     assert code == 130
     (row,) = pq.read_table(root / "runs.parquet").to_pylist()
     assert row["status"] == "interrupted" and row["finished_at"]
-    assert row["steps"] > 0 and row["sim_time_s"] == pytest.approx(row["steps"] * 0.1)
+    # SUMO's clock may be one step ahead: the step in flight when the signal came
+    assert row["steps"] > 0
+    assert row["steps"] * 0.1 - 1e-6 <= row["sim_time_s"] <= (row["steps"] + 1) * 0.1 + 1e-6
     assert read_table(root, "agents").num_rows == row["agent_steps"]
     assert read_table(root, "pairs").num_rows == row["pairs_scored"]
     for table in ("events", "collisions"):
