@@ -216,14 +216,19 @@ class _JunctionEvent(Event):
         lib.vehicle.setSpeed(self.actor, v)
         return False
 
+    @staticmethod
+    def _distances(sh, actor: dict, foe: dict, point) -> tuple[float, float]:
+        """[m] of the actor and the foe to the conflict point, along their lanes' ends."""
+        stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
+        d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
+        d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
+        return d_a, d_f
+
     def _can_meet(self, sh, actor: dict, foe: dict, point) -> bool:
         """Can the actor reach the conflict point as a moving foe does (see _feasible)?"""
         if foe["speed"] < 4.0:
             return False
-        stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
-        d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
-        d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
-        return self._feasible(d_a, d_f, foe["speed"])
+        return self._feasible(*self._distances(sh, actor, foe, point), foe["speed"])
 
     def _feasible(self, d_a: float, d_f: float, v_f: float) -> bool:
         t_f = d_f / max(v_f, 1.0)
@@ -427,14 +432,12 @@ class RedLightRun(_JunctionEvent):
     def _can_meet(self, sh, actor: dict, foe: dict, point) -> bool:
         if foe["speed"] < 4.0:
             return False
-        stop_a, stop_f = sh.shape(actor["lane"])[-1], sh.shape(foe["lane"])[-1]
-        d_a = actor["d_stop"] + math.hypot(point[0] - stop_a[0], point[1] - stop_a[1])
-        d_f = foe["d_stop"] + math.hypot(point[0] - stop_f[0], point[1] - stop_f[1])
+        d_a, d_f = self._distances(sh, actor, foe, point)
         t_f = d_f / foe["speed"]
         if t_f + 1.0 > self.time_left:
             return False  # they would meet after the run's end
         if actor["speed"] >= self.STANDING_MPS:
-            return super()._can_meet(sh, actor, foe, point)
+            return self._feasible(d_a, d_f, foe["speed"])
         # from the stop line at full acceleration (see control): the point must be
         # reachable before the foe has passed it
         flat_out = math.sqrt(2.0 * d_a / self._lib.vehicle.getAccel(actor["id"]))
