@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -343,6 +344,8 @@ def runs_query_command(root: Path, name: str) -> str:
         "SELECT run_id, scenario, events, status, collisions FROM "
         f"read_parquet({_sql_text(f'{root}/runs.parquet')}) WHERE campaign = {_sql_text(name)}"
     )
+    if "!" in sql:  # interactive bash expands ! even inside double quotes
+        return f"duckdb -c {shlex.quote(sql)}"
     # inside double quotes the shell still reads \, ", $ and `
     quoted = "".join("\\" + ch if ch in '\\"$`' else ch for ch in sql)
     return f'duckdb -c "{quoted}"'

@@ -637,7 +637,8 @@ def test_an_unreadable_runs_file_is_one_line_and_nothing_runs(tmp_path, capsys):
     assert (root / "runs.parquet").read_bytes() == b"not parquet"
 
 
-def test_the_printed_query_runs_in_a_shell_whatever_the_name_and_root_hold(tmp_path):
+@pytest.mark.parametrize("bang", ["", "!"], ids=["plain", "with-!"])
+def test_the_printed_query_runs_in_a_shell_whatever_the_name_and_root_hold(tmp_path, bang):
     """The summary's duckdb line is copied into a shell: a name or a root with quotes,
     $, backquotes, backslashes or rich's [markup] must come out as written."""
     import io
@@ -649,7 +650,7 @@ def test_the_printed_query_runs_in_a_shell_whatever_the_name_and_root_hold(tmp_p
     from bridge.campaign.runner import CampaignResult
     from bridge.cli.campaign import print_summary, runs_query_command
 
-    name = 'it\'s $HOME "x" `y` \\z [bold]b[/bold]'
+    name = 'it\'s $HOME "x" `y` \\z [bold]b[/bold]' + bang
     root = tmp_path / "d'$a\"`b"
     root.mkdir()
     runs = {
@@ -679,6 +680,12 @@ def test_the_printed_query_runs_in_a_shell_whatever_the_name_and_root_hold(tmp_p
     command = line.removeprefix("Query it: ")
     assert command == runs_query_command(root, name)
     env = {**os.environ, "PATH": f"{fake.parent}{os.pathsep}{os.environ['PATH']}"}
+    expected = "[('r1', 'highway', '(none)', 'completed', 0)]"
+    if bang:  # typed into an interactive bash, which expands ! even in double quotes
+        got = subprocess.run(["bash", "--norc", "-i"], input=command + "\n", env=env,
+                             capture_output=True, text=True)  # fmt: skip
+        assert expected in got.stdout.splitlines(), (got.stdout, got.stderr)
+        return
     got = subprocess.run(["sh", "-c", command], capture_output=True, text=True, env=env)
     assert got.returncode == 0, got.stderr
-    assert got.stdout.strip() == "[('r1', 'highway', '(none)', 'completed', 0)]"
+    assert got.stdout.strip() == expected
