@@ -335,6 +335,10 @@ class SideMerge(_PositionedLaneChange):
         return self._in_lane(lib, view, self.actor, self.lane_index)
 
 
+#: [m/s] how far below ego + speed_diff a rear cut-in's overtaker may be held by its limit
+OVERTAKE_SLACK_MPS = 0.5
+
+
 class RearCutIn(_PositionedLaneChange):
     kind = "rear_cut_in"
     setup_timeout = 20.0
@@ -354,7 +358,11 @@ class RearCutIn(_PositionedLaneChange):
                     continue
                 behind = _rear(ego) - _front(actor)
                 need = self._error(ego, actor) + 20.0  # the actor's way past the ego
-                if 5.0 <= behind <= 60.0 and self._leader_gap(lib, actor["id"]) >= need:
+                if not (5.0 <= behind <= 60.0 and self._leader_gap(lib, actor["id"]) >= need):
+                    continue
+                # its speed limit must let it overtake at speed_diff, or it passes slower
+                faster = ego["speed"] + float(self.p["speed_diff"])
+                if lib.vehicle.getAllowedSpeed(actor["id"]) >= faster - OVERTAKE_SLACK_MPS:
                     pairs.append((ego, actor))
         return self._engage(lib, pairs)
 

@@ -263,6 +263,22 @@ def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_spe
 
 
 @pytest.mark.sumo
+def test_a_rear_cut_in_overtakes_at_its_speed_difference(tmp_path):
+    """The overtaker passes speed_diff faster than the ego: one whose speed limit held it
+    at +4.1 m/s (6 asked) at this seed is no longer chosen."""
+    risknet(
+        "run", "highway", "--duration", 60, "--seed", 4, "--out", tmp_path, "--no-progress",
+        "--no-zenoh", "--event", "rear_cut_in",
+    )  # fmt: skip
+    (row,) = _events(tmp_path).to_dict("records")
+    assert row["status"] == "fired"
+    agents = read_table(tmp_path, "agents").to_pandas()
+    agents["agent_id"] = agents["agent_id"].astype(str)
+    at = agents[(agents.time - row["start_time"]).abs() < 1e-6].set_index("agent_id")
+    assert at.loc[row["actor"], "speed"] - at.loc[row["target"], "speed"] >= 6.0 - 0.5
+
+
+@pytest.mark.sumo
 def test_a_red_light_runner_standing_at_the_line_drives_off_and_meets_its_foe(tmp_path):
     """A runner chosen at a standstill waits, then drives off at full acceleration to meet
     the foe (steered to the meeting time, it had crept across at 2 m/s)."""
