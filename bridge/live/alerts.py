@@ -105,6 +105,13 @@ class _Active:
     value: float
     ego_id: str
     other_id: str
+    undefined_since: float | None = None  # [s] when its value became undefined (NaN)
+
+
+#: [s] an open alert whose pair's value turns undefined (NaN: the TTC of two vehicles no
+#: longer follower and leader, as at a collision) stays open this long before it clears
+#: as "undefined": the value coming and going must not raise and clear it every step
+UNDEFINED_GRACE_S = 1.0
 
 
 def _member(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
@@ -167,8 +174,9 @@ class AlertTracker:
                 lo, hi = int(at[k]), int(at[k + 1])
                 if lo == hi and not self.active[n]:
                     continue
+                step_rows = (int(bounds[k]), int(bounds[k + 1]))
                 present = self._advance(n, keys[lo:hi], rows[lo:hi], values[lo:hi], scores,
-                                        frame, present, messages)  # fmt: skip
+                                        frame, present, messages, step_rows)  # fmt: skip
             out.append(messages)
         return out
 
@@ -195,22 +203,48 @@ class AlertTracker:
         at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
         return keys[pick], rows[pick], hot_values[pick], at
 
-    def _advance(self, n, keys, rows, hot_values, scores, frame, present, messages):
+    def _undefined_keys(self, rule, scores, step_rows) -> set[int]:
+        """The unordered pairs of one step (rows ``step_rows`` of ``scores``) whose value
+        of ``rule`` is undefined (NaN) in every order scored. Made only when an open
+        alert's pair is no longer past its clear level: rarely."""
+        lo, hi = step_rows
+        values = scores.measures[rule.column][lo:hi]
+        frame, pairs = scores.frame, scores.pairs
+        ci = self._ids.codes(frame.agent_id[pairs.i[lo:hi]]).astype(np.int64)
+        cj = self._ids.codes(frame.agent_id[pairs.j[lo:hi]]).astype(np.int64)
+        keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
+        nan = np.isnan(values)
+        return set(keys[nan].tolist()) - set(keys[~nan].tolist())
+
+    def _advance(self, n, keys, rows, hot_values, scores, frame, present, messages, step_rows):
         """One step of rule ``n``'s hysteresis: its hot pairs (``keys``, their ``rows``
         in ``scores`` and values) against the alerts open; messages appended. Returns
-        the step's agent ids if a clear needed them (``present``, made once a step)."""
+        the step's agent ids if a clear needed them (``present``, made once a step).
+        ``step_rows``: the step's rows in ``scores``."""
         rule, active = self.rules[n], self.active[n]
         higher = rule.higher_is_riskier
         if active:
             open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
             still = _member(open_keys, keys)
-            for k in open_keys[~still].tolist():
+            leaving = open_keys[~still].tolist()
+            undefined = self._undefined_keys(rule, scores, step_rows) if leaving else set()
+            for k in leaving:
+                state = active[k]
+                if k in undefined:  # scored, but its value undefined: wait and see
+                    if state.undefined_since is None:
+                        state.undefined_since = frame.time
+                    if frame.time - state.undefined_since < UNDEFINED_GRACE_S - 1e-9:
+                        continue
+                    active.pop(k)
+                    messages.append(self._cleared(rule, state, frame, None, k, "undefined"))
+                    continue
                 if present is None:
                     present = set(frame.agent_id.tolist())
                 messages.append(self._cleared(rule, active.pop(k), frame, present, k))
             is_open = _member(keys, open_keys[still])
             for k, value in zip(keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True):
                 state = active[k]
+                state.undefined_since = None
                 state.value = value
                 if (value > state.peak) if higher else (value < state.peak):
                     state.peak = value

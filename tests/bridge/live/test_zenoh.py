@@ -107,6 +107,40 @@ def test_alerts_have_hysteresis_one_alert_per_conflict():
     json.dumps(events[0][2], allow_nan=False)
 
 
+def test_an_alert_whose_value_comes_and_goes_undefined_is_one_alert():
+    """At a collision TTC is 0, then NaN on steps where the two are no longer follower
+    and leader: the alert stays open (it was raised and cleared every step), and clears
+    as "undefined" once the value has stayed undefined for UNDEFINED_GRACE_S."""
+    from bridge.live.alerts import UNDEFINED_GRACE_S
+
+    rule = AlertRule.parse("ttc<1.5:2.25")
+    tracker = AlertTracker([rule], run_id="r")
+
+    def ttc_step(step, value):
+        scores = _scores(step, 0.0)
+        ttc = np.array([value, np.nan, 9.0])  # (a,b) as given, (b,a) never a follower
+        return PairScores(scores.frame, scores.pairs, {**scores.measures, "ttc": ttc})
+
+    nan = float("nan")
+    values = [3.0, 1.0, 0.0, nan, 0.0, nan, 0.0, nan] + [nan] * 12
+    events = []
+    for step, value in enumerate(values, start=1):
+        events += [
+            (step, m["event"], m.get("reason")) for m in tracker.update(ttc_step(step, value))
+        ]
+    # raised at 1.0 (step 2); undefined from step 8 on, cleared 1 s (10 steps) later
+    assert UNDEFINED_GRACE_S == pytest.approx(1.0)
+    assert events == [(2, "raised", None), (18, "cleared", "undefined")]
+    # defined again and safe: cleared as below at once, as before
+    tracker = AlertTracker([rule], run_id="r")
+    got = [
+        m["event"]
+        for v, st in ((1.0, 1), (nan, 2), (5.0, 3))
+        for m in tracker.update(ttc_step(st, v))
+    ]
+    assert got == ["raised", "cleared"]
+
+
 def _alert_steps(n_steps=120, seed=6, arrivals=False):
     """Seven agents, one of them gone now and then, with field and TTC that cross
     their alert levels in runs of steps. With ``arrivals``, one agent leaves and a
