@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("run", "cmd_run"))
 
     p = sub.add_parser("demo", help="a short run of every scenario family into one dataset")
-    run.add_run_options(p, duration=120.0)
+    run.add_run_options(p, duration=120.0, params=False)
     p.add_argument(
         "--no-forecast", dest="forecast", action="store_false", help="no risk forecasting"
     )
@@ -163,8 +163,6 @@ def terminate_as_interrupt():
 def _main(parser, argv) -> int:
     try:
         args = parser.parse_args(argv)
-        if args.command == "demo" and args.param:
-            raise UserError("demo takes no --param; use 'risknet run FAMILY --param ...'")
         if getattr(args, "out", None) == "":  # Path("") is the current folder
             raise UserError("--out: an empty path (an unset variable?); name a folder or file")
         return args.func(args)

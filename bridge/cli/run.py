@@ -32,7 +32,8 @@ def _spec_from_args(args: argparse.Namespace, scenario: str, out: Path):
     from risknet.config import ConfigError, EngineConfig, load_config, with_overrides
 
     try:
-        params = sumo_scenarios.resolve_params(scenario, parse_params(args.param or []))
+        given = getattr(args, "param", None) or []  # demo has no --param
+        params = sumo_scenarios.resolve_params(scenario, parse_params(given))
     except sumo_scenarios.ScenarioError as exc:
         raise UserError(str(exc)) from None
     try:
@@ -322,7 +323,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return _run_all(args, specs, header)
 
 
-def add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
+def add_run_options(p: argparse.ArgumentParser, duration: float, params: bool = True) -> None:
+    """The options ``run`` and ``demo`` share; ``params``: with ``--param`` (the demo
+    runs every family at its defaults, so it has none)."""
     p.add_argument("--seed", type=int, default=1, help="seed of demand and SUMO (default 1)")
     p.add_argument(
         "--duration",
@@ -337,12 +340,13 @@ def add_run_options(p: argparse.ArgumentParser, duration: float) -> None:
         help=f"SUMO step length in seconds (default {DEFAULT_STEP_LENGTH_S:g})",
     )
     p.add_argument("--out", default=DEFAULT_OUT, help="dataset root folder")
-    p.add_argument(
-        "--param",
-        action="append",
-        metavar="KEY=VALUE",
-        help="scenario parameter (see 'risknet scenarios'); repeatable; run only",
-    )
+    if params:
+        p.add_argument(
+            "--param",
+            action="append",
+            metavar="KEY=VALUE",
+            help="scenario parameter (see 'risknet scenarios'); repeatable",
+        )
     p.add_argument("--config", metavar="FILE.toml", help="engine parameters (TOML)")
     p.add_argument(
         "--set",

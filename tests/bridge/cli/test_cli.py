@@ -33,6 +33,8 @@ from bridge.benchmarks.sumo import HIGHWAY_400, param_args
         (["run", "highway", "--run-id", "1.5"], "not a number, a boolean or a date"),
         (["run", "highway", "--run-id", "2026-01-15"], "not a number, a boolean or a date"),
         (["run", "highway", "--run-id", "0x1A"], "not a number, a boolean or a date"),
+        # the demo runs every family at its defaults: it has no --param (its help listed it)
+        (["demo", "--param", "lanes=2"], "unrecognized arguments: --param"),
         (["run", "highway", "--run-id", "True"], "not a number, a boolean or a date"),
         # SUMO's --seed is a C int: refused before the build, not by SUMO mid-header
         (["run", "highway", "--seed", "99999999999"], "bad seed 99999999999"),
