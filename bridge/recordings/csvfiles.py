@@ -115,7 +115,10 @@ def read_table(
         header = ",".join(map(str, table.columns))
         if len(header) > 120:
             header = header[:117] + "..."
-        raise RecordingError(f"{path}, line 1: no column {missing[0]!r} (the header is {header})")
+        line = line_of(path, -1)  # the header: the first line that is not blank
+        raise RecordingError(
+            f"{path}, line {line}: no column {missing[0]!r} (the header is {header})"
+        )
     for name in (*numeric, *(c for c in optional_numeric if c in table.columns)):
         table[name] = _numbers(path, table, name, name in whole)
     for name in text:  # may be empty: exiD's lanelet lists, highD's lane markings

@@ -11,11 +11,12 @@ class RecordingError(ValueError):
 
 
 def line_of(path: Path, row: int) -> int:
-    """The line number (from 1) of data row ``row`` (from 0) of the CSV at ``path`` as
-    pandas reads it (``bridge.recordings.csvfiles.read_table``): the first line that is
-    not blank is the header, and blank lines, which pandas skips, are counted. The file
-    is read again, for an error message only. A quoted field holding a line break (which
-    the recordings do not have) would put the line named before the real one."""
+    """The line number (from 1) of data row ``row`` (from 0; -1: the header) of the CSV at
+    ``path`` as pandas reads it (``bridge.recordings.csvfiles.read_table``): the first
+    line that is not blank is the header, and blank lines, which pandas skips, are
+    counted. The file is read again, for an error message only. A quoted field holding a
+    line break (which the recordings do not have) would put the line named before the
+    real one."""
     seen = -1  # the header
     try:
         with open(path, encoding="utf-8-sig", errors="replace", newline="") as f:

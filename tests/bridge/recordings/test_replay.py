@@ -133,6 +133,12 @@ BAD_INPUTS = {
         lambda d: _break(d / "data" / "01_tracks.csv", "xVelocity", "xVel"),
         "01_tracks.csv, line 1: no column 'xVelocity'",
     ),
+    "misnamed column after blank lines": (
+        lambda d: (d / "data" / "01_tracks.csv").write_text(
+            "\n\n" + (d / "data" / "01_tracks.csv").read_text().replace("xVelocity", "xVel")
+        ),
+        "01_tracks.csv, line 3: no column 'xVelocity'",
+    ),
     "not a number": (
         lambda d: _break(d / "data" / "01_tracks.csv", "\n1,1,", "\n1,one,"),
         "01_tracks.csv, line 2: column 'id' is not a finite number: 'one'",
