@@ -126,9 +126,85 @@ class _Source:
         for name in names:
             found = self._find(name, pos, end)
             if found is None:
-                break
+                return pos
             pos = found
+        # an element of an array written over several lines: its own line
+        tail = list(itertools.takewhile(lambda key: isinstance(key, int), reversed(keys)))
+        if tail and len(tail) < len(keys) and isinstance(keys[-len(tail) - 1], str):
+            return self._element(pos, keys[-len(tail) - 1], tail[::-1]) or pos
         return pos
+
+    def _element(self, line: int, key: str, indices: Sequence[int]) -> int | None:
+        """The line where element ``indices`` (nested) of the array assigned to ``key`` on
+        ``line`` begins; None where the text does not read as expected."""
+        text = "\n".join(self.lines[line - 1 :])
+        m = re.search(rf"[\"']?{re.escape(key)}[\"']?\s*=", text)
+        if m is None:
+            return None
+        pos: int | None = m.end()
+        for index in indices:
+            pos = _array_element(text, pos, index)
+            if pos is None:
+                return None
+        return line + text.count("\n", 0, pos)
+
+
+def _skip_blank(text: str, i: int) -> int:
+    """Past spaces, line breaks and comments."""
+    while i < len(text):
+        if text[i] in " \t\r\n":
+            i += 1
+        elif text[i] == "#":
+            end = text.find("\n", i)
+            i = len(text) if end < 0 else end
+        else:
+            break
+    return i
+
+
+def _skip_value(text: str, i: int) -> int:
+    """Past one TOML value (or an inline table's key) starting at ``i``."""
+    c = text[i]
+    if c in "\"'":
+        quote = c * 3 if text.startswith(c * 3, i) else c
+        j = i + len(quote)
+        while j < len(text):
+            if c == '"' and text[j] == "\\":
+                j += 2
+            elif text.startswith(quote, j):
+                return j + len(quote)
+            else:
+                j += 1
+        return len(text)
+    if c in "[{":
+        close = "]" if c == "[" else "}"
+        j = _skip_blank(text, i + 1)
+        while j < len(text) and text[j] != close:
+            j = _skip_blank(text, j + 1 if text[j] in ",=" else _skip_value(text, j))
+        return j + 1
+    j = i
+    while j < len(text) and text[j] not in ",]}=#\n":
+        j += 1
+    return j
+
+
+def _array_element(text: str, pos: int, index: int) -> int | None:
+    """Where element ``index`` of the array starting after ``pos`` begins (None: no such
+    element, or no array)."""
+    i = _skip_blank(text, pos)
+    if i >= len(text) or text[i] != "[":
+        return None
+    i = _skip_blank(text, i + 1)
+    for _ in range(index):
+        if i >= len(text) or text[i] == "]":
+            return None
+        i = _skip_blank(text, _skip_value(text, i))
+        if i >= len(text) or text[i] != ",":
+            return None
+        i = _skip_blank(text, i + 1)
+    if i >= len(text) or text[i] == "]":
+        return None
+    return i
 
 
 def _key_path(path: Sequence[str | int]) -> str:

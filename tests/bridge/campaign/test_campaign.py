@@ -173,6 +173,18 @@ BAD = [
         6,
         "matrix[0].events[0][0]: event 'hard_brake': at=4 s is not before the end of the run",
     ),
+    # an element of an array over several lines: its own line, not the array's first
+    (
+        'name = "x"\nseeds = [1]\n[[matrix]]\nscenario = "highway"\nevents = [\n  [],\n'
+        '  ["cut_in"],  # fine\n  [{ kind = "hard_brake", at = 8 },\n   "cut_inn"],\n]\n',
+        9,
+        "matrix[0].events[2][1]: unknown event kind 'cut_inn'",
+    ),
+    (
+        'name = "x"\nseeds = [1,\n  2,\n  -3]\n[[matrix]]\nscenario = "highway"\n',
+        4,
+        "seeds[2]",
+    ),
     (
         'name = "x"\nseeds = [1]\nrun_timeout = 0\n[[matrix]]\nscenario = "highway"\n',
         3,
