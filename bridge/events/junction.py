@@ -195,6 +195,7 @@ class _JunctionEvent(Event):
         v.setParameter(self.actor, "junctionModel.ignoreIDs", self.target)
 
     def begin(self, lib, view, t):
+        self.foe_at_point: float | None = None  # [s] when the foe's front reached it
         self._arrange(lib)
         self.control(lib, view, t)
 
@@ -205,10 +206,14 @@ class _JunctionEvent(Event):
             return True  # the actor's front is past the conflict point
         b = view.get(self.target)
         d_f = self._foe_distance(view)
-        if d_f < -2.0 * b["length"]:
-            t_f = 0.0  # the foe is through: go (the conflict, if any, is over)
+        if d_f <= 0.0 and self.foe_at_point is None:
+            self.foe_at_point = t
+        if self.foe_at_point is not None:
+            # the foe was there at a fixed time: the actor aims at that time + time_gap
+            # (timed from now on every step, its goal kept moving away and it crept)
+            t_f = self.foe_at_point - t
         else:
-            t_f = max(d_f, 0.0) / max(b["speed"], 1.0)
+            t_f = d_f / max(b["speed"], 1.0)
         want = max(t_f + float(self.p["time_gap"]), 0.3)
         v = min(max(d_a / want, 2.0), self.v_max)
         if d_a < 20.0:

@@ -263,6 +263,34 @@ def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_spe
 
 
 @pytest.mark.sumo
+def test_a_failed_yield_reaches_the_crossing_its_time_gap_after_the_foe(tmp_path):
+    """time_gap=1.5: the actor's front crosses the foe's path 1.5 s after the foe's (it
+    came 3.4 s after, crawling at 2 m/s: its goal was timed again from each step)."""
+    risknet(
+        "run", "intersection", "--param", "control=priority", "--duration", 20, "--seed", 1,
+        "--out", tmp_path, "--no-progress", "--no-zenoh", "--event", "failed_yield:time_gap=1.5",
+    )  # fmt: skip
+    (row,) = _events(tmp_path).to_dict("records")
+    assert row["status"] == "fired"
+    agents = read_table(tmp_path, "agents").to_pandas()
+    agents["agent_id"] = agents["agent_id"].astype(str)
+    window = agents[(agents.time >= row["start_time"]) & (agents.time <= row["end_time"])]
+
+    def fronts(vid):
+        a = window[window.agent_id == vid].sort_values("time")
+        half = 0.5 * a.length.to_numpy()
+        xy = np.c_[a.x + half * np.cos(a.heading), a.y + half * np.sin(a.heading)]
+        return xy, a.time.to_numpy()
+
+    (pa_, ta), (pb, tb) = fronts(row["actor"]), fronts(row["target"])
+    # where the two fronts' tracks cross: the closest pair of their samples
+    d = np.hypot(*(pa_[:, None, :] - pb[None, :, :]).transpose(2, 0, 1))
+    ia, ib = np.unravel_index(np.argmin(d), d.shape)
+    assert d[ia, ib] < 1.5
+    assert ta[ia] - tb[ib] == pytest.approx(1.5, abs=0.35)
+
+
+@pytest.mark.sumo
 def test_a_rear_cut_in_overtakes_at_its_speed_difference(tmp_path):
     """The overtaker passes speed_diff faster than the ego: one whose speed limit held it
     at +4.1 m/s (6 asked) at this seed is no longer chosen."""
