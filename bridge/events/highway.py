@@ -392,6 +392,7 @@ class RearCutIn(_PositionedLaneChange):
 
 
 CLOSERS = 2  # the paper's Scenario 1: two vehicles close in behind the ego
+CLOSE_BEHIND_M = 25.0  # [m] from the ego's rear: the nearest closer when the ego changes
 CLOSER_RANGE_M = 150.0  # [m] from the ego's rear to a closer's front
 
 
@@ -409,6 +410,10 @@ class BlockedLaneChange(_HighwayEvent):
     kind = "blocked_lane_change"
     setup_timeout = 20.0
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._speed_factors: dict[str, float] = {}  # closers' own, given back in restore
+
     def select(self, lib, view, t):
         cands = self._candidates(lib, view)
         gap = float(self.p["gap"])
@@ -419,19 +424,31 @@ class BlockedLaneChange(_HighwayEvent):
             edge, k = _split(ego["lane"])
             if k < 1:
                 continue
+            # every vehicle behind it in its lane, candidate or not: one left out (slow,
+            # near the edge's end) would sit between the closers and the ego
+            closers = _closers(list(view.on_lanes({ego["lane"]}, ROAD)), ego)
             for slow in cands:
                 if slow["lane"] != f"{edge}_{k - 1}":
                     continue
                 ahead = _rear(slow) - _front(ego)
                 if gap <= ahead <= gap + 60.0:
-                    pairs.append((ego, slow, _closers(cands, ego)))
-        # the scenario wants two closers: the pairs with the most of them (often
+                    pairs.append(
+                        (ego, slow, closers, self._closes_in_time(view, ego, ahead, closers))
+                    )
+        # the scenario wants two closers, near the ego when it changes lanes: the pairs
+        # with the most of them, those whose nearest can close in by then first (often
         # fewer than two in light traffic; the notes say how many it had)
-        most = max((len(closers) for *_, closers in pairs), default=0)
-        choice = self._pick([pair for pair in pairs if len(pair[2]) == most])
+        most = max((len(closers) for _, _, closers, _ in pairs), default=0)
+        best = [pair for pair in pairs if len(pair[2]) == most]
+        choice = self._pick([pair for pair in best if pair[3]] or best)
         if choice is None:
             return False
-        ego, slow, self.others = choice
+        ego, slow, self.others, in_time = choice
+        if most and not in_time:
+            self.notes.append(
+                f"the nearest vehicle behind the ego could not be within {CLOSE_BEHIND_M:g} m "
+                f"of it when it changed lanes (t={t:.1f} s)"
+            )
         if most < CLOSERS:
             self.notes.append(
                 f"{most} of the {CLOSERS} vehicles behind the ego to close in: no other "
@@ -448,10 +465,35 @@ class BlockedLaneChange(_HighwayEvent):
         # the ego keeps its speed; the slow vehicle slows; the two behind close in
         lib.vehicle.setSpeed(self.actor, self.v_ego)
         lib.vehicle.slowDown(self.target, self.v_slow, 2.0)
+        closing = self.v_ego + float(self.p["closing_diff"])
         for vid in self.others:
-            lib.vehicle.setSpeed(vid, self.v_ego + float(self.p["closing_diff"]))
+            # past its own limit (lane limit x speed factor) setSpeed is capped there:
+            # the closer gets the speed factor the closing speed needs, given back after
+            factor = lib.vehicle.getSpeedFactor(vid)
+            limit = lib.vehicle.getAllowedSpeed(vid) / factor
+            if closing > factor * limit:
+                self._speed_factors.setdefault(vid, factor)
+                lib.vehicle.setSpeedFactor(vid, 1.01 * closing / limit)
+            lib.vehicle.setSpeed(vid, closing)
         self.edge = edge
         return True
+
+    def _closes_in_time(self, view, ego: dict, ahead: float, closers: list[str]) -> bool:
+        """Whether the nearest closer, at closing_diff faster than the ego, can be within
+        CLOSE_BEHIND_M of it by the time the gap to the slow vehicle has shrunk to ``gap``."""
+        if not closers:
+            return False
+        behind = _rear(ego) - _front(view.get(closers[0]))
+        until_change = (ahead - float(self.p["gap"])) / max(float(self.p["slow_diff"]), 1.0)
+        return max(0.0, behind - CLOSE_BEHIND_M) / float(self.p["closing_diff"]) <= until_change
+
+    def restore(self, lib) -> None:
+        present = set(lib.vehicle.getIDList())
+        for vid, factor in self._speed_factors.items():
+            if vid in present:
+                lib.vehicle.setSpeedFactor(vid, factor)
+        self._speed_factors.clear()
+        super().restore(lib)
 
     def setup(self, lib, view, t):
         ego, slow = view.get(self.actor), view.get(self.target)

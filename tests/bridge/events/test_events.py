@@ -263,6 +263,30 @@ def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_spe
 
 
 @pytest.mark.sumo
+def test_blocked_lane_change_closers_drive_at_their_closing_speed(tmp_path):
+    """closing_diff sets how fast the vehicles behind the ego come: SUMO capped the speed
+    they were given at their own limit, so 5 and 10 gave the same run."""
+    top = {}
+    for diff in (2, 10):
+        root = tmp_path / f"d{diff}"
+        risknet(
+            "run", "highway", "--duration", 20, "--seed", 1, "--out", root, "--no-progress",
+            "--no-zenoh", "--event", f"blocked_lane_change:closing_diff={diff}",
+        )  # fmt: skip
+        (row,) = _events(root).to_dict("records")
+        assert row["status"] == "fired"
+        agents = read_table(root, "agents").to_pandas()
+        agents["agent_id"] = agents["agent_id"].astype(str)
+        during = agents[(agents.time >= row["selected_time"]) & (agents.time <= row["end_time"])]
+        closers = json.loads(row["others"])
+        assert closers
+        top[diff] = during[during.agent_id.isin(closers)].speed.max()
+        ego_speed = during[during.agent_id == row["actor"]].speed.iloc[0]
+        assert top[diff] > ego_speed + 0.5 * diff  # faster than the ego, past its limit
+    assert top[10] > top[2] + 4.0
+
+
+@pytest.mark.sumo
 def test_a_failed_yield_reaches_the_crossing_its_time_gap_after_the_foe(tmp_path):
     """time_gap=1.5: the actor's front crosses the foe's path 1.5 s after the foe's (it
     came 3.4 s after, crawling at 2 m/s: its goal was timed again from each step)."""
