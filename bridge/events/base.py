@@ -137,6 +137,10 @@ class Event:
         self.collision_time: float | None = None
         self.linked_collisions = 0
         self.notes: list[str] = []
+        # agents the event moves by position (moveToXY) this step, with the velocity
+        # [m/s] it moves them at: SUMO's own speed of such an agent is its motion along
+        # whatever lane it was mapped onto (bridge.sim.session.SumoSession.imposed_velocity)
+        self.velocity: dict[str, tuple[float, float]] = {}
         self._saved: dict[str, dict] = {}
         self._lib = None
 

@@ -133,6 +133,10 @@ class EventInjector:
                     ev.finish(lib, t, "aborted: " + first_line)
                 else:
                     raise
+        # the agents moved by position this step go into the frame at the event's velocity
+        session.imposed_velocity = {
+            vid: v for ev in self.events if ev.phase == "active" for vid, v in ev.velocity.items()
+        }
 
     def after_step(self, state, scores):
         if not self.events:

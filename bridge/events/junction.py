@@ -603,13 +603,16 @@ class PedestrianEmergence(Event):
         self._move(lib)
 
     def _move(self, lib) -> bool:
-        self.s += float(self.p["walk_speed"]) * self.ctx.step_length
+        walk = float(self.p["walk_speed"])
+        self.s += walk * self.ctx.step_length
         s = min(self.s, self.path_len)
         x = self.path0[0] + s * self.u[0]
         y = self.path0[1] + s * self.u[1]
         angle = (90.0 - math.degrees(math.atan2(self.u[1], self.u[0]))) % 360.0
         lib.person.moveToXY(self.pid, "", x, y, angle, 6)
-        return self.s >= self.path_len
+        done = self.s >= self.path_len
+        self.velocity = {} if done else {self.pid: (walk * self.u[0], walk * self.u[1])}
+        return done
 
     def control(self, lib, view, t):
         return self._move(lib)

@@ -271,6 +271,10 @@ class SumoSession:
         # ids of the agents an external controller drives (bridge.control keeps it):
         # marked in each Frame's ``controlled``
         self.controlled: set[str] = set()
+        # {agent id: (vx, vy) [m/s]} for the next step, from a hook that moves agents by
+        # position (bridge.events: a pedestrian stepping out): SUMO reports such an agent's
+        # motion along the lane it mapped it onto, not its own
+        self.imposed_velocity: dict[str, tuple[float, float]] = {}
 
     # -- lifecycle -------------------------------------------------------
     def start(self) -> None:
@@ -417,6 +421,13 @@ class SumoSession:
         speed = np.array([r[tc.VAR_SPEED] for r in records], dtype=np.float64)
         angle = np.array([r[tc.VAR_ANGLE] for r in records], dtype=np.float64)
         lanes = [r[tc.VAR_LANE_ID] for r in records]
+        if self.imposed_velocity:
+            row_of = {a: k for k, a in enumerate(ids)}
+            for agent, (vx, vy) in self.imposed_velocity.items():
+                k = row_of.get(agent)
+                if k is not None:
+                    speed[k] = math.hypot(vx, vy)
+                    angle[k] = (90.0 - math.degrees(math.atan2(vy, vx))) % 360.0
         lane_pos = np.array([r[tc.VAR_LANEPOSITION] for r in records], dtype=np.float64)
         static = np.array([self._static[a] for a in ids], dtype=np.float64).reshape(n, 4)
         accel = np.zeros(n, dtype=np.float64)

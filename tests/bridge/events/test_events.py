@@ -263,6 +263,26 @@ def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_spe
 
 
 @pytest.mark.sumo
+def test_the_emerging_pedestrian_is_recorded_at_its_walking_speed(tmp_path):
+    """The event moves the pedestrian by position across the car lanes; SUMO's speed of
+    it was its motion along the lane it was mapped onto (0.28 m/s, and 31.7 m/s on its
+    first step), which every measure of its pairs then used."""
+    risknet(
+        "run", "intersection", "--duration", 20, "--seed", 6, "--out", tmp_path,
+        "--no-progress", "--no-zenoh", "--event", "pedestrian_emergence:walk_speed=2.5",
+    )  # fmt: skip
+    (row,) = _events(tmp_path).to_dict("records")
+    assert row["status"] == "fired"
+    agents = read_table(tmp_path, "agents").to_pandas()
+    mine = agents[agents["agent_id"].astype(str) == row["actor"]]
+    walking = mine[mine.time > row["start_time"] + 1e-6]
+    assert len(walking) > 20
+    np.testing.assert_allclose(walking.speed, 2.5, atol=1e-9)
+    np.testing.assert_allclose(np.hypot(walking.vx, walking.vy), 2.5, atol=1e-9)
+    assert walking.heading.nunique() == 1  # straight across
+
+
+@pytest.mark.sumo
 def test_blocked_lane_change_closers_drive_at_their_closing_speed(tmp_path):
     """closing_diff sets how fast the vehicles behind the ego come: SUMO capped the speed
     they were given at their own limit, so 5 and 10 gave the same run."""

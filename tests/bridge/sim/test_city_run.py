@@ -67,7 +67,9 @@ def test_small_city_end_to_end(tmp_path):
     ev = read_table(out, "events").to_pandas().set_index("kind")
     assert set(ev.index) == set(EVENTS)
     assert (ev["status"] == "fired").all(), ev[["status", "reason"]]
-    assert (ev["min_ttc"] < 3.0).all()  # each made a conflict, not a near-by pass
+    # each made a conflict, not a near-by pass: TTC under 3 s, or within 3 m (a car that
+    # brakes in time for the pedestrian is never on a constant-velocity collision course)
+    assert ((ev["min_ttc"] < 3.0) | (ev["min_gap"] < 3.0)).all(), ev[["min_ttc", "min_gap"]]
     # the runner's signal as SUMO had it when the run started (not always "red")
     assert re.search(
         r"signal state for the actor at start: (red|yellow|red-yellow) \('[ryu]'\)",
