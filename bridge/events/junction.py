@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from bridge.events.approaches import Approaches
-from bridge.events.base import MOTOR_KINDS, Event, View
+from bridge.events.base import DEFAULT_SPEED_MODE, MOTOR_KINDS, Event, View
 
 ARM_DIRS = {"W": (-1.0, 0.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "S": (0.0, -1.0)}
 OPPOSITE = {"W": "E", "E": "W", "N": "S", "S": "N"}
@@ -481,6 +481,10 @@ class RedLightRun(_JunctionEvent):
         self.notes.append(f"signal state for the actor at start: {shown} (t={t:.1f} s)")
 
 
+#: speed mode of a distracted driver: SUMO's default (31) without the safe speed (bit 0)
+DISTRACTED_SPEED_MODE = 30
+
+
 class PedestrianEmergence(Event):
     kind = "pedestrian_emergence"
     hold = 0.0
@@ -581,6 +585,7 @@ class PedestrianEmergence(Event):
             self.notes.append(f"could not create the pedestrian: {exc}")
             return False
         self.actor = None  # the person departs with the next step
+        self.crossing = p  # where the target's path meets the pedestrian's
         self.save(lib, self.target, jm=True)
         if self.p["distracted"]:
             lib.vehicle.setParameter(self.target, "junctionModel.ignoreIDs", self.pid)
@@ -600,7 +605,30 @@ class PedestrianEmergence(Event):
         return None
 
     def begin(self, lib, view, t):
+        self.blind = bool(self.p["distracted"])
+        if self.blind:
+            # A pedestrian on the car's own lane is a leader to SUMO, which brakes for it
+            # by its safe speed whatever junctionModel.ignoreIDs says: the distracted
+            # driver keeps its speed, without that check, until past the crossing
+            self.blind_speed = view.get(self.target)["speed"]
+            lib.vehicle.setSpeedMode(self.target, DISTRACTED_SPEED_MODE)
         self._move(lib)
+        self._drive_blind(lib, view)
+
+    def _drive_blind(self, lib, view) -> None:
+        if not self.blind:
+            return
+        car = view.get(self.target)
+        fx, fy = _front_xy(car)
+        h = car["heading"]
+        ahead = (self.crossing[0] - fx) * math.cos(h) + (self.crossing[1] - fy) * math.sin(h)
+        if ahead < -2.0:  # past it: the driver sees again
+            self.blind = False
+            saved = self._saved.get(self.target, {})
+            lib.vehicle.setSpeedMode(self.target, saved.get("speed_mode", DEFAULT_SPEED_MODE))
+            lib.vehicle.setSpeed(self.target, -1)
+            return
+        lib.vehicle.setSpeed(self.target, self.blind_speed)
 
     def _move(self, lib) -> bool:
         walk = float(self.p["walk_speed"])
@@ -615,7 +643,10 @@ class PedestrianEmergence(Event):
         return done
 
     def control(self, lib, view, t):
-        return self._move(lib)
+        done = self._move(lib)
+        if self.target in view:
+            self._drive_blind(lib, view)
+        return done
 
     def cleanup(self, lib) -> None:
         pid = getattr(self, "pid", None)

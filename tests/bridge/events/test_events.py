@@ -283,6 +283,23 @@ def test_the_emerging_pedestrian_is_recorded_at_its_walking_speed(tmp_path):
 
 
 @pytest.mark.sumo
+def test_a_distracted_driver_does_not_brake_for_the_emerging_pedestrian(tmp_path):
+    """distracted=true: the driver keeps its speed until past the crossing (SUMO braked
+    for the pedestrian as for a leader, so the run was the same as without it)."""
+    rows = {}
+    for distracted in ("false", "true"):
+        root = tmp_path / distracted
+        risknet(
+            "run", "intersection", "--duration", 60, "--seed", 2, "--out", root,
+            "--no-progress", "--no-zenoh",
+            "--event", f"pedestrian_emergence:distracted={distracted}",
+        )  # fmt: skip
+        (rows[distracted],) = _events(root).to_dict("records")
+    assert not rows["false"]["collision"]
+    assert rows["true"]["collision"] and rows["true"]["target"] == rows["false"]["target"]
+
+
+@pytest.mark.sumo
 def test_blocked_lane_change_closers_drive_at_their_closing_speed(tmp_path):
     """closing_diff sets how fast the vehicles behind the ego come: SUMO capped the speed
     they were given at their own limit, so 5 and 10 gave the same run."""
