@@ -190,6 +190,18 @@ def _events(root):
     return read_table(root, "events").to_pandas()
 
 
+def _one_event(root, family: str, seed: int, duration: float, event: str, *args):
+    """Run ``family`` with the one ``event``: its fired row, and the agents table (ids as
+    strings)."""
+    risknet("run", family, "--duration", duration, "--seed", seed, "--out", root,
+            "--no-progress", "--no-zenoh", "--event", event, *args)  # fmt: skip
+    (row,) = _events(root).to_dict("records")
+    assert row["status"] == "fired", row
+    agents = read_table(root, "agents").to_pandas()
+    agents["agent_id"] = agents["agent_id"].astype(str)
+    return row, agents
+
+
 def _sorted(root, table, keys):
     frame = read_table(root, table).drop_columns(["run"]).to_pandas()
     for col in frame.columns:
@@ -242,14 +254,7 @@ def test_a_cut_in_starts_at_its_gap_and_speed_difference_with_the_ego_at_its_spe
     """When the change starts the cutting car is already speed_diff slower than the ego
     and gap metres in front of it, and the ego drives at the speed it had when chosen
     (the cutter's slowing on its left had braked it by up to 18 m/s)."""
-    risknet(
-        "run", "highway", "--duration", 30, "--seed", 2, "--out", tmp_path, "--no-progress",
-        "--no-zenoh", "--event", "cut_in:speed_diff=6,gap=8",
-    )  # fmt: skip
-    (row,) = _events(tmp_path).to_dict("records")
-    assert row["status"] == "fired"
-    agents = read_table(tmp_path, "agents").to_pandas()
-    agents["agent_id"] = agents["agent_id"].astype(str)
+    row, agents = _one_event(tmp_path, "highway", 2, 30, "cut_in:speed_diff=6,gap=8")
 
     def state(vid: str, time: float):
         mine = agents[(agents.agent_id == vid) & ((agents.time - time).abs() < 1e-6)]
@@ -267,14 +272,8 @@ def test_the_emerging_pedestrian_is_recorded_at_its_walking_speed(tmp_path):
     """The event moves the pedestrian by position across the car lanes; SUMO's speed of
     it was its motion along the lane it was mapped onto (0.28 m/s, and 31.7 m/s on its
     first step), which every measure of its pairs then used."""
-    risknet(
-        "run", "intersection", "--duration", 20, "--seed", 6, "--out", tmp_path,
-        "--no-progress", "--no-zenoh", "--event", "pedestrian_emergence:walk_speed=2.5",
-    )  # fmt: skip
-    (row,) = _events(tmp_path).to_dict("records")
-    assert row["status"] == "fired"
-    agents = read_table(tmp_path, "agents").to_pandas()
-    mine = agents[agents["agent_id"].astype(str) == row["actor"]]
+    row, agents = _one_event(tmp_path, "intersection", 6, 20, "pedestrian_emergence:walk_speed=2.5")
+    mine = agents[agents.agent_id == row["actor"]]
     walking = mine[mine.time > row["start_time"] + 1e-6]
     assert len(walking) > 20
     np.testing.assert_allclose(walking.speed, 2.5, atol=1e-9)
@@ -288,13 +287,8 @@ def test_a_distracted_driver_does_not_brake_for_the_emerging_pedestrian(tmp_path
     for the pedestrian as for a leader, so the run was the same as without it)."""
     rows = {}
     for distracted in ("false", "true"):
-        root = tmp_path / distracted
-        risknet(
-            "run", "intersection", "--duration", 60, "--seed", 2, "--out", root,
-            "--no-progress", "--no-zenoh",
-            "--event", f"pedestrian_emergence:distracted={distracted}",
-        )  # fmt: skip
-        (rows[distracted],) = _events(root).to_dict("records")
+        event = f"pedestrian_emergence:distracted={distracted}"
+        rows[distracted], _ = _one_event(tmp_path / distracted, "intersection", 2, 60, event)
     assert not rows["false"]["collision"]
     assert rows["true"]["collision"] and rows["true"]["target"] == rows["false"]["target"]
 
@@ -305,15 +299,8 @@ def test_blocked_lane_change_closers_drive_at_their_closing_speed(tmp_path):
     they were given at their own limit, so 5 and 10 gave the same run."""
     top = {}
     for diff in (2, 10):
-        root = tmp_path / f"d{diff}"
-        risknet(
-            "run", "highway", "--duration", 20, "--seed", 1, "--out", root, "--no-progress",
-            "--no-zenoh", "--event", f"blocked_lane_change:closing_diff={diff}",
-        )  # fmt: skip
-        (row,) = _events(root).to_dict("records")
-        assert row["status"] == "fired"
-        agents = read_table(root, "agents").to_pandas()
-        agents["agent_id"] = agents["agent_id"].astype(str)
+        event = f"blocked_lane_change:closing_diff={diff}"
+        row, agents = _one_event(tmp_path / f"d{diff}", "highway", 1, 20, event)
         during = agents[(agents.time >= row["selected_time"]) & (agents.time <= row["end_time"])]
         closers = json.loads(row["others"])
         assert closers
@@ -327,14 +314,8 @@ def test_blocked_lane_change_closers_drive_at_their_closing_speed(tmp_path):
 def test_a_failed_yield_reaches_the_crossing_its_time_gap_after_the_foe(tmp_path):
     """time_gap=1.5: the actor's front crosses the foe's path 1.5 s after the foe's (it
     came 3.4 s after, crawling at 2 m/s: its goal was timed again from each step)."""
-    risknet(
-        "run", "intersection", "--param", "control=priority", "--duration", 20, "--seed", 1,
-        "--out", tmp_path, "--no-progress", "--no-zenoh", "--event", "failed_yield:time_gap=1.5",
-    )  # fmt: skip
-    (row,) = _events(tmp_path).to_dict("records")
-    assert row["status"] == "fired"
-    agents = read_table(tmp_path, "agents").to_pandas()
-    agents["agent_id"] = agents["agent_id"].astype(str)
+    event = "failed_yield:time_gap=1.5"
+    row, agents = _one_event(tmp_path, "intersection", 1, 20, event, "--param", "control=priority")
     window = agents[(agents.time >= row["start_time"]) & (agents.time <= row["end_time"])]
 
     def fronts(vid):
@@ -355,14 +336,7 @@ def test_a_failed_yield_reaches_the_crossing_its_time_gap_after_the_foe(tmp_path
 def test_a_rear_cut_in_overtakes_at_its_speed_difference(tmp_path):
     """The overtaker passes speed_diff faster than the ego: one whose speed limit held it
     at +4.1 m/s (6 asked) at this seed is no longer chosen."""
-    risknet(
-        "run", "highway", "--duration", 60, "--seed", 4, "--out", tmp_path, "--no-progress",
-        "--no-zenoh", "--event", "rear_cut_in",
-    )  # fmt: skip
-    (row,) = _events(tmp_path).to_dict("records")
-    assert row["status"] == "fired"
-    agents = read_table(tmp_path, "agents").to_pandas()
-    agents["agent_id"] = agents["agent_id"].astype(str)
+    row, agents = _one_event(tmp_path, "highway", 4, 60, "rear_cut_in")
     at = agents[(agents.time - row["start_time"]).abs() < 1e-6].set_index("agent_id")
     assert at.loc[row["actor"], "speed"] - at.loc[row["target"], "speed"] >= 6.0 - 0.5
 
@@ -371,16 +345,10 @@ def test_a_rear_cut_in_overtakes_at_its_speed_difference(tmp_path):
 def test_a_red_light_runner_standing_at_the_line_drives_off_and_meets_its_foe(tmp_path):
     """A runner chosen at a standstill waits, then drives off at full acceleration to meet
     the foe (steered to the meeting time, it had crept across at 2 m/s)."""
-    risknet(
-        "run", "city", "--duration", 20, "--seed", 4, "--out", tmp_path, "--no-progress",
-        "--no-zenoh", "--event", "red_light_run",
-    )  # fmt: skip
-    (row,) = _events(tmp_path).to_dict("records")
-    assert row["status"] == "fired" and "stood at the line and jumps the red" in row["notes"]
-    assert "red ('r')" in row["notes"]
+    row, agents = _one_event(tmp_path, "city", 4, 20, "red_light_run")
+    assert "stood at the line and jumps the red" in row["notes"] and "red ('r')" in row["notes"]
     assert row["collision"] or row["min_ttc"] < 1.5
-    agents = read_table(tmp_path, "agents").to_pandas()
-    runner = agents[agents["agent_id"].astype(str) == row["actor"]]
+    runner = agents[agents.agent_id == row["actor"]]
     during = runner[(runner.time >= row["start_time"]) & (runner.time <= row["conflict_time"])]
     assert during.speed.iloc[0] < 1.0 and during.speed.max() > 5.0
 
