@@ -5,10 +5,12 @@ run that starts after the subscriber."""
 from __future__ import annotations
 
 import json
+import re
 import socket
 import struct
 import subprocess
 import sys
+import time
 
 import pyarrow as pa
 import pytest
@@ -86,6 +88,15 @@ def test_unknown_measures_are_refused(args, message):
     assert proc.stderr.strip().startswith(f"risknet: error: {message}"), proc.stderr
 
 
+def _refuse(probe: socket.socket) -> float:
+    """Accept one connection attempt and reset it (the port stays free); when it came."""
+    conn, _ = probe.accept()
+    came = time.monotonic()
+    conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    conn.close()
+    return came
+
+
 @pytest.mark.sumo
 def test_a_subscriber_started_before_its_run_hears_a_short_run(tmp_path):
     # It retried its endpoint after 1, 2, 4, 4... s (Zenoh's default), and a run of
@@ -100,19 +111,31 @@ def test_a_subscriber_started_before_its_run_hears_a_short_run(tmp_path):
              "--until-done", "--timeout", "60"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
-        # its first try reaches this socket: it is up and trying; refuse it (a reset, so
-        # the port is free again at once) and close the port, as when no run is there
+        # its tries reach this socket and are refused, as when no run is there: one as a
+        # client, then as a peer at once and again after Zenoh's retry period (1 s by
+        # default, a quarter second for the subscriber)
         probe.settimeout(60)
-        conn, _ = probe.accept()
-        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-        conn.close()
+        _refuse(probe)
+        first = _refuse(probe)
+        second = _refuse(probe)
+    assert second - first < 0.75
+    # paced to the wall clock, so that what the subscriber can miss (its next try, a
+    # quarter second after the last) is a fixed share of the run on any machine; headless,
+    # the whole run lasted less than a second
     run = subprocess.run(
-        [*cli, "run", "highway", "--duration", "10", "--out", str(tmp_path / "d"),
-         "--no-progress", "--listen", f"tcp/127.0.0.1:{port}"],
+        [*cli, "run", "highway", "--duration", "4", "--realtime", "1", "--out",
+         str(tmp_path / "d"), "--no-progress", "--listen", f"tcp/127.0.0.1:{port}"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
+    sent = int(re.search(r"sent .*status (\d+)", run.stdout).group(1))
     out, err = sub.communicate(timeout=120)
     assert sub.returncode == 0, err
-    topics = [json.loads(line)["topic"] for line in out.splitlines()]
-    assert topics.count("status") >= 10 and "alive" in topics  # the whole run, nearly
+    lines = [json.loads(line) for line in out.splitlines()]
+    status = [line["data"] for line in lines if line["topic"] == "status"]
+    assert "alive" in [line["topic"] for line in lines]
+    # all but at most the first second of the run, and from the first one heard on, each
+    # one the run sent, up to its final status
+    assert len(status) >= sent - 1 and status[-1]["final"], (sent, status)
+    steps = [s["step"] for s in status]
+    assert steps == sorted(steps)
