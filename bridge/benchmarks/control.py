@@ -17,6 +17,7 @@ controller's process.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import statistics
@@ -237,8 +238,11 @@ def _controller_main(endpoint: str, key: str) -> int:
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def stop(signum, frame) -> None:  # raising, not setting an Event: see bridge.cli.serve
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
 
     def answer(query) -> None:  # nothing to decode: answering on Zenoh's thread is fine
         with query:
@@ -247,7 +251,8 @@ def _controller_main(endpoint: str, key: str) -> int:
     with zenoh.open(cfg) as session:
         session.declare_queryable(key, answer)
         print("ready", flush=True)
-        stop.wait()
+        with contextlib.suppress(KeyboardInterrupt):
+            threading.Event().wait()
     return 0
 
 

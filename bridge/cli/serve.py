@@ -107,15 +107,12 @@ def open_session(args: argparse.Namespace, default: str, mode: str, max_message:
 
 
 def _wait_forever() -> None:
-    """Until Ctrl-C or SIGTERM (both end the service cleanly)."""
-    import signal
-
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        stop.wait()
-    except KeyboardInterrupt:
-        pass
+    """Until Ctrl-C or SIGTERM: the CLI's main takes SIGTERM as Ctrl-C, and the callers
+    take the KeyboardInterrupt as the end of the service. (A SIGTERM handler that set an
+    Event could deadlock: the handler runs in the main thread, and if the signal came
+    while that thread held the Event's non-reentrant lock inside wait(), set() waited on
+    it for ever.)"""
+    threading.Event().wait()
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -142,13 +139,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     session, listen = open_session(args, SERVE_ENDPOINT, "peer", args.max_bytes + 65536)
     service = ScoreService(session, engine, limits, forecaster=forecaster)
     where = ", ".join(listen + args.connect) or f"config {args.zenoh_config}"
-    print(
-        f"risknet serve: answering {service.key} on {where} (limits: {limits.max_agents} "
-        f"agents/frame, {limits.max_frames} frames/query, {limits.max_bytes} bytes); Ctrl-C stops",
-        flush=True,
-    )
     try:
+        print(
+            f"risknet serve: answering {service.key} on {where} (limits: "
+            f"{limits.max_agents} agents/frame, {limits.max_frames} frames/query, "
+            f"{limits.max_bytes} bytes); Ctrl-C stops",
+            flush=True,
+        )
         _wait_forever()
+    except KeyboardInterrupt:
+        pass  # the way a service ends
     finally:
         service.close()
         session.close()
@@ -161,13 +161,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     session, listen = open_session(args, ROUTER_ENDPOINT, "router")
     where = ", ".join(listen + args.connect) or f"config {args.zenoh_config}"
-    print(
-        f"risknet router: routing on {where}; runs and subscribers join it with "
-        f"--connect {listen[0] if listen else 'ENDPOINT'}; Ctrl-C stops",
-        flush=True,
-    )
     try:
+        print(
+            f"risknet router: routing on {where}; runs and subscribers join it with "
+            f"--connect {listen[0] if listen else 'ENDPOINT'}; Ctrl-C stops",
+            flush=True,
+        )
         _wait_forever()
+    except KeyboardInterrupt:
+        pass  # the way a service ends
     finally:
         session.close()
     return 0
