@@ -108,11 +108,19 @@ def open_session(args: argparse.Namespace, default: str, mode: str, max_message:
 
 def _wait_forever() -> None:
     """Until Ctrl-C or SIGTERM: the CLI's main takes SIGTERM as Ctrl-C, and the callers
-    take the KeyboardInterrupt as the end of the service. (A SIGTERM handler that set an
-    Event could deadlock: the handler runs in the main thread, and if the signal came
-    while that thread held the Event's non-reentrant lock inside wait(), set() waited on
-    it for ever.)"""
-    threading.Event().wait()
+    take the KeyboardInterrupt as the end of the service.
+
+    Python runs signal handlers in the main thread, but the kernel may deliver the
+    signal to any thread, here one of Zenoh's; a main thread blocked in a wait with no
+    timeout is then never woken to run the handler, and the service outlived its
+    SIGTERM (2 of 30 under load). So the wait wakes every half second."""
+    forever = threading.Event()
+    while True:
+        forever.wait(SIGNAL_POLL_S)
+
+
+#: [s] how long the main thread of a service may sleep before it looks for a signal
+SIGNAL_POLL_S = 0.5
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

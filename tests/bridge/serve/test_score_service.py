@@ -3,7 +3,9 @@ client (``risknet.client``) in the test, a real SUMO run's stored frame as the q
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -241,3 +243,38 @@ def test_a_reply_that_cannot_be_encoded_is_an_error_and_the_service_keeps_servin
     finally:
         service.close()
         bus.close()
+
+
+def _tgkill(pid: int, tid: int, signum: int) -> None:
+    """Send ``signum`` to one thread of process ``pid`` (what the kernel may pick itself)."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    syscall_tgkill = 234  # x86_64
+    assert libc.syscall(syscall_tgkill, pid, tid, signum) == 0, ctypes.get_errno()
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or os.uname().machine != "x86_64",
+    reason="tgkill(2) by its x86_64 syscall number",
+)
+@pytest.mark.parametrize("command", ["serve", "router"])
+def test_a_sigterm_taken_by_another_thread_ends_the_service(command):
+    # The kernel delivers a process's signal to any thread; Python runs the handler in
+    # the main thread, which slept in a wait with no timeout and was never woken: the
+    # service outlived its SIGTERM (2 of 30 under load, always when sent to a thread).
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", command, "--listen", endpoint],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert "Ctrl-C stops" in proc.stdout.readline(), proc.stderr.read()
+        others = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid]
+        assert others  # Zenoh's threads
+        _tgkill(proc.pid, max(others), signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
