@@ -16,6 +16,7 @@ from typing import Any
 from bridge.campaign.lock import hold_shared
 from bridge.campaign.spec import CampaignError
 from bridge.live.options import LiveOptions
+from bridge.sim.interrupts import raise_interrupt
 from bridge.sim.run import execute_run
 from bridge.sim.spec import RunSpec
 from bridge.store.layout import clear_run
@@ -98,10 +99,6 @@ def _interrupt_when_orphaned(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     """Run the tasks the parent sends, one SUMO session at a time, until told to stop.
 
@@ -112,7 +109,7 @@ def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     """
     # SIGTERM (a scheduler or systemd signalling the whole process group) stops the run
     # as the campaign's own interrupt does: it records itself, nothing is lost
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    signal.signal(signal.SIGTERM, raise_interrupt)
     try:
         if parent_pid is not None:
             _interrupt_when_orphaned(parent_pid)
@@ -198,6 +195,13 @@ def timed_out_message(limit: float, killed_after: float | None = None) -> str:
         else f"killed, as it did not stop within {killed_after:g} s of being interrupted"
     )
     return f"timed out: still running after {limit:g} s of wall time (run_timeout); {how}"
+
+
+def timed_out_result(task: RunTask, limit: float, killed_after: float | None, **more) -> dict:
+    """The result of a run stopped for its time (either engine): failed, whatever it
+    recorded itself; ``died``, so its row is rewritten over the 'interrupted' it wrote."""
+    error = timed_out_message(limit, killed_after)
+    return {"run_id": task.spec.run_id, "status": "failed", "error": error, "died": True, **more}
 
 
 @dataclass
@@ -288,15 +292,9 @@ class _LocalPool:
             pass
 
     def _timed_out(self, task: RunTask, worker: _Worker, wall_s=None) -> dict:
-        """The result of a run stopped for its time: failed, whatever it recorded itself."""
-        return {
-            "run_id": task.spec.run_id,
-            "status": "failed",
-            "error": timed_out_message(self.run_timeout, self.grace if worker.killed else None),
-            "died": True,  # the row is rewritten over the 'interrupted' the run wrote
-            "worker_pid": worker.proc.pid,
-            "wall_s": wall_s,
-        }
+        killed_after = self.grace if worker.killed else None
+        return timed_out_result(task, self.run_timeout, killed_after,
+                                worker_pid=worker.proc.pid, wall_s=wall_s)  # fmt: skip
 
     def enforce_deadlines(self) -> None:
         """Interrupt each run whose time is up; kill those that ignored it for ``grace``."""
@@ -457,14 +455,8 @@ def run_ray(
                             "died": True,
                         }
                     if ref in stopping and result.get("status") != "completed":
-                        result = {
-                            "run_id": task.spec.run_id,
-                            "status": "failed",
-                            "error": timed_out_message(
-                                run_timeout, STOP_GRACE_S if stopping[ref][1] else None
-                            ),
-                            "died": True,
-                        }
+                        killed_after = STOP_GRACE_S if stopping[ref][1] else None
+                        result = timed_out_result(task, run_timeout, killed_after)
                     cb.finished(task, result)
                 now = time.monotonic()
                 for ref in active:

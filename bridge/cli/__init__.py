@@ -8,16 +8,14 @@ anything is written.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-import threading
 from collections.abc import Sequence
 
 from bridge.benchmarks.runner import SECTIONS  # a tuple of names: light to import
 from bridge.cli import campaign, predict, riskmap, run
 from bridge.cli.common import EXIT_USAGE, Parser, UserError
 from bridge.cli.live_args import add_subscribe_arguments
+from bridge.sim.interrupts import terminate_as_interrupt
 
 
 def _command(module: str, name: str):
@@ -138,26 +136,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     with terminate_as_interrupt():
         return _main(parser, argv)
-
-
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def terminate_as_interrupt():
-    """SIGTERM (what timeout, docker stop and batch schedulers send) ends a command as
-    Ctrl-C does: a run records itself 'interrupted' with its tables closed, instead of
-    dying with its row 'running' and its last steps lost; exit code 130. Only in the
-    main thread, where Python can take signals."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _main(parser, argv) -> int:

@@ -234,7 +234,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         if campaign.duplicates:
             out.print(_duplicates_line(campaign))
 
-    # SIGTERM ends the campaign as Ctrl-C does (bridge.cli.terminate_as_interrupt): the
+    # SIGTERM ends the campaign as Ctrl-C does (bridge.sim.interrupts.terminate_as_interrupt): the
     # runs in flight are stopped and recorded as interrupted, not left to workers of no one
     try:
         result = run_campaign(

@@ -82,8 +82,12 @@ class _HighwayEvent(Event):
     def restore(self, lib) -> None:
         present = set(lib.vehicle.getIDList())
         for vid, saved in self._saved.items():
-            if saved.get("action_step") is not None and vid in present:
+            if vid not in present:
+                continue
+            if saved.get("action_step") is not None:
                 lib.vehicle.setActionStepLength(vid, saved["action_step"], True)
+            if saved.get("speed_factor") is not None:
+                lib.vehicle.setSpeedFactor(vid, saved["speed_factor"])
         super().restore(lib)
 
     def _lateral_offset(self, lib, vid: str) -> float:
@@ -410,10 +414,6 @@ class BlockedLaneChange(_HighwayEvent):
     kind = "blocked_lane_change"
     setup_timeout = 20.0
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._speed_factors: dict[str, float] = {}  # closers' own, given back in restore
-
     def select(self, lib, view, t):
         cands = self._candidates(lib, view)
         gap = float(self.p["gap"])
@@ -472,7 +472,7 @@ class BlockedLaneChange(_HighwayEvent):
             factor = lib.vehicle.getSpeedFactor(vid)
             limit = lib.vehicle.getAllowedSpeed(vid) / factor
             if closing > factor * limit:
-                self._speed_factors.setdefault(vid, factor)
+                self._saved[vid].setdefault("speed_factor", factor)  # given back in restore
                 lib.vehicle.setSpeedFactor(vid, 1.01 * closing / limit)
             lib.vehicle.setSpeed(vid, closing)
         self.edge = edge
@@ -486,14 +486,6 @@ class BlockedLaneChange(_HighwayEvent):
         behind = _rear(ego) - _front(view.get(closers[0]))
         until_change = (ahead - float(self.p["gap"])) / max(float(self.p["slow_diff"]), 1.0)
         return max(0.0, behind - CLOSE_BEHIND_M) / float(self.p["closing_diff"]) <= until_change
-
-    def restore(self, lib) -> None:
-        present = set(lib.vehicle.getIDList())
-        for vid, factor in self._speed_factors.items():
-            if vid in present:
-                lib.vehicle.setSpeedFactor(vid, factor)
-        self._speed_factors.clear()
-        super().restore(lib)
 
     def setup(self, lib, view, t):
         ego, slow = view.get(self.actor), view.get(self.target)

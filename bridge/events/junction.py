@@ -99,6 +99,13 @@ def _front_xy(a: dict) -> tuple[float, float]:
     return a["x"] + half * math.cos(h), a["y"] + half * math.sin(h)
 
 
+def _ahead_of_front(a: dict, point) -> float:
+    """[m] from ``a``'s front to ``point`` along its heading (negative once past it)."""
+    fx, fy = _front_xy(a)
+    h = a["heading"]
+    return (point[0] - fx) * math.cos(h) + (point[1] - fy) * math.sin(h)
+
+
 class _JunctionEvent(Event):
     speed_mode = 55  # ignore right of way
     hold = 3.0
@@ -156,35 +163,28 @@ class _JunctionEvent(Event):
         return out
 
     # The actor's distance to the conflict point and its speed command.
-    def _actor_distance(self, view: View) -> float:
-        a = view.get(self.actor)
-        fx, fy = _front_xy(a)
+    def _distance_to_point(self, a: dict, approach_lane: str, stop) -> float:
+        """[m] from ``a``'s front to the conflict point: along its approach lane and on
+        from its stop line, or inside the junction in a straight line (negative once
+        past the point)."""
         px, py = self.point
-        if a["lane"] == self.actor_lane:
-            stop = self.actor_stop
+        if a["lane"] == approach_lane:
             return (
                 self._shapes(self._lib).length(a["lane"])
                 - a["lane_pos"]
                 + math.hypot(px - stop[0], py - stop[1])
             )
-        # inside the junction: straight-line distance, negative once past the point
-        h = a["heading"]
-        along = (px - fx) * math.cos(h) + (py - fy) * math.sin(h)
-        return along if along < 0 else math.hypot(px - fx, py - fy)
+        along = _ahead_of_front(a, self.point)
+        if along < 0:
+            return along
+        fx, fy = _front_xy(a)
+        return math.hypot(px - fx, py - fy)
+
+    def _actor_distance(self, view: View) -> float:
+        return self._distance_to_point(view.get(self.actor), self.actor_lane, self.actor_stop)
 
     def _foe_distance(self, view: View) -> float:
-        b = view.get(self.target)
-        fx, fy = _front_xy(b)
-        px, py = self.point
-        h = b["heading"]
-        along = (px - fx) * math.cos(h) + (py - fy) * math.sin(h)
-        if b["lane"] == self.foe_lane:
-            return (
-                self._shapes(self._lib).length(b["lane"])
-                - b["lane_pos"]
-                + math.hypot(px - self.foe_stop[0], py - self.foe_stop[1])
-            )
-        return along if along < 0 else math.hypot(px - fx, py - fy)
+        return self._distance_to_point(view.get(self.target), self.foe_lane, self.foe_stop)
 
     def _arrange(self, lib) -> None:
         self.save(lib, self.actor, jm=True)
@@ -618,11 +618,7 @@ class PedestrianEmergence(Event):
     def _drive_blind(self, lib, view) -> None:
         if not self.blind:
             return
-        car = view.get(self.target)
-        fx, fy = _front_xy(car)
-        h = car["heading"]
-        ahead = (self.crossing[0] - fx) * math.cos(h) + (self.crossing[1] - fy) * math.sin(h)
-        if ahead < -2.0:  # past it: the driver sees again
+        if _ahead_of_front(view.get(self.target), self.crossing) < -2.0:  # past: it sees again
             self.blind = False
             saved = self._saved.get(self.target, {})
             lib.vehicle.setSpeedMode(self.target, saved.get("speed_mode", DEFAULT_SPEED_MODE))

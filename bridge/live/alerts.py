@@ -188,10 +188,7 @@ class AlertTracker:
         values = scores.measures[rule.column]
         rows = np.flatnonzero(rule.past(values, rule.clear))
         step = np.searchsorted(bounds, rows, side="right") - 1
-        frame, pairs = scores.frame, scores.pairs
-        ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
-        cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
-        keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
+        keys = self._pair_keys(scores, rows)
         hot_values = values[rows]
         # One row per unordered pair and step: the riskier of its two orders.
         risk = -hot_values if rule.higher_is_riskier else hot_values
@@ -203,17 +200,21 @@ class AlertTracker:
         at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
         return keys[pick], rows[pick], hot_values[pick], at
 
+    def _pair_keys(self, scores: PairScores, rows) -> np.ndarray:
+        """The unordered pair key of each of ``rows`` (indices or a slice) of ``scores``:
+        both orders of a pair give the same key."""
+        frame, pairs = scores.frame, scores.pairs
+        ci = self._ids.codes(frame.agent_id[pairs.i[rows]]).astype(np.int64)
+        cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
+        return (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
+
     def _undefined_keys(self, rule, scores, step_rows) -> set[int]:
         """The unordered pairs of one step (rows ``step_rows`` of ``scores``) whose value
         of ``rule`` is undefined (NaN) in every order scored. Made only when an open
         alert's pair is no longer past its clear level: rarely."""
         lo, hi = step_rows
-        values = scores.measures[rule.column][lo:hi]
-        frame, pairs = scores.frame, scores.pairs
-        ci = self._ids.codes(frame.agent_id[pairs.i[lo:hi]]).astype(np.int64)
-        cj = self._ids.codes(frame.agent_id[pairs.j[lo:hi]]).astype(np.int64)
-        keys = (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
-        nan = np.isnan(values)
+        keys = self._pair_keys(scores, slice(lo, hi))
+        nan = np.isnan(scores.measures[rule.column][lo:hi])
         return set(keys[nan].tolist()) - set(keys[~nan].tolist())
 
     def _advance(self, n, keys, rows, hot_values, scores, frame, present, messages, step_rows):

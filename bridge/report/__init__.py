@@ -9,6 +9,7 @@ figures (``figures``) and writes ``report.md``, ``report.json`` and
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -71,6 +72,16 @@ def _figures(out_dir: Path, s, c) -> dict[str, str]:
     return made
 
 
+@contextlib.contextmanager
+def _reading(root):
+    """A file of the dataset that cannot be read (one in a table that is no part file) is
+    a ReportError of one line, not a traceback."""
+    try:
+        yield
+    except (OSError, pa.ArrowException) as exc:
+        raise ReportError(f"{root}: cannot read it ({' '.join(str(exc).split())})") from None
+
+
 def _inside_a_table(root: Path, out_dir: Path) -> str | None:
     """Why ``out_dir`` must not hold a report: it lies in one of the dataset's tables
     (a folder of ``scenario=`` partitions, ``_inputs``, ``runs.parquet``), where its
@@ -116,10 +127,8 @@ def build_report(
 
     chosen = resolve_measures(measures)  # names and the file first: no reading needed
     overrides = load_thresholds(thresholds_file, chosen) if thresholds_file else {}
-    try:
+    with _reading(root):
         d = open_dataset(root)
-    except (OSError, pa.ArrowException) as exc:
-        raise ReportError(f"{root}: cannot read it ({' '.join(str(exc).split())})") from None
     chosen = resolve_measures(measures, d.pair_columns)
     names = [m.name for m in chosen]
     fixed = {(m, v) for m, v in conventional_thresholds(names, overrides).items() if v is not None}
@@ -128,10 +137,8 @@ def build_report(
     problem = unwritable_dir(out_dir) or _inside_a_table(Path(root), out_dir)
     if problem is not None:  # checked now, made once there is something to write
         raise ReportError(f"--out {out_dir}: {problem}")
-    try:
+    with _reading(root):
         c = collect(d, chosen, sorted(fixed), progress)
-    except (OSError, pa.ArrowException) as exc:  # a file in a table that is no part file
-        raise ReportError(f"{root}: cannot read it ({' '.join(str(exc).split())})") from None
     if not c.traces:
         skipped = sum(c.skipped.values())
         raise ReportError(f"{root}: no event fired in its {len(d.event_runs)} event runs "

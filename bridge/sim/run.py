@@ -10,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
-import signal
-import threading
 import time as wallclock
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +24,7 @@ import sumo_scenarios
 from bridge.events import EventHookFactory, event_hook, events_json, resolve_events
 from bridge.sim.allocator import GIVE_BACK_GROWTH, give_back_freed_heap
 from bridge.sim.finisher import StepFinisher
+from bridge.sim.interrupts import interrupts_held
 from bridge.sim.session import StepState, SumoSession, build_sumo_command
 from bridge.sim.spec import RunSpec
 from bridge.store.layout import INPUTS_DIR, clear_run
@@ -119,35 +118,6 @@ class RunSummary:
     @property
     def agents(self) -> int:
         return sum(self.agents_by_kind.values())
-
-
-@contextlib.contextmanager
-def interrupts_held():
-    """Hold SIGINT (and SIGTERM, where the command turned it into an interrupt: bridge.cli)
-    back for the ``with`` block, then raise the KeyboardInterrupt it would have raised.
-    A run's wrap-up (closing its files, its final row) must not be cut short by a second
-    interrupt: its row would stay 'running', and a Parquet writer's thread, half
-    started, kept the process from exiting (a campaign worker whose parent was killed
-    met both: bridge/campaign/workers.py). Outside the main thread, where Python runs
-    signal handlers, nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    held = {
-        signum: signal.getsignal(signum)
-        for signum in (signal.SIGINT, signal.SIGTERM)
-        if callable(signal.getsignal(signum))  # a Python handler, not the default
-    }
-    for signum in held:
-        signal.signal(signum, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        for signum, previous in held.items():
-            signal.signal(signum, previous)
-    if caught:  # the first one, as it would have come
-        held[caught[0]](caught[0], None)
 
 
 def new_run_id(scenario: str, seed: int) -> str:

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from helpers import read_table
 
-from bridge.sim.run import interrupts_held
+from bridge.sim.interrupts import interrupts_held
 from bridge.store.sinks import BackgroundWriter, PartWriter
 
 
@@ -191,7 +191,7 @@ def test_outside_the_main_thread_nothing_changes():
 
 
 def test_a_terminate_the_command_turned_into_an_interrupt_is_held_too():
-    from bridge.cli import terminate_as_interrupt
+    from bridge.sim.interrupts import terminate_as_interrupt
 
     done = []
     with terminate_as_interrupt():
