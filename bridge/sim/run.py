@@ -415,30 +415,40 @@ class _Run:
             self.sinks.append(self.parquet)
             self.sinks.extend(factory(context) for factory in sink_factories)
             self.hooks.extend(factory(context) for factory in self.hook_factories)
+            self.tally = _Tally(self.sinks)
+            # With SUMO's step off the GIL, a second thread finishes each step (scores it
+            # unless a hook needs the scores before the next step, then the sinks and the
+            # tally) while SUMO computes the next one. Results are the same either way.
+            self.lockstep = any(getattr(hook, "lockstep", True) for hook in self.hooks)
+            self.hooks_with_scores = [h for h in self.hooks if getattr(h, "needs_scores", True)]
+            # Unless a hook needs each step's scores, steps waiting to be finished are
+            # scored and written several at a time (bridge.sim.finisher).
+            batched = not self.lockstep and not self.hooks_with_scores
+            self.finisher = StepFinisher(
+                self._finish_step,
+                background=self.session.releases_gil,
+                finish_many=self._finish_steps if batched else None,
+            )
+            self.session.on_fatal.append(self._on_sumo_failure)
+            # From the first row on, only loop's wrap-up may end the run, so an interrupt
+            # is held until loop's try: one that came just after the row (a campaign
+            # killed as its worker began a run: the worker is interrupted) left the row
+            # 'running' for good, the data cleared or the tables unclosed.
+            self._until_loop = contextlib.ExitStack()
+            self._until_loop.enter_context(interrupts_held())
             upsert_run(self.root, self.record)
         except BaseException:
             # what was made before the failure (extend keeps the items made so far); the
             # start's own error is the one to see. SUMO is closed too: while it is open
             # the process's stderr goes to its log, and the error would end up there.
+            if hasattr(self, "finisher"):
+                self.finisher.close(raise_error=False)
             close_all((*self.hooks, *self.sinks), "failed")
             self.session.close()
             self._leave_nothing()
+            if hasattr(self, "_until_loop"):
+                self._until_loop.close()  # a held interrupt now: it was one all along
             raise
-        self.tally = _Tally(self.sinks)
-        # With SUMO's step off the GIL, a second thread finishes each step (scores it
-        # unless a hook needs the scores before the next step, then the sinks and the
-        # tally) while SUMO computes the next one. Results are the same either way.
-        self.lockstep = any(getattr(hook, "lockstep", True) for hook in self.hooks)
-        self.hooks_with_scores = [h for h in self.hooks if getattr(h, "needs_scores", True)]
-        # Unless a hook needs each step's scores, steps waiting to be finished are
-        # scored and written several at a time (bridge.sim.finisher).
-        batched = not self.lockstep and not self.hooks_with_scores
-        self.finisher = StepFinisher(
-            self._finish_step,
-            background=self.session.releases_gil,
-            finish_many=self._finish_steps if batched else None,
-        )
-        self.session.on_fatal.append(self._on_sumo_failure)
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:
         t0 = wallclock.perf_counter()
@@ -487,6 +497,7 @@ class _Run:
         # are the same.
         pending = None
         try:
+            self._until_loop.close()  # an interrupt held since the first row raises here
             step = 0
             while session.time + 0.5 * session.step_length < self.spec.duration:
                 for hook in self.hooks:

@@ -159,6 +159,40 @@ except OSError as exc:
     assert left == []
 
 
+@pytest.mark.sumo
+def test_an_interrupt_just_after_the_first_row_ends_the_run_interrupted(tmp_path):
+    """A campaign killed just as its worker began a run (the worker is interrupted): the
+    interrupt came after the run's first row and before its loop's wrap-up was in place,
+    and the row said 'running' for good (3 of 20 kills under load), its tables unclosed
+    or cleared."""
+    out = tmp_path / "d"
+    code = f"""
+import os, signal
+import bridge.sim.run as run
+from bridge.sim.spec import RunSpec
+
+real = run.upsert_run
+def then_interrupted(root, record):
+    real(root, record)
+    if record.status == "running":  # the first row: Ctrl-C at once, as the kill does
+        os.kill(os.getpid(), signal.SIGINT)
+run.upsert_run = then_interrupted
+try:
+    run.execute_run(RunSpec("intersection", duration=2.0, out={str(out)!r}, run_id="r"))
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "interrupted"
+    (row,) = pq.read_table(out / "runs.parquet").to_pylist()
+    assert row["status"] == "interrupted" and row["finished_at"], row
+    assert row["steps"] == 0
+    assert not [p for p in out.rglob("*.tmp")]  # every table closed
+    assert read_table(out, "agents").num_rows == 0
+
+
 def _interrupt_me() -> None:
     signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
