@@ -26,6 +26,7 @@ import math
 import signal
 import sys
 import threading
+import time
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -108,6 +109,12 @@ def serve(session, key: str, acc: Acc) -> None:
             query.reply(key, json.dumps(commands), encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
+def _stop(signum, frame) -> None:
+    # raise rather than set an Event: a handler taking the Event's lock could deadlock
+    # against a main thread holding it inside wait()
+    raise KeyboardInterrupt
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
@@ -123,14 +130,16 @@ def main(argv=None) -> int:
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps(args.listen))
     cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, _stop)
     log = open(args.log, "w") if args.log else None  # noqa: SIM115 - open for the whole run
     try:
         with zenoh.open(cfg) as session:
             acc = Acc(args.vehicle, args.ttc_brake, args.forecast_brake, log)
             threading.Thread(target=serve, args=(session, args.key, acc), daemon=True).start()
-            stop.wait()  # until SIGTERM or Ctrl-C
+            while True:  # until SIGTERM or Ctrl-C
+                # Python runs signal handlers in the main thread, and the kernel may hand
+                # the signal to one of Zenoh's threads: a wait without timeout never woke
+                time.sleep(0.5)
     except KeyboardInterrupt:
         pass
     finally:

@@ -68,3 +68,24 @@ def kill_run_when(args, ready, what: str, timeout: float = 120.0, how: int = sig
     if how == signal.SIGKILL:
         assert proc.returncode == -signal.SIGKILL
     return proc.returncode
+
+
+def tgkill(pid: int, tid: int, signum: int) -> None:
+    """Send ``signum`` to one thread of process ``pid``: the kernel may hand a process's
+    signal to any of its threads, while Python runs the handler in the main thread."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    syscall_tgkill = 234  # x86_64 (the tests that use it skip elsewhere)
+    assert libc.syscall(syscall_tgkill, pid, tid, signum) == 0, ctypes.get_errno()
+
+
+def a_thread_besides_main(pid: int) -> int:
+    """The newest thread of process ``pid`` other than its main thread."""
+    others = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
+    assert others, f"process {pid} has no thread besides its main one"
+    return max(others)
+
+
+#: tgkill by its syscall number, /proc/PID/task: Linux on x86_64 only
+TGKILL_HERE = sys.platform.startswith("linux") and os.uname().machine == "x86_64"

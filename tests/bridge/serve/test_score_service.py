@@ -3,7 +3,6 @@ client (``risknet.client``) in the test, a real SUMO run's stored frame as the q
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import socket
@@ -13,7 +12,7 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
-from helpers import read_table, risknet
+from helpers import TGKILL_HERE, a_thread_besides_main, read_table, risknet, tgkill
 
 from risknet.client import ScoreClient, ScoreError, encode_frames
 
@@ -245,19 +244,7 @@ def test_a_reply_that_cannot_be_encoded_is_an_error_and_the_service_keeps_servin
         bus.close()
 
 
-def _tgkill(pid: int, tid: int, signum: int) -> None:
-    """Send ``signum`` to one thread of process ``pid`` (what the kernel may pick itself)."""
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    syscall_tgkill = 234  # x86_64
-    assert libc.syscall(syscall_tgkill, pid, tid, signum) == 0, ctypes.get_errno()
-
-
-@pytest.mark.skipif(
-    not sys.platform.startswith("linux") or os.uname().machine != "x86_64",
-    reason="tgkill(2) by its x86_64 syscall number",
-)
+@pytest.mark.skipif(not TGKILL_HERE, reason="tgkill(2) by its x86_64 syscall number")
 @pytest.mark.parametrize("command", ["serve", "router"])
 def test_a_sigterm_taken_by_another_thread_ends_the_service(command):
     # The kernel delivers a process's signal to any thread; Python runs the handler in
@@ -270,9 +257,7 @@ def test_a_sigterm_taken_by_another_thread_ends_the_service(command):
     )  # fmt: skip
     try:
         assert "Ctrl-C stops" in proc.stdout.readline(), proc.stderr.read()
-        others = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid]
-        assert others  # Zenoh's threads
-        _tgkill(proc.pid, max(others), signal.SIGTERM)
+        tgkill(proc.pid, a_thread_besides_main(proc.pid), signal.SIGTERM)  # Zenoh's
         assert proc.wait(timeout=30) == 0
     finally:
         if proc.poll() is None:
