@@ -335,20 +335,22 @@ def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_pat
     assert proc.returncode == 1, err
     rows = _rows(root)
     assert len(rows) == 4
-    killed = rows[victim["run_id"]]
+    # the run the worker was on when the kill came: the one seen running, or, on a slow
+    # host where that run ended first, the worker's next one
+    (killed_id, killed), *more = [(k, r) for k, r in rows.items() if r["status"] != "completed"]
+    assert not more, more
     assert killed["status"] == "failed"
     assert "SIGKILL" in killed["error"] and str(pid) in killed["error"]
     assert killed["finished_at"]
-    others = {k: r for k, r in rows.items() if k != victim["run_id"]}
-    assert all(r["status"] == "completed" for r in others.values())
-    assert "1 failed" in out and victim["run_id"] in out
+    others = {k: r for k, r in rows.items() if k != killed_id}
+    assert "1 failed" in out and killed_id in out
     read_table(root, "agents")  # what the killed run left still reads
 
     resumed = risknet("campaign", path, "--workers", "2", "--out", root, "--no-progress")
     assert "3 already completed, 1 to run" in resumed.stdout
     after = _rows(root)
-    assert after[victim["run_id"]]["status"] == "completed"
-    assert after[victim["run_id"]]["error"] is None
+    assert after[killed_id]["status"] == "completed"
+    assert after[killed_id]["error"] is None
     assert {k: after[k] for k in others} == others  # the completed ones were skipped
     agents = read_table(root, "agents").select(["run", "step", "agent_id"]).to_pylist()
     mine = [(a["step"], a["agent_id"]) for a in agents if a["run"] == victim["run_id"]]
