@@ -402,15 +402,18 @@ def _subscriber_main(spec: str) -> int:
         connect=[args.connect] if args.connect else [],
         listen=[args.listen] if args.listen else [],
     )
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # a flag, not an Event: the handler runs in the main thread, which may hold an
+    # Event's lock inside wait() (a deadlock); and the main thread wakes every 0.1 s to
+    # run it, as the kernel may hand SIGTERM to one of Zenoh's threads
+    stopping: list[bool] = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     result: dict = {"count": 0, "first": None, "last": None}
     with zenoh.open(cfg) as session:
         if args.mode == "decode":
             records, sizes = [], []
             sub = RiskSubscriber(args.key, session=session, max_pending=100_000, liveliness=False)
             print("READY", flush=True)
-            while not stop.is_set():
+            while not stopping:
                 msg = sub.recv(timeout=args.idle or 0.5)
                 if msg is None:
                     if args.idle and result["count"]:
@@ -460,8 +463,8 @@ def _subscriber_main(spec: str) -> int:
 
             sub = session.declare_subscriber(args.key, handler)
             print("READY", flush=True)
-            while not stop.is_set():
-                stop.wait(0.1)
+            while not stopping:
+                wallclock.sleep(0.1)
                 if args.idle and result["last"] and wallclock.time() - result["last"] > args.idle:
                     break
                 if args.count and result["count"] >= args.count:

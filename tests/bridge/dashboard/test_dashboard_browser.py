@@ -43,10 +43,12 @@ def live(browser, tmp_path_factory):
     dash = DashboardProcess("--listen", zenoh_ep)
     try:
         browser.navigate(f"{dash.url}?run={RUN_ID}")
+        # paced (1.5 s of wall time at least): the page subscribes to the run's tables
+        # only once its websocket asks, and a headless run was over 0.7 s after connecting
         run = subprocess.run(
             [sys.executable, "-m", "bridge.cli", "run", "highway", "--duration", "6",
              "--out", out, "--run-id", RUN_ID, "--no-progress", "--connect", zenoh_ep,
-             "--zenoh-budget", "1", "--alert", "field>5000:2500"],
+             "--zenoh-budget", "1", "--alert", "field>5000:2500", "--realtime", "4"],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         assert run.returncode == 0, run.stderr

@@ -372,9 +372,12 @@ def test_run_and_subscriber_in_two_processes(tmp_path):
     port = int(sub_ep.rsplit(":", 1)[1])
     wait_for(lambda: _port_open(port), 30, "the subscriber to listen")
     run = subprocess.Popen(
-        # --zenoh-budget 1: this test is about content, so publish every step.
+        # --zenoh-budget 1: this test is about content, so publish every step. Paced to
+        # 3 s of wall time at least, so the run outlives this process's connecting on a
+        # fast machine too (headless it was over 0.7 s after the token appeared).
         _cli("run", "highway", "--duration", 30, "--out", out, "--run-id", run_id,
-             "--no-progress", "--connect", sub_ep, "--listen", run_ep, "--zenoh-budget", 1),
+             "--no-progress", "--connect", sub_ep, "--listen", run_ep, "--zenoh-budget", 1,
+             "--realtime", 10),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     # Connect once the run listens (the session opens before the scenario is built).
