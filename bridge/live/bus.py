@@ -148,7 +148,7 @@ class LiveBus:
         listen: Sequence[str] = (),
         config_file: str | Path | None = None,
         require: bool = False,
-        connect_wait_s: float = 1.0,
+        connect_wait_s: float | None = None,
     ) -> LiveBus:
         """Open the run's session.
 
@@ -194,6 +194,10 @@ class LiveBus:
             notes=notes,
         )
         if connect:
+            if connect_wait_s is None:
+                # a run that cannot go without the endpoint waits longer for a listener
+                # slow to answer (a busy host) before it gives up
+                connect_wait_s = REQUIRED_CONNECT_WAIT_S if require else CONNECT_WAIT_S
             deadline = wallclock.monotonic() + connect_wait_s
             while not _connected(session) and wallclock.monotonic() < deadline:
                 wallclock.sleep(0.02)
@@ -240,6 +244,12 @@ class LiveBus:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: [s] how long a run waits for its --connect endpoints before it warns, and before it
+#: gives up with --require-zenoh
+CONNECT_WAIT_S = 1.0
+REQUIRED_CONNECT_WAIT_S = 5.0
 
 
 def open_bus(options: LiveOptions) -> LiveBus | None:
