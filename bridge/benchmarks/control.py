@@ -252,7 +252,8 @@ def _controller_main(endpoint: str, key: str) -> int:
         session.declare_queryable(key, answer)
         print("ready", flush=True)
         with contextlib.suppress(KeyboardInterrupt):
-            threading.Event().wait()
+            while True:  # wakes to run the handler: SIGTERM may go to a Zenoh thread
+                wallclock.sleep(0.5)
     return 0
 
 

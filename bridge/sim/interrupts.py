@@ -48,9 +48,10 @@ def interrupts_held():
         for signum in (signal.SIGINT, signal.SIGTERM)
         if callable(signal.getsignal(signum))  # a Python handler, not the default
     }
-    for signum in held:
-        signal.signal(signum, lambda signum, frame: caught.append(signum))
     try:
+        # inside the try: a signal between two of these must not leave one replaced
+        for signum in held:
+            signal.signal(signum, lambda signum, frame: caught.append(signum))
         yield
     finally:
         for signum, previous in held.items():

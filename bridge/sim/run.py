@@ -441,13 +441,17 @@ class _Run:
             # what was made before the failure (extend keeps the items made so far); the
             # start's own error is the one to see. SUMO is closed too: while it is open
             # the process's stderr goes to its log, and the error would end up there.
-            if hasattr(self, "finisher"):
-                self.finisher.close(raise_error=False)
-            close_all((*self.hooks, *self.sinks), "failed")
-            self.session.close()
-            self._leave_nothing()
-            if hasattr(self, "_until_loop"):
-                self._until_loop.close()  # a held interrupt now: it was one all along
+            try:
+                if hasattr(self, "finisher"):
+                    self.finisher.close(raise_error=False)
+                close_all((*self.hooks, *self.sinks), "failed")
+                self.session.close()
+                self._leave_nothing()
+            finally:
+                # the handlers back whatever the cleanup met; a held interrupt is
+                # raised now (it was one all along)
+                if hasattr(self, "_until_loop"):
+                    self._until_loop.close()
             raise
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:

@@ -353,7 +353,7 @@ def test_sigkill_of_a_worker_fails_that_run_only_and_resume_completes_it(tmp_pat
     assert after[killed_id]["error"] is None
     assert {k: after[k] for k in others} == others  # the completed ones were skipped
     agents = read_table(root, "agents").select(["run", "step", "agent_id"]).to_pylist()
-    mine = [(a["step"], a["agent_id"]) for a in agents if a["run"] == victim["run_id"]]
+    mine = [(a["step"], a["agent_id"]) for a in agents if a["run"] == killed_id]
     assert len({step for step, _ in mine}) == 200
     assert len(mine) == len(set(mine))  # redone from scratch: no step written twice
 

@@ -193,6 +193,36 @@ except KeyboardInterrupt:
     assert read_table(out, "agents").num_rows == 0
 
 
+@pytest.mark.sumo
+def test_a_start_whose_cleanup_fails_gives_the_signal_handlers_back(tmp_path):
+    """The interrupts held from the first row on are let go whatever the start's cleanup
+    meets: Ctrl-C was swallowed for the rest of a campaign worker's life."""
+    out = tmp_path / "d"
+    code = f"""
+import signal
+import bridge.sim.run as run
+from bridge.sim.spec import RunSpec
+
+def full(root, record):
+    raise OSError("No space left on device (test)")
+def stuck(root, scenario, run_id):
+    raise OSError("Device or resource busy (test)")
+run.upsert_run, run.clear_run = full, stuck
+try:
+    run.execute_run(RunSpec("intersection", duration=2.0, out={str(out)!r}, run_id="r"))
+except OSError as exc:
+    print("raised", exc)
+print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-2:] == [
+        "raised Device or resource busy (test)",
+        "True",
+    ]
+
+
 def _interrupt_me() -> None:
     signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
