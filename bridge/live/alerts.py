@@ -114,13 +114,6 @@ class _Active:
 UNDEFINED_GRACE_S = 1.0
 
 
-def _member(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
-    """``np.isin`` for the short key arrays of one step: a set lookup per value, about
-    10x cheaper here than isin's sort-based general case (measured 108 us a call)."""
-    members = set(pool.tolist())
-    return np.fromiter((v in members for v in values.tolist()), dtype=bool, count=values.size)
-
-
 class AlertTracker:
     """Hysteresis per unordered pair and rule: one conflict is one ``raised`` and one ``cleared``.
 
@@ -221,13 +214,18 @@ class AlertTracker:
         """One step of rule ``n``'s hysteresis: its hot pairs (``keys``, their ``rows``
         in ``scores`` and values) against the alerts open; messages appended. Returns
         the step's agent ids if a clear needed them (``present``, made once a step).
-        ``step_rows``: the step's rows in ``scores``."""
+        ``step_rows``: the step's rows in ``scores``.
+
+        A step has a few hot pairs, so this works on Python lists and the open alerts'
+        dict: a dozen numpy calls on arrays of a few keys cost several times more."""
         rule, active = self.rules[n], self.active[n]
         higher = rule.higher_is_riskier
+        keys_l, values_l = keys.tolist(), hot_values.tolist()
+        # the level in the values' own precision, as numpy compares them (float32)
+        threshold = hot_values.dtype.type(rule.threshold).item()
         if active:
-            open_keys = np.fromiter(active, dtype=np.int64, count=len(active))
-            still = _member(open_keys, keys)
-            leaving = open_keys[~still].tolist()
+            hot = set(keys_l)
+            leaving = [k for k in active if k not in hot]
             undefined = self._undefined_keys(rule, scores, step_rows) if leaving else set()
             for k in leaving:
                 state = active[k]
@@ -242,32 +240,36 @@ class AlertTracker:
                 if present is None:
                     present = set(frame.agent_id.tolist())
                 messages.append(self._cleared(rule, active.pop(k), frame, present, k))
-            is_open = _member(keys, open_keys[still])
-            for k, value in zip(keys[is_open].tolist(), hot_values[is_open].tolist(), strict=True):
-                state = active[k]
-                state.undefined_since = None
-                state.value = value
-                if (value > state.peak) if higher else (value < state.peak):
-                    state.peak = value
-            new = ~is_open
+            candidates = []
+            for idx, (k, value) in enumerate(zip(keys_l, values_l, strict=True)):
+                state = active.get(k)
+                if state is not None:  # open and still hot
+                    state.undefined_since = None
+                    state.value = value
+                    if (value > state.peak) if higher else (value < state.peak):
+                        state.peak = value
+                elif (value >= threshold) if higher else (value <= threshold):
+                    candidates.append(idx)
         else:
-            new = np.ones(keys.size, dtype=bool)
-        new &= rule.past(hot_values, rule.threshold)
-        candidates = np.flatnonzero(new)
+            candidates = [
+                idx
+                for idx, value in enumerate(values_l)
+                if ((value >= threshold) if higher else (value <= threshold))
+            ]
         room = self.max_active - len(active)
-        if candidates.size > room:
-            self.suppressed += candidates.size - max(room, 0)
-            candidates = candidates[
-                np.argsort(-hot_values[candidates] if higher else hot_values[candidates])
-            ][: max(room, 0)]
+        if len(candidates) > room:
+            self.suppressed += len(candidates) - max(room, 0)
+            picked = np.asarray(candidates, dtype=np.int64)
+            riskiest = np.argsort(-hot_values[picked] if higher else hot_values[picked])
+            candidates = picked[riskiest][: max(room, 0)].tolist()
         agent_id, pairs = scores.frame.agent_id, scores.pairs
-        for idx in candidates.tolist():
-            row, value = int(rows[idx]), float(hot_values[idx])
+        for idx in candidates:
+            row, value = int(rows[idx]), values_l[idx]
             i, j = int(pairs.i[row]), int(pairs.j[row])
             state = _Active(self._next_id, frame.step, frame.time, value, value,
                             str(agent_id[i]), str(agent_id[j]))  # fmt: skip
             self._next_id += 1
-            active[int(keys[idx])] = state
+            active[keys_l[idx]] = state
             self.raised += 1
             messages.append(self._raised(rule, state, frame, scores, row))
         return present
