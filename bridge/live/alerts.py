@@ -142,18 +142,19 @@ class AlertTracker:
     def update(self, scores: PairScores) -> list[dict]:
         """One step's messages: the alerts it raises and clears."""
         bounds = np.array([0, scores.pairs.size], dtype=np.int64)
-        return self._update(scores, (scores.frame,), bounds)[0]
+        return self._update(scores, (scores.frame,), bounds, (0,))[0]
 
     def update_steps(self, batch: ScoredSteps) -> list[list[dict]]:
         """:meth:`update` for each step of ``batch`` in turn (each step's messages):
         the rows past each rule's clear level are found and keyed for all the steps at
         once, and Python visits only the steps with such rows or an alert open."""
-        return self._update(batch.scores, batch.frames, batch.pair_bounds)
+        return self._update(batch.scores, batch.frames, batch.pair_bounds, batch.agent_bounds)
 
-    def _update(self, scores: PairScores, frames, bounds: np.ndarray) -> list[list[dict]]:
+    def _update(self, scores: PairScores, frames, bounds, first_agent) -> list[list[dict]]:
         """``scores`` holds the steps' pairs one step after the other (step k's are rows
-        ``bounds[k]:bounds[k + 1]``, their agents in ``scores.frame``); ``frames[k]``
-        is step k's own frame (its step, time and agents)."""
+        ``bounds[k]:bounds[k + 1]``, their agents in ``scores.frame`` from row
+        ``first_agent[k]`` on); ``frames[k]`` is step k's own frame (its step, time and
+        agents)."""
         hot = {
             n: self._hot_pairs(rule, scores, bounds)
             for n, rule in enumerate(self.rules)
@@ -167,7 +168,7 @@ class AlertTracker:
                 lo, hi = int(at[k]), int(at[k + 1])
                 if lo == hi and not self.active[n]:
                     continue
-                step_rows = (int(bounds[k]), int(bounds[k + 1]))
+                step_rows = (int(bounds[k]), int(bounds[k + 1]), int(first_agent[k]))
                 present = self._advance(n, keys[lo:hi], rows[lo:hi], values[lo:hi], scores,
                                         frame, present, messages, step_rows)  # fmt: skip
             out.append(messages)
@@ -201,20 +202,35 @@ class AlertTracker:
         cj = self._ids.codes(frame.agent_id[pairs.j[rows]]).astype(np.int64)
         return (np.minimum(ci, cj) << 32) | np.maximum(ci, cj)
 
-    def _undefined_keys(self, rule, scores, step_rows) -> set[int]:
-        """The unordered pairs of one step (rows ``step_rows`` of ``scores``) whose value
-        of ``rule`` is undefined (NaN) in every order scored. Made only when an open
-        alert's pair is no longer past its clear level: rarely."""
-        lo, hi = step_rows
-        keys = self._pair_keys(scores, slice(lo, hi))
+    def _undefined_keys(self, rule, scores, frame, step_rows, leaving) -> set[int]:
+        """Which of the ``leaving`` pairs (keys) have, in this step (rows ``step_rows``
+        of ``scores``, its agents in ``frame``), a value of ``rule`` undefined (NaN) in
+        every order scored. Only the leaving pairs' rows are looked at: keying every
+        row of the step cost 0.2 ms at the intersection's 818 pairs (1-D ttc is NaN off
+        the following pairs) and grows with the scene."""
+        lo, hi, first_agent = step_rows
         nan = np.isnan(scores.measures[rule.column][lo:hi])
-        return set(keys[nan].tolist()) - set(keys[~nan].tolist())
+        if not nan.any():
+            return set()
+        ids = frame.agent_id.tolist()
+        pi, pj = scores.pairs.i[lo:hi], scores.pairs.j[lo:hi]
+        out = set()
+        for key in leaving:
+            try:  # the pair's agents, as rows of scores.frame
+                a = ids.index(self._ids.word(key >> 32)) + first_agent
+                b = ids.index(self._ids.word(key & 0xFFFFFFFF)) + first_agent
+            except ValueError:  # one of them has gone: the pair has no rows
+                continue
+            mine = ((pi == a) & (pj == b)) | ((pi == b) & (pj == a))
+            if mine.any() and nan[mine].all():
+                out.add(key)
+        return out
 
     def _advance(self, n, keys, rows, hot_values, scores, frame, present, messages, step_rows):
         """One step of rule ``n``'s hysteresis: its hot pairs (``keys``, their ``rows``
         in ``scores`` and values) against the alerts open; messages appended. Returns
         the step's agent ids if a clear needed them (``present``, made once a step).
-        ``step_rows``: the step's rows in ``scores``.
+        ``step_rows``: the step's rows in ``scores`` and the row of its first agent.
 
         A step has a few hot pairs, so this works on Python lists and the open alerts'
         dict: a dozen numpy calls on arrays of a few keys cost several times more."""
@@ -226,7 +242,9 @@ class AlertTracker:
         if active:
             hot = set(keys_l)
             leaving = [k for k in active if k not in hot]
-            undefined = self._undefined_keys(rule, scores, step_rows) if leaving else set()
+            undefined = (
+                self._undefined_keys(rule, scores, frame, step_rows, leaving) if leaving else set()
+            )
             for k in leaving:
                 state = active[k]
                 if k in undefined:  # scored, but its value undefined: wait and see
