@@ -1,7 +1,15 @@
+import signal
+
 import numpy as np
 import pytest
 
 from risknet.frame import AgentKind, Frame, PairIndex, PairScores, ScoredSteps, concat_frames
+
+# A shell script's background job (`pytest ... &`) starts with SIGINT ignored, and every
+# process the tests start would inherit that: the tests of Ctrl-C would hear nothing.
+# Ctrl-C as an interactive terminal gives it; the tests of an ignored SIGINT set it up.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def make_frame(agents, step=0, time=0.0):

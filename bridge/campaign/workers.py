@@ -110,6 +110,11 @@ def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     # SIGTERM (a scheduler or systemd signalling the whole process group) stops the run
     # as the campaign's own interrupt does: it records itself, nothing is lost
     signal.signal(signal.SIGTERM, raise_interrupt)
+    # SIGINT is how the campaign stops a run (its time is up, Ctrl-C) and how an orphan
+    # learns that the campaign died. A campaign started in the background of a script
+    # (`risknet campaign ... &`, nohup) has SIGINT ignored, and its spawned workers
+    # inherited that: killed, the campaign left them running their runs to the end.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         if parent_pid is not None:
             _interrupt_when_orphaned(parent_pid)

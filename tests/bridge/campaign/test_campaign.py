@@ -280,13 +280,20 @@ def test_two_workers_complete_four_runs_and_a_rerun_does_nothing(tmp_path, capsy
     assert "4 to run, 0 already completed" in capsys.readouterr().out
 
 
-def _start_campaign(path, root, workers: int) -> subprocess.Popen:
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _start_campaign(path, root, workers: int, background: bool = False) -> subprocess.Popen:
+    """``background``: as a shell script's ``risknet campaign ... &`` starts it, with
+    SIGINT ignored (and so inherited by what it spawns)."""
     return subprocess.Popen(
         [sys.executable, "-m", "bridge.cli", "campaign", path, "--workers", str(workers)]
         + ["--out", root, "--no-progress"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_ignore_sigint if background else None,
     )
 
 
@@ -392,13 +399,16 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.mark.sumo
+@pytest.mark.parametrize("background", [False, True], ids=["", "background"])
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
-def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how):
+def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how, background):
     """Its worker used to go on as an orphan, its run 'running', and a second campaign
-    took the lock and redid that run beside it: two processes writing one run."""
+    took the lock and redid that run beside it: two processes writing one run. Started
+    in a script's background (SIGINT ignored), its workers ignored the interrupt that
+    tells them, and ran on to the end of their runs."""
     path = _write(tmp_path, ONE_LONG_RUN)
     root = tmp_path / "data"
-    proc = _start_campaign(path, root, workers=1)
+    proc = _start_campaign(path, root, workers=1, background=background)
     try:
         row = _wait_for_running_row(root, proc)
         worker = _worker_pid(row)
