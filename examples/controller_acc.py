@@ -97,7 +97,10 @@ def serve(session, key: str, acc: Acc) -> None:
     queryable = session.declare_queryable(key)
     print(f"controller_acc: answering {key} for {acc.vehicle}", flush=True)
     while True:
-        query = queryable.recv()
+        try:
+            query = queryable.recv()
+        except zenoh.ZError:  # the session closed: the controller is stopping
+            return
         with query:
             try:
                 agents = pa.ipc.open_stream(query.payload.to_bytes()).read_all()
@@ -132,10 +135,12 @@ def main(argv=None) -> int:
     cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
     signal.signal(signal.SIGTERM, _stop)
     log = open(args.log, "w") if args.log else None  # noqa: SIM115 - open for the whole run
+    worker = None
     try:
         with zenoh.open(cfg) as session:
             acc = Acc(args.vehicle, args.ttc_brake, args.forecast_brake, log)
-            threading.Thread(target=serve, args=(session, args.key, acc), daemon=True).start()
+            worker = threading.Thread(target=serve, args=(session, args.key, acc), daemon=True)
+            worker.start()
             while True:  # until SIGTERM or Ctrl-C
                 # Python runs signal handlers in the main thread, and the kernel may hand
                 # the signal to one of Zenoh's threads: a wait without timeout never woke
@@ -143,6 +148,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        # the session is closed: the answering thread's recv raises and it returns; a
+        # thread still inside Zenoh while Python shut down aborted the process (1 of 20)
+        if worker is not None:
+            worker.join(timeout=5)
         if log is not None:
             log.close()
     return 0
