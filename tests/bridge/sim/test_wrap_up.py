@@ -17,6 +17,14 @@ from bridge.sim.interrupts import interrupts_held
 from bridge.store.sinks import BackgroundWriter, PartWriter
 
 
+def _python(code: str, *args: str) -> subprocess.CompletedProcess:
+    """``code`` run by a fresh Python (a run of its own, signals its own); it exits 0."""
+    done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return done
+
+
 @pytest.mark.sumo
 def test_a_hook_that_fails_to_close_leaves_the_data_and_a_failed_row(tmp_path):
     out = tmp_path / "d"
@@ -42,9 +50,7 @@ try:
 except OSError as exc:
     print("raised", exc.strerror)
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = _python(code)
     assert done.stdout.strip().splitlines()[-2:] == [
         "told failed",
         "raised No space left on device",
@@ -118,10 +124,7 @@ else:
 """
 
     def python(arg):
-        done = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True,
-                              timeout=300)  # fmt: skip
-        assert done.returncode == 0, done.stderr
-        return done.stdout.strip().splitlines()[-1]
+        return _python(code, arg).stdout.strip().splitlines()[-1]
 
     assert python("fail") == "raised no such endpoint (test)"
     left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
@@ -151,9 +154,7 @@ try:
 except OSError as exc:
     print("raised", exc, file=sys.stderr)
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = _python(code)
     assert "raised No space left on device (test)" in done.stderr
     left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
     assert left == []
@@ -182,9 +183,7 @@ try:
 except KeyboardInterrupt:
     print("interrupted")
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = _python(code)
     assert done.stdout.strip().splitlines()[-1] == "interrupted"
     (row,) = pq.read_table(out / "runs.parquet").to_pylist()
     assert row["status"] == "interrupted" and row["finished_at"], row
@@ -214,9 +213,7 @@ except OSError as exc:
     print("raised", exc)
 print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = _python(code)
     assert done.stdout.strip().splitlines()[-2:] == [
         "raised Device or resource busy (test)",
         "True",
