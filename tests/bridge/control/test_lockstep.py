@@ -216,14 +216,16 @@ def test_a_slow_controller_is_a_timeout_too(tmp_path):
 
     def answer(agents, step):
         if step >= 2:
-            release.wait(5)  # past the run's timeout: the run gives up first
+            release.wait(60)  # past the run's timeout: the run gives up first
         return b"[]"
 
+    # 2 s, not less: the answers to steps 0 and 1 come from this process's Zenoh
+    # callback, which a busy machine may hold up for a good part of a second
     try:
-        proc = controlled_run(tmp_path, answer, "--controller-timeout", "0.3")
+        proc = controlled_run(tmp_path, answer, "--controller-timeout", "2")
     finally:
         release.set()
-    assert proc.returncode == 2 and "no reply within 0.3 s (step 2" in proc.stderr
+    assert proc.returncode == 2 and "no reply within 2 s (step 2" in proc.stderr
     assert not math.isnan(read_table(tmp_path, "agents").column("x").to_numpy()[0])
 
 
