@@ -87,5 +87,19 @@ def a_thread_besides_main(pid: int) -> int:
     return max(others)
 
 
+def sigterm_to_a_thread(argv, ready: str) -> int:
+    """Start ``argv``; once its first line of output has ``ready`` in it, send SIGTERM to
+    one of its threads other than main (one of Zenoh's); its exit code (killed after 30 s)."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert ready in proc.stdout.readline(), proc.stderr.read()
+        tgkill(proc.pid, a_thread_besides_main(proc.pid), signal.SIGTERM)
+        return proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 #: tgkill by its syscall number, /proc/PID/task: Linux on x86_64 only
 TGKILL_HERE = sys.platform.startswith("linux") and os.uname().machine == "x86_64"

@@ -234,15 +234,14 @@ def _controller_main(endpoint: str, key: str) -> int:
 
     import zenoh
 
+    from bridge.sim.interrupts import raise_interrupt
+
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-
-    def stop(signum, frame) -> None:  # raising, not setting an Event: see bridge.cli.serve
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop)
+    # raising, not setting an Event a wait could hold the lock of (bridge.cli.serve)
+    signal.signal(signal.SIGTERM, raise_interrupt)
 
     def answer(query) -> None:  # nothing to decode: answering on Zenoh's thread is fine
         with query:

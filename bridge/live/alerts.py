@@ -239,12 +239,10 @@ class AlertTracker:
         keys_l, values_l = keys.tolist(), hot_values.tolist()
         # the level in the values' own precision, as numpy compares them (float32)
         threshold = hot_values.dtype.type(rule.threshold).item()
-        if active:
-            hot = set(keys_l)
-            leaving = [k for k in active if k not in hot]
-            undefined = (
-                self._undefined_keys(rule, scores, frame, step_rows, leaving) if leaving else set()
-            )
+        hot = set(keys_l)
+        leaving = [k for k in active if k not in hot]
+        if leaving:
+            undefined = self._undefined_keys(rule, scores, frame, step_rows, leaving)
             for k in leaving:
                 state = active[k]
                 if k in undefined:  # scored, but its value undefined: wait and see
@@ -258,22 +256,16 @@ class AlertTracker:
                 if present is None:
                     present = set(frame.agent_id.tolist())
                 messages.append(self._cleared(rule, active.pop(k), frame, present, k))
-            candidates = []
-            for idx, (k, value) in enumerate(zip(keys_l, values_l, strict=True)):
-                state = active.get(k)
-                if state is not None:  # open and still hot
-                    state.undefined_since = None
-                    state.value = value
-                    if (value > state.peak) if higher else (value < state.peak):
-                        state.peak = value
-                elif (value >= threshold) if higher else (value <= threshold):
-                    candidates.append(idx)
-        else:
-            candidates = [
-                idx
-                for idx, value in enumerate(values_l)
-                if ((value >= threshold) if higher else (value <= threshold))
-            ]
+        candidates = []
+        for idx, (k, value) in enumerate(zip(keys_l, values_l, strict=True)):
+            state = active.get(k)
+            if state is not None:  # open and still hot
+                state.undefined_since = None
+                state.value = value
+                if (value > state.peak) if higher else (value < state.peak):
+                    state.peak = value
+            elif (value >= threshold) if higher else (value <= threshold):
+                candidates.append(idx)
         room = self.max_active - len(active)
         if len(candidates) > room:
             self.suppressed += len(candidates) - max(room, 0)

@@ -403,6 +403,12 @@ class _Run:
         )
         self.sinks: list[Sink] = []
         self.hooks: list[StepHook] = []
+        self.finisher: StepFinisher | None = None
+        # From the first row on, only loop's wrap-up may end the run, so an interrupt is
+        # held from just before the row until loop's try: one that came just after the
+        # row (a campaign killed as its worker began a run: the worker is interrupted)
+        # left the row 'running' for good, the data cleared or the tables unclosed.
+        self._until_loop = contextlib.ExitStack()
         try:
             self.parquet = ParquetSink(
                 self.root,
@@ -430,11 +436,6 @@ class _Run:
                 finish_many=self._finish_steps if batched else None,
             )
             self.session.on_fatal.append(self._on_sumo_failure)
-            # From the first row on, only loop's wrap-up may end the run, so an interrupt
-            # is held until loop's try: one that came just after the row (a campaign
-            # killed as its worker began a run: the worker is interrupted) left the row
-            # 'running' for good, the data cleared or the tables unclosed.
-            self._until_loop = contextlib.ExitStack()
             self._until_loop.enter_context(interrupts_held())
             upsert_run(self.root, self.record)
         except BaseException:
@@ -442,7 +443,7 @@ class _Run:
             # start's own error is the one to see. SUMO is closed too: while it is open
             # the process's stderr goes to its log, and the error would end up there.
             try:
-                if hasattr(self, "finisher"):
+                if self.finisher is not None:
                     self.finisher.close(raise_error=False)
                 close_all((*self.hooks, *self.sinks), "failed")
                 self.session.close()
@@ -450,8 +451,7 @@ class _Run:
             finally:
                 # the handlers back whatever the cleanup met; a held interrupt is
                 # raised now (it was one all along)
-                if hasattr(self, "_until_loop"):
-                    self._until_loop.close()
+                self._until_loop.close()
             raise
 
     def _score(self, state: StepState) -> tuple[StepState, PairScores]:

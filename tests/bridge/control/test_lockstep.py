@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import socket
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 import zenoh
-from helpers import TGKILL_HERE, a_thread_besides_main, read_table, risknet, sorted_table, tgkill
+from helpers import TGKILL_HERE, read_table, risknet, sigterm_to_a_thread, sorted_table
 
 pytestmark = pytest.mark.sumo  # real SUMO runs in their own processes
 
@@ -54,18 +53,8 @@ def test_the_acc_example_stops_on_a_sigterm_taken_by_another_thread():
     # its main thread waited with no timeout for an Event the SIGTERM handler would set,
     # and a SIGTERM handed to one of Zenoh's threads never woke it
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    controller = subprocess.Popen(
-        [sys.executable, EXAMPLE, "--listen", endpoint, "--vehicle", "eb.3"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert "answering risknet/acc" in controller.stdout.readline(), controller.stderr.read()
-        tgkill(controller.pid, a_thread_besides_main(controller.pid), signal.SIGTERM)
-        assert controller.wait(timeout=30) == 0
-    finally:
-        if controller.poll() is None:
-            controller.kill()
-            controller.wait()
+    argv = [sys.executable, EXAMPLE, "--listen", endpoint, "--vehicle", "eb.3"]
+    assert sigterm_to_a_thread(argv, "answering risknet/acc") == 0
 
 
 def test_the_acc_example_drives_its_vehicle_and_same_seed_same_controller_same_tables(tmp_path):

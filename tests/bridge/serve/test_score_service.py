@@ -4,7 +4,6 @@ client (``risknet.client``) in the test, a real SUMO run's stored frame as the q
 from __future__ import annotations
 
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
-from helpers import TGKILL_HERE, a_thread_besides_main, read_table, risknet, tgkill
+from helpers import TGKILL_HERE, read_table, risknet, sigterm_to_a_thread
 
 from risknet.client import ScoreClient, ScoreError, encode_frames
 
@@ -251,15 +250,5 @@ def test_a_sigterm_taken_by_another_thread_ends_the_service(command):
     # the main thread, which slept in a wait with no timeout and was never woken: the
     # service outlived its SIGTERM (2 of 30 under load, always when sent to a thread).
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "bridge.cli", command, "--listen", endpoint],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert "Ctrl-C stops" in proc.stdout.readline(), proc.stderr.read()
-        tgkill(proc.pid, a_thread_besides_main(proc.pid), signal.SIGTERM)  # Zenoh's
-        assert proc.wait(timeout=30) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    argv = [sys.executable, "-m", "bridge.cli", command, "--listen", endpoint]
+    assert sigterm_to_a_thread(argv, "Ctrl-C stops") == 0
