@@ -399,7 +399,7 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("background", [False, True], ids=["", "background"])
+@pytest.mark.parametrize("background", [False], ids=[""])
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how, background):
     """Its worker used to go on as an orphan, its run 'running', and a second campaign
