@@ -16,7 +16,7 @@ from typing import Any
 from bridge.campaign.lock import hold_shared
 from bridge.campaign.spec import CampaignError
 from bridge.live.options import LiveOptions
-from bridge.sim.interrupts import raise_interrupt
+from bridge.sim.interrupts import DebouncedInterrupt
 from bridge.sim.run import execute_run
 from bridge.sim.spec import RunSpec
 from bridge.store.layout import clear_run
@@ -99,6 +99,21 @@ def _interrupt_when_orphaned(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
 
+def _take_interrupts() -> None:
+    """How a worker takes SIGINT and SIGTERM (in its main thread)."""
+    # SIGTERM (a scheduler or systemd signalling the whole process group) stops the run
+    # as the campaign's own interrupt does: it records itself, nothing is lost.
+    # SIGINT is how the campaign stops a run (its time is up, Ctrl-C) and how an orphan
+    # learns that the campaign died. A campaign started in the background of a script
+    # (`risknet campaign ... &`, nohup) has SIGINT ignored, and its spawned workers
+    # inherited that: killed, the campaign left them running their runs to the end.
+    # One interrupt for a burst of them: an orphan gets the parent-death signal more
+    # than once, and the repeats would cut its run's wrap-up short.
+    interrupt = DebouncedInterrupt()
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
+
+
 def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     """Run the tasks the parent sends, one SUMO session at a time, until told to stop.
 
@@ -107,14 +122,7 @@ def _worker_main(conn, lock_path=None, parent_pid=None) -> None:
     holds the campaign's lock, shared, for its life (``bridge.campaign.lock``),
     and is interrupted when the campaign's process dies.
     """
-    # SIGTERM (a scheduler or systemd signalling the whole process group) stops the run
-    # as the campaign's own interrupt does: it records itself, nothing is lost
-    signal.signal(signal.SIGTERM, raise_interrupt)
-    # SIGINT is how the campaign stops a run (its time is up, Ctrl-C) and how an orphan
-    # learns that the campaign died. A campaign started in the background of a script
-    # (`risknet campaign ... &`, nohup) has SIGINT ignored, and its spawned workers
-    # inherited that: killed, the campaign left them running their runs to the end.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _take_interrupts()
     try:
         if parent_pid is not None:
             _interrupt_when_orphaned(parent_pid)

@@ -7,11 +7,39 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 
 
 def raise_interrupt(signum, frame) -> None:
     """A signal handler: the signal stops the main thread as Ctrl-C does."""
     raise KeyboardInterrupt
+
+
+class DebouncedInterrupt:
+    """A signal handler that stops the main thread as Ctrl-C does, once for a burst: a
+    signal within ``burst_s`` of the last one that interrupted is dropped.
+
+    For a campaign's worker, whose run must not have its wrap-up cut short by signals
+    that repeat the first. Linux sends the parent-death signal each time a child is
+    handed to a new parent, and a killed campaign's threads die one after the other, so
+    an orphaned worker gets SIGINT two or more times within milliseconds; one that
+    landed after the first KeyboardInterrupt and before the wrap-up held signals left
+    the run's row 'running' for good (1 killed campaign in 10 under load). A signal
+    after the burst interrupts again, in case the first was lost (a KeyboardInterrupt
+    raised inside a finaliser is only printed)."""
+
+    BURST_S = 1.0
+
+    def __init__(self, burst_s: float = BURST_S, clock=time.monotonic) -> None:
+        self.burst_s, self.clock = burst_s, clock
+        self.last: float | None = None
+
+    def __call__(self, signum, frame) -> None:
+        now = self.clock()
+        if self.last is not None and now - self.last < self.burst_s:
+            return
+        self.last = now
+        raise KeyboardInterrupt
 
 
 @contextlib.contextmanager

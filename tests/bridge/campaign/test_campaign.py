@@ -389,6 +389,29 @@ def test_a_sigterm_to_a_worker_stops_its_run_as_an_interrupt(tmp_path):
     assert read_table(root, "agents").num_rows == after["agent_steps"] > 0
 
 
+def test_a_worker_takes_a_burst_of_signals_as_one_interrupt():
+    """An orphaned worker gets the parent-death SIGINT once per thread of its dead
+    campaign: a second one, landing after the first's KeyboardInterrupt and before the
+    run's wrap-up held signals, ended the process with the run's row 'running' and its
+    last steps lost (1 killed campaign in 10 under load; the killed-campaign test above
+    met it). The repeats, SIGINT or SIGTERM, are dropped."""
+    code = """
+import os, signal
+from bridge.campaign.workers import _take_interrupts
+_take_interrupts()
+try:
+    os.kill(os.getpid(), signal.SIGINT)
+    raise SystemExit("the first SIGINT did not interrupt")
+except KeyboardInterrupt:
+    pass
+os.kill(os.getpid(), signal.SIGINT)
+os.kill(os.getpid(), signal.SIGTERM)
+print("the repeats dropped")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "the repeats dropped" in proc.stdout, proc.stderr
+
+
 def _gone(pid: int) -> bool:
     """Whether process ``pid`` has ended (it is not our child: no wait() for it)."""
     try:
@@ -399,7 +422,7 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("background", [False], ids=[""])
+@pytest.mark.parametrize("background", [False, True], ids=["", "background"])
 @pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how, background):
     """Its worker used to go on as an orphan, its run 'running', and a second campaign
@@ -422,12 +445,9 @@ def test_a_killed_campaign_takes_its_workers_with_it(tmp_path, how, background):
     else:
         assert proc.returncode == -signal.SIGKILL
     _poll(lambda: _gone(worker), 60, "the worker went on without its campaign")
-
-    def interrupted():
-        now = _rows(root)[row["run_id"]]
-        return now if now["status"] == "interrupted" else None
-
-    done = _poll(interrupted, 60, f"{row['run_id']} never became interrupted")
+    # the worker was the row's last writer: what it left is final
+    done = _rows(root)[row["run_id"]]
+    assert done["status"] == "interrupted", (done, err)
     assert done["finished_at"] and done["steps"] < 6000
     # the lock is free again: the campaign resumes the run (dry run: nothing started)
     again = risknet("campaign", path, "--out", root, "--dry-run")

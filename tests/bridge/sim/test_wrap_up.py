@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from helpers import read_table
 
-from bridge.sim.interrupts import interrupts_held
+from bridge.sim.interrupts import DebouncedInterrupt, interrupts_held
 from bridge.store.sinks import BackgroundWriter, PartWriter
 
 
@@ -262,3 +262,17 @@ def test_a_terminate_the_command_turned_into_an_interrupt_is_held_too():
                 done.append("the rest of the wrap-up")
     assert done == ["the rest of the wrap-up"]
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_a_burst_of_signals_interrupts_once_and_a_later_signal_again():
+    now = [100.0]
+    handler = DebouncedInterrupt(burst_s=1.0, clock=lambda: now[0])
+    with pytest.raises(KeyboardInterrupt):
+        handler(signal.SIGINT, None)
+    now[0] += 0.2
+    handler(signal.SIGINT, None)  # a repeat within the burst: dropped
+    now[0] += 0.7
+    handler(signal.SIGTERM, None)  # 0.9 s after the one that interrupted: still dropped
+    now[0] += 0.2
+    with pytest.raises(KeyboardInterrupt):  # 1.1 s after it: the first may have been lost
+        handler(signal.SIGINT, None)
