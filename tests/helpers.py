@@ -87,6 +87,14 @@ def a_thread_besides_main(pid: int) -> int:
     return max(others)
 
 
+def run_python(code: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``code`` run by a fresh Python (a run of its own, signals its own); it exits 0."""
+    done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return done
+
+
 def sigterm_to_a_thread(argv, ready: str) -> int:
     """Start ``argv``; once its first line of output has ``ready`` in it, send SIGTERM to
     one of its threads other than main (one of Zenoh's); its exit code (killed after 30 s)."""

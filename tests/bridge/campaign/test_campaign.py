@@ -14,7 +14,7 @@ import pytest
 
 from bridge.campaign.spec import CampaignError, load_campaign
 from bridge.cli import main
-from tests.helpers import SUMO_FAILS_AT_3S, read_table, risknet
+from tests.helpers import SUMO_FAILS_AT_3S, read_table, risknet, run_python
 
 EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "demo-campaign.toml"
 
@@ -408,8 +408,7 @@ os.kill(os.getpid(), signal.SIGINT)
 os.kill(os.getpid(), signal.SIGTERM)
 print("the repeats dropped")
 """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0 and "the repeats dropped" in proc.stdout, proc.stderr
+    assert "the repeats dropped" in run_python(code, timeout=60).stdout
 
 
 def _gone(pid: int) -> bool:
@@ -660,9 +659,7 @@ left = (root / "agents").exists() and any((root / "agents").rglob("run=redo"))
 print(result["status"], row["status"], left)
 print(row["error"])
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = run_python(code)
     status, error = done.stdout.strip().splitlines()[-2:]
     assert status == "failed failed False"
     assert "missing.pt" in error

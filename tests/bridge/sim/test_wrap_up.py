@@ -3,26 +3,16 @@ everything else and writes its row as failed; a failed table write still lets th
 other tables finish; a second interrupt waits for the wrap-up's end."""
 
 import signal
-import subprocess
-import sys
 import threading
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from helpers import read_table
+from helpers import read_table, run_python
 
 from bridge.sim.interrupts import DebouncedInterrupt, interrupts_held
 from bridge.store.sinks import BackgroundWriter, PartWriter
-
-
-def _python(code: str, *args: str) -> subprocess.CompletedProcess:
-    """``code`` run by a fresh Python (a run of its own, signals its own); it exits 0."""
-    done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    return done
 
 
 @pytest.mark.sumo
@@ -50,7 +40,7 @@ try:
 except OSError as exc:
     print("raised", exc.strerror)
 """
-    done = _python(code)
+    done = run_python(code)
     assert done.stdout.strip().splitlines()[-2:] == [
         "told failed",
         "raised No space left on device",
@@ -124,7 +114,7 @@ else:
 """
 
     def python(arg):
-        return _python(code, arg).stdout.strip().splitlines()[-1]
+        return run_python(code, arg).stdout.strip().splitlines()[-1]
 
     assert python("fail") == "raised no such endpoint (test)"
     left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
@@ -154,7 +144,7 @@ try:
 except OSError as exc:
     print("raised", exc, file=sys.stderr)
 """
-    done = _python(code)
+    done = run_python(code)
     assert "raised No space left on device (test)" in done.stderr
     left = [p.relative_to(out) for p in out.rglob("*") if p.is_file()] if out.exists() else []
     assert left == []
@@ -183,7 +173,7 @@ try:
 except KeyboardInterrupt:
     print("interrupted")
 """
-    done = _python(code)
+    done = run_python(code)
     assert done.stdout.strip().splitlines()[-1] == "interrupted"
     (row,) = pq.read_table(out / "runs.parquet").to_pylist()
     assert row["status"] == "interrupted" and row["finished_at"], row
@@ -213,7 +203,7 @@ except OSError as exc:
     print("raised", exc)
 print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 """
-    done = _python(code)
+    done = run_python(code)
     assert done.stdout.strip().splitlines()[-2:] == [
         "raised Device or resource busy (test)",
         "True",
