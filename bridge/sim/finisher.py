@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 import time as wallclock
 from collections.abc import Callable
 
@@ -40,8 +41,14 @@ class StepFinisher:
     call and written together, which spreads the per-call cost of the numpy glue
     over the steps (docs/performance.md). Inline, a step waits for at most
     ``BATCH_STEPS`` steps or ``BATCH_AGENTS`` agents, and at most ``BATCH_WAIT_S``
-    of wall time (live subscribers and paced runs see every step soon); in the
-    background the second thread takes the steps queued when it turns to them.
+    of wall time (live subscribers and paced runs see every step soon). In the
+    background the second thread, once it finds a step queued, waits for a batch the
+    same way: up to ``BATCH_STEPS`` steps, ``BATCH_AGENTS`` agents or ``BATCH_WAIT_S``
+    after the first was queued. Without that wait it kept up with SUMO and took the
+    steps one at a time: the default city (~200 road users, SUMO's step ~3 ms)
+    finished 1.1 steps a batch (5.4 with the wait) and paid the numpy calls of
+    scoring and alerting once per step (docs/performance.md, "Batches in the
+    background").
 
     Once a step fails the finisher stays failed: no later step is finished,
     whether it was queued before the failure or submitted after it (a sink never
@@ -84,7 +91,9 @@ class StepFinisher:
         self.wait_s = 0.0  # [s] the stepping thread spent waiting for the finisher
         if background:
             self._queue: collections.deque = collections.deque()
+            self._queued_at: collections.deque = collections.deque()  # time.monotonic()
             self._queued_agents = 0
+            self._draining = False
             self._changed = threading.Condition()
             self._thread = threading.Thread(target=self._loop, name="risknet-finisher", daemon=True)
             self._thread.start()
@@ -94,6 +103,7 @@ class StepFinisher:
             with self._changed:
                 while not self._queue:
                     self._changed.wait()
+                self._wait_for_batch()
                 items = self._take()
             if not items:  # the end
                 return
@@ -108,8 +118,28 @@ class StepFinisher:
             with self._changed:
                 for item in items:
                     self._queue.popleft()
+                    self._queued_at.popleft()
                     self._queued_agents -= item[0].frame.n
                 self._changed.notify_all()
+
+    def _wait_for_batch(self) -> None:
+        """(Under the lock, the queue not empty.) Until a batch is queued, or the first
+        queued step has waited ``BATCH_WAIT_S``, when steps are finished together.
+        Real time, not ``wallclock``: a clock moved by hand must not stall the thread."""
+        if self._finish_many is None:
+            return
+        queue = self._queue
+        while not (
+            len(queue) >= self.BATCH_STEPS
+            or self._queued_agents >= self.BATCH_AGENTS
+            or queue[-1] is None  # the end: the rest now
+            or queue[-1][1] is not None  # a scored step is finished on its own
+            or self._draining
+        ):
+            left = self._queued_at[0] + self.BATCH_WAIT_S - time.monotonic()
+            if left <= 0.0:
+                return
+            self._changed.wait(left)
 
     def _take(self) -> list:
         """The steps at the queue's head to finish together (under the lock)."""
@@ -149,6 +179,7 @@ class StepFinisher:
             while self._queue and self._queued_agents + agents > self.max_agents:
                 self._changed.wait()
             self._queue.append(item)
+            self._queued_at.append(time.monotonic())
             self._queued_agents += agents
             self._changed.notify_all()
         self.wait_s += wallclock.perf_counter() - t0
@@ -156,8 +187,11 @@ class StepFinisher:
     def _drain(self) -> None:
         t0 = wallclock.perf_counter()
         with self._changed:
+            self._draining = True  # the second thread takes what is queued at once
+            self._changed.notify_all()
             while self._queue:
                 self._changed.wait()
+            self._draining = False
         self.wait_s += wallclock.perf_counter() - t0
 
     def _choose(self, sumo_cpu_s: float) -> None:

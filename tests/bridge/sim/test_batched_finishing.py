@@ -181,3 +181,46 @@ def test_a_run_writes_the_same_whether_its_steps_are_finished_together_or_alone(
         b = sorted_table(tmp_path / "alone", table, keys)
         assert len(a) > {"pairs": 50_000, "agents": 5_000, "encounters": 100}[table], table
         pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
+def test_the_second_thread_waits_for_a_batch_but_not_for_ever(monkeypatch):
+    """In the background a batch fills up before it is finished (BATCH_STEPS here:
+    the wait is made longer than the test), while a lone step goes once it has waited
+    BATCH_WAIT_S, and a switch to inline or the close does not wait at all."""
+    calls, done = [], threading.Event()
+
+    def one(state, scores):
+        calls.append([state.k])
+        done.set()
+
+    def many(states):
+        calls.append([s.k for s in states])
+        done.set()
+
+    monkeypatch.setattr(StepFinisher, "BATCH_WAIT_S", 1e6)
+    finisher = StepFinisher(one, background=True, finish_many=many)
+    for k in range(StepFinisher.BATCH_STEPS + 3):
+        finisher.submit(_step(k), None, LONG)
+    assert done.wait(30)
+    assert calls == [list(range(StepFinisher.BATCH_STEPS))]  # not one at a time
+    # The three left wait for more; a run of short steps turns the finisher inline
+    # (after ~20 of them, as the smoothed step time falls), which drains the queue:
+    # the second thread takes what is queued at once.
+    switched = threading.Thread(
+        target=lambda: [finisher.submit(_step(100 + k), None, SHORT) for k in range(40)]
+    )
+    switched.start()
+    switched.join(30)
+    assert not switched.is_alive(), "the switch to inline waited for a batch to fill"
+    assert not finisher._queue and finisher._inline
+    finisher.close()
+    assert [k for call in calls for k in call] == [*range(35), *range(100, 140)]
+
+    monkeypatch.setattr(StepFinisher, "BATCH_WAIT_S", 0.05)
+    calls.clear()
+    done.clear()
+    finisher = StepFinisher(one, background=True, finish_many=many)
+    finisher.submit(_step(0), None, LONG)
+    assert done.wait(30)  # alone, once it had waited
+    assert calls == [[0]]
+    finisher.close()

@@ -202,9 +202,12 @@ def test_an_error_on_the_second_thread_fails_the_run(tmp_path):
     assert proc.stdout.splitlines() == ["closed failed 20", "raised disk full (test)"]
     run = pq.read_table(tmp_path / "d" / "runs.parquet").to_pylist()[0]
     assert run["status"] == "failed" and run["error"] == "OSError: disk full (test)"
-    # the Parquet sink (first) wrote every step up to the failing one, and no later one
+    # The Parquet sink (first) wrote every step up to the failing one, and no later
+    # batch: steps finished together reach the sinks together, so it may hold the
+    # rest of the failing step's batch, and no step after that.
     steps = set(read_table(tmp_path / "d", "agents").column("step").to_pylist())
-    assert steps == set(range(1, 21))
+    assert steps == set(range(1, max(steps) + 1))
+    assert 20 <= max(steps) < 20 + StepFinisher.BATCH_STEPS
 
 
 def _step(k: int, agents: int = 100) -> SimpleNamespace:
