@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -22,6 +23,10 @@ from risknet.frame import KIND_LABELS, PairScores, ScoredSteps
 if TYPE_CHECKING:
     pass
 
+
+# Up to this many rows past a rule's clear level in a batch, they are keyed in Python
+# (see AlertTracker._few_hot_pairs); more, with numpy.
+FEW_HOT_ROWS = 32
 
 _RULE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([^:\s]+)\s*(?::\s*(\S+))?\s*$")
 
@@ -181,6 +186,8 @@ class AlertTracker:
         codes depend on which ids came first, and so on how the steps were batched."""
         values = scores.measures[rule.column]
         rows = np.flatnonzero(rule.past(values, rule.clear))
+        if rows.size <= FEW_HOT_ROWS:
+            return self._few_hot_pairs(rule, scores, bounds, rows, values[rows])
         step = np.searchsorted(bounds, rows, side="right") - 1
         keys = self._pair_keys(scores, rows)
         hot_values = values[rows]
@@ -193,6 +200,41 @@ class AlertTracker:
         pick = np.sort(order[first])
         at = np.searchsorted(step[pick], np.arange(len(bounds)), side="left")
         return keys[pick], rows[pick], hot_values[pick], at
+
+    def _few_hot_pairs(self, rule, scores, bounds, rows, hot_values):
+        """:meth:`_hot_pairs` for a few rows, in Python: the same result (ids coded in
+        the same order, ties to the earlier row), without its dozen numpy calls, which
+        cost more than the rows: the default city, scored about a step at a time in the
+        background, spent more on its two alert rules than on Parquet."""
+        frame, pairs = scores.frame, scores.pairs
+        rows_l, values_l = rows.tolist(), hot_values.tolist()
+        ids, code = frame.agent_id, self._ids.code
+        ci = [code(ids[a]) for a in pairs.i[rows].tolist()]
+        cj = [code(ids[b]) for b in pairs.j[rows].tolist()]
+        bounds_l = bounds.tolist()
+        higher = rule.higher_is_riskier
+        best: dict[tuple[int, int], int] = {}  # (step, pair key) -> position of its riskiest
+        steps = []
+        for pos, (row, a, b, value) in enumerate(zip(rows_l, ci, cj, values_l, strict=True)):
+            step = bisect.bisect_right(bounds_l, row) - 1
+            steps.append(step)
+            key = (step, (min(a, b) << 32) | max(a, b))
+            kept = best.get(key)
+            if kept is None or ((value > values_l[kept]) if higher else (value < values_l[kept])):
+                best[key] = pos
+        picked = sorted(best.values())
+        at = [0] * len(bounds_l)
+        for pos in picked:
+            at[steps[pos] + 1] += 1
+        for k in range(1, len(at)):
+            at[k] += at[k - 1]
+        keys = [(min(ci[pos], cj[pos]) << 32) | max(ci[pos], cj[pos]) for pos in picked]
+        return (
+            np.array(keys, dtype=np.int64),
+            rows[picked],
+            hot_values[picked],
+            np.array(at, dtype=np.int64),
+        )
 
     def _pair_keys(self, scores: PairScores, rows) -> np.ndarray:
         """The unordered pair key of each of ``rows`` (indices or a slice) of ``scores``:

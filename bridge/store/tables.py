@@ -166,6 +166,14 @@ class Vocabulary:
             codes[new] = np.fromiter(map(index.__getitem__, unseen), np.int32, count=new.size)
         return codes
 
+    def code(self, word: str) -> int:
+        """One value's code (a new word gets the next): :meth:`codes` for a few values."""
+        code = self._index.get(word)
+        if code is None:
+            code = self._index[word] = len(self._words)
+            self._words.append(word)
+        return code
+
     def word(self, code: int) -> str:
         return self._words[code]
 

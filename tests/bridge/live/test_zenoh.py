@@ -181,6 +181,31 @@ def test_alerts_of_steps_handed_over_together_are_those_of_one_at_a_time(sizes, 
     assert sum(not messages for messages in expected) > 30  # steps with nothing to say
 
 
+@pytest.mark.parametrize("arrivals", [False, True])
+def test_a_few_hot_pairs_keyed_in_python_alert_as_keyed_with_numpy(monkeypatch, arrivals):
+    """The two ways of keying the rows past a clear level give the same messages,
+    one step at a time and in batches (suppressions, arrivals and ties included)."""
+    from conftest import batch_of
+
+    from bridge.live import alerts
+
+    steps = list(_alert_steps(arrivals=arrivals))
+    rules = default_alert_rules()
+
+    def messages(few_rows):
+        monkeypatch.setattr(alerts, "FEW_HOT_ROWS", few_rows)
+        one = AlertTracker(rules, run_id="r", max_active=6)
+        batched = AlertTracker(rules, run_id="r", max_active=6)
+        got = [one.update(scores) for scores in steps]
+        for start in range(0, len(steps), 16):
+            got += batched.update_steps(batch_of(steps[start : start + 16]))
+        return got, one.suppressed + batched.suppressed
+
+    in_numpy, in_python = messages(-1), messages(10**9)
+    assert in_python == in_numpy
+    assert sum(len(m) for m in in_numpy[0]) > 80 and in_numpy[1] > 0
+
+
 def test_two_rules_on_one_measure_each_keep_their_own_alerts():
     """Two levels of ``field``: together they raise and clear what each raises and
     clears alone (the open alerts were once kept per measure, so the second rule's
