@@ -60,11 +60,14 @@ class StepFinisher:
 
     BACKGROUND_ABOVE_S = 1.0e-3
     INLINE_BELOW_S = 0.5e-3
-    # Tens of steps spread the ~40 us of numpy calls around a call to the kernels and
-    # the sinks' coding. 2,048 agents keep a batch's transient columns to a few MB:
-    # the default city (~170 agents, finished in the background) peaked 6-9 MiB
-    # higher batched than one step at a time.
-    BATCH_STEPS = 32
+    # Many steps spread the numpy calls around a call to the kernels and the sinks'
+    # coding: a small scene has few pairs a step, and there those calls are most of
+    # the finishing (the default roundabout, ~11 road users: 17% less finishing time
+    # a step with up to 128 steps a batch than with 32). A busier scene meets the
+    # agents' bound first (the intersection, ~33: ~62 steps). 2,048 agents keep a
+    # batch's transient columns to a few MB: the default city (~170 agents, finished
+    # in the background) peaked 6-9 MiB higher batched than one step at a time.
+    BATCH_STEPS = 128
     BATCH_AGENTS = 2048
     BATCH_WAIT_S = 0.02
 

@@ -53,11 +53,12 @@ def _recording():
 def test_inline_steps_wait_for_a_full_batch_many_agents_or_a_short_time(clock):
     calls, one, many = _recording()
     finisher = StepFinisher(one, background=False, finish_many=many)
-    for k in range(70):
+    batch = StepFinisher.BATCH_STEPS
+    for k in range(2 * batch + 6):
         finisher.submit(_step(k), None, SHORT)
-    assert calls == [list(range(32)), list(range(32, 64))]  # BATCH_STEPS at a time
+    assert calls == [list(range(batch)), list(range(batch, 2 * batch))]  # BATCH_STEPS each
     finisher.close()  # the rest, at the end
-    assert calls[-1] == list(range(64, 70))
+    assert calls[-1] == list(range(2 * batch, 2 * batch + 6))
     calls.clear()
     for k in range(4):  # 600 agents a step: BATCH_AGENTS (2,048) after four
         finisher.submit(_step(k, 600), None, SHORT)
@@ -112,14 +113,15 @@ def test_the_second_thread_takes_the_queued_steps_together():
         calls.append([s.k for s in states])
 
     finisher = StepFinisher(one, background=True, finish_many=many)
+    batch = StepFinisher.BATCH_STEPS
     finisher.submit(_step(0), None, LONG)
     assert started.wait(30)
-    for k in range(1, 41):
+    for k in range(1, batch + 9):
         finisher.submit(_step(k), None, LONG)
     release.set()
     finisher.close()
-    assert calls[:2] == [[0], list(range(1, 33))]  # BATCH_STEPS at most
-    assert [k for call in calls for k in call] == list(range(41))
+    assert calls[:2] == [[0], list(range(1, batch + 1))]  # BATCH_STEPS at most
+    assert [k for call in calls for k in call] == list(range(batch + 9))
 
 
 def test_a_failed_batch_stops_every_later_step(clock):
@@ -129,12 +131,13 @@ def test_a_failed_batch_stops_every_later_step(clock):
         raise ValueError("disk full (test)")
 
     finisher = StepFinisher(one, background=False, finish_many=many)
+    batch = StepFinisher.BATCH_STEPS
     with pytest.raises(ValueError, match="disk full"):
-        for k in range(40):
+        for k in range(batch + 8):
             finisher.submit(_step(k), None, SHORT)
-    assert k == 31  # raised on the step that filled the batch
+    assert k == batch - 1  # raised on the step that filled the batch
     with pytest.raises(ValueError, match="disk full"):
-        finisher.submit(_step(40), None, SHORT)
+        finisher.submit(_step(batch + 8), None, SHORT)
     finisher.close()  # raised already
     assert calls == []
 
@@ -144,7 +147,7 @@ def test_a_run_writes_the_same_whether_its_steps_are_finished_together_or_alone(
     tmp_path, monkeypatch
 ):
     """The default intersection (pedestrians, cyclists, signals), 40 s, in one process:
-    batches of up to 32 steps against one step at a time."""
+    batches of up to BATCH_STEPS steps against one step at a time."""
     from bridge.sim import run as run_module
     from bridge.sim.run import execute_run
     from bridge.sim.spec import RunSpec
@@ -214,7 +217,10 @@ def test_the_second_thread_waits_for_a_batch_but_not_for_ever(monkeypatch):
     assert not switched.is_alive(), "the switch to inline waited for a batch to fill"
     assert not finisher._queue and finisher._inline
     finisher.close()
-    assert [k for call in calls for k in call] == [*range(35), *range(100, 140)]
+    assert [k for call in calls for k in call] == [
+        *range(StepFinisher.BATCH_STEPS + 3),
+        *range(100, 140),
+    ]
 
     monkeypatch.setattr(StepFinisher, "BATCH_WAIT_S", 0.05)
     calls.clear()
