@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bridge.benchmarks.sumo import compare, measure
+from bridge.benchmarks.sumo import compare, measure, pair_order
 
 FAMILIES = ("highway", "intersection", "roundabout", "city")
 #: ~5,000 road users at once (no pedestrians: the scale figure is about vehicles)
@@ -35,8 +35,8 @@ def ratio_by_family(duration: float, repeats: int, families=FAMILIES) -> dict:
     ratios, per_repeat, memory, vehicles = {}, {}, {}, {}
     for family in families:
         runs: dict[str, list[dict]] = {"bare": [], "full": []}
-        for _ in range(repeats):
-            for mode in ("bare", "full"):  # alternate, so drift hits both alike
+        for repeat in range(repeats):
+            for mode in pair_order(("bare", "full"), repeat):
                 runs[mode].append(measure(mode, family, {}, 1, duration))
         # paired, as bridge.benchmarks.sumo.compare: the median of each pair's own ratio
         paired = [f["vehicle_steps_per_s"] / b["vehicle_steps_per_s"]

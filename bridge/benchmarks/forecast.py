@@ -21,12 +21,12 @@ import numpy as np
 
 
 def forecast_runs(duration: float = 60.0, repeats: int = 3) -> dict:
-    from bridge.benchmarks.sumo import HIGHWAY_400, measure
+    from bridge.benchmarks.sumo import HIGHWAY_400, measure, pair_order
 
     modes = ("bare", "forecast_cv", "forecast_learned")
     rates: dict[str, list[float]] = {m: [] for m in modes}
-    for _ in range(repeats):
-        for mode in modes:
+    for repeat in range(repeats):
+        for mode in pair_order(modes, repeat):
             result = measure(mode, "highway", HIGHWAY_400, duration=duration)
             rates[mode].append(result["vehicle_steps_per_s"])
     med = {m: statistics.median(v) for m, v in rates.items()}

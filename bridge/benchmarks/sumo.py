@@ -154,6 +154,14 @@ def measure(
     return result
 
 
+def pair_order(modes: tuple[str, ...], repeat: int) -> tuple[str, ...]:
+    """The order of a repeat's runs: as given, then reversed, and so on. A repeat's later
+    runs tend to be faster (bare stepping twice in a row: the second run 3-12 % faster,
+    medians of 6-8 pairs, docs/performance.md), so a fixed order would favour the mode
+    run last."""
+    return tuple(modes) if repeat % 2 == 0 else tuple(reversed(modes))
+
+
 def compare(
     family: str = "highway",
     params=None,
@@ -167,8 +175,8 @@ def compare(
     and added costs paired (each repeat's own, then the median)."""
     params = HIGHWAY_400 if params is None and family == "highway" else (params or {})
     runs: dict[str, list[dict]] = {m: [] for m in modes}
-    for _ in range(repeats):
-        for mode in modes:
+    for repeat in range(repeats):
+        for mode in pair_order(modes, repeat):
             runs[mode].append(measure(mode, family, params, seed, duration, step_length))
     rate = {m: statistics.median(r["vehicle_steps_per_s"] for r in runs[m]) for m in modes}
     memory = {m: max(r["peak_rss_mb"] for r in runs[m]) for m in modes}

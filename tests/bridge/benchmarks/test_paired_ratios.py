@@ -6,12 +6,15 @@ import pytest
 from bridge.benchmarks import families, sumo
 
 
-def _canned(rates):
-    """``measure`` returning the given vehicle-steps/s, in call order."""
-    queue = list(rates)
+def _canned(rates, calls=None):
+    """``measure`` returning the given vehicle-steps/s of each mode, in that mode's call
+    order; ``calls`` records the modes in the order they were run."""
+    queues = {mode: list(values) for mode, values in rates.items()}
 
     def measure(mode, *args, **kwargs):
-        rate = queue.pop(0)
+        if calls is not None:
+            calls.append(mode)
+        rate = queues[mode].pop(0)
         return {"vehicle_steps_per_s": rate, "agent_steps": 1000, "steps": 10, "pairs": 50,
                 "peak_rss_mb": 100.0, "mode": mode}  # fmt: skip
 
@@ -19,8 +22,8 @@ def _canned(rates):
 
 
 def test_compare_takes_the_median_of_each_repeats_own_ratio_and_difference(monkeypatch):
-    # repeats of (bare, ssm, full): the first repeat's full run met a slow spell
-    rates = [1000, 800, 300, 1000, 800, 850, 500, 400, 420]
+    # three repeats of each mode: the first repeat's full run met a slow spell
+    rates = {"bare": [1000, 1000, 500], "ssm": [800, 800, 400], "full": [300, 850, 420]}
     monkeypatch.setattr(sumo, "measure", _canned(rates))
     out = sumo.compare("intersection", {}, 1, 10.0, 0.1, 3, ("bare", "ssm", "full"))
     assert out["e2e_ratio_per_repeat"] == [0.3, 0.85, 0.84]
@@ -34,7 +37,22 @@ def test_compare_takes_the_median_of_each_repeats_own_ratio_and_difference(monke
 
 
 def test_families_take_the_median_of_each_pairs_ratio(monkeypatch):
-    monkeypatch.setattr(families, "measure", _canned([1000, 600, 1000, 300, 500, 310]))
+    rates = {"bare": [1000, 1000, 500], "full": [600, 300, 310]}
+    monkeypatch.setattr(families, "measure", _canned(rates))
     out = families.ratio_by_family(10.0, 3, families=("roundabout",))
     assert out["e2e_ratio_by_family_per_repeat"]["roundabout"] == [0.6, 0.3, 0.62]
     assert out["e2e_ratio_by_family"]["roundabout"] == 0.6
+
+
+def test_a_repeats_runs_go_in_turn_forwards_then_backwards(monkeypatch):
+    # a repeat's later runs tend to be faster: a fixed order would favour the last mode
+    calls: list[str] = []
+    rates = {mode: [1000] * 3 for mode in ("bare", "ssm", "full")}
+    monkeypatch.setattr(sumo, "measure", _canned(rates, calls))
+    sumo.compare("intersection", {}, 1, 10.0, 0.1, 3, ("bare", "ssm", "full"))
+    assert calls == ["bare", "ssm", "full", "full", "ssm", "bare", "bare", "ssm", "full"]
+    calls.clear()
+    rates = {mode: [1000] * 4 for mode in ("bare", "full")}
+    monkeypatch.setattr(families, "measure", _canned(rates, calls))
+    families.ratio_by_family(10.0, 4, families=("roundabout",))
+    assert calls == ["bare", "full", "full", "bare", "bare", "full", "full", "bare"]
