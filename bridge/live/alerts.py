@@ -214,23 +214,23 @@ class AlertTracker:
         bounds_l = bounds.tolist()
         higher = rule.higher_is_riskier
         best: dict[tuple[int, int], int] = {}  # (step, pair key) -> position of its riskiest
-        steps = []
+        steps, keys = [], []
         for pos, (row, a, b, value) in enumerate(zip(rows_l, ci, cj, values_l, strict=True)):
             step = bisect.bisect_right(bounds_l, row) - 1
+            key = (min(a, b) << 32) | max(a, b)
             steps.append(step)
-            key = (step, (min(a, b) << 32) | max(a, b))
-            kept = best.get(key)
+            keys.append(key)
+            kept = best.get((step, key))
             if kept is None or ((value > values_l[kept]) if higher else (value < values_l[kept])):
-                best[key] = pos
+                best[step, key] = pos
         picked = sorted(best.values())
         at = [0] * len(bounds_l)
         for pos in picked:
             at[steps[pos] + 1] += 1
         for k in range(1, len(at)):
             at[k] += at[k - 1]
-        keys = [(min(ci[pos], cj[pos]) << 32) | max(ci[pos], cj[pos]) for pos in picked]
         return (
-            np.array(keys, dtype=np.int64),
+            np.array([keys[pos] for pos in picked], dtype=np.int64),
             rows[picked],
             hot_values[picked],
             np.array(at, dtype=np.int64),

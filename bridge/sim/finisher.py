@@ -133,8 +133,7 @@ class StepFinisher:
             return
         queue = self._queue
         while not (
-            len(queue) >= self.BATCH_STEPS
-            or self._queued_agents >= self.BATCH_AGENTS
+            self._batch_full(len(queue), self._queued_agents)
             or queue[-1] is None  # the end: the rest now
             or queue[-1][1] is not None  # a scored step is finished on its own
             or self._draining
@@ -143,6 +142,11 @@ class StepFinisher:
             if left <= 0.0:
                 return
             self._changed.wait(left)
+
+    def _batch_full(self, steps: int, agents: int) -> bool:
+        """Whether ``steps`` steps of ``agents`` agents in all make a batch (inline or in
+        the background alike)."""
+        return steps >= self.BATCH_STEPS or agents >= self.BATCH_AGENTS
 
     def _take(self) -> list:
         """The steps at the queue's head to finish together (under the lock)."""
@@ -237,8 +241,7 @@ class StepFinisher:
         self._held.append(state)
         self._held_agents += state.frame.n
         if (
-            len(self._held) >= self.BATCH_STEPS
-            or self._held_agents >= self.BATCH_AGENTS
+            self._batch_full(len(self._held), self._held_agents)
             or wallclock.perf_counter() - self._held_since >= self.BATCH_WAIT_S
         ):
             self._finish_held()
