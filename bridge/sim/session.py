@@ -26,6 +26,8 @@ import time as wallclock
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import chain
+from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,14 @@ VEHICLE_VARS = (
 # SUMO's leader search looks this far ahead [m]; beyond it a vehicle has no leader.
 LEADER_LOOKAHEAD_M = 200.0
 PERSON_VARS = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ANGLE, tc.VAR_LANE_ID, tc.VAR_LANEPOSITION)
+_POSITION = itemgetter(tc.VAR_POSITION)
+_SPEED = itemgetter(tc.VAR_SPEED)
+_ANGLE = itemgetter(tc.VAR_ANGLE)
+_LANE = itemgetter(tc.VAR_LANE_ID)
+_LANE_POSITION = itemgetter(tc.VAR_LANEPOSITION)
+_ACCELERATION = itemgetter(tc.VAR_ACCELERATION)
+_LEADER = itemgetter(tc.VAR_LEADER)
+_PEDESTRIAN = int(AgentKind.PEDESTRIAN)
 
 # SUMO vehicle classes -> our agent kinds. Anything unlisted counts as a car.
 _VCLASS_KIND = {
@@ -403,9 +413,12 @@ class SumoSession:
 
     def _lane_limits(self, lanes: list[str]) -> np.ndarray:
         cache = self._lane_limit
-        for lane in set(lanes) - cache.keys():
-            cache[lane] = self._libsumo.lane.getMaxSpeed(lane) if lane else math.nan
-        return np.array([cache[lane] for lane in lanes], dtype=np.float64)
+        try:
+            return np.fromiter(map(cache.__getitem__, lanes), np.float64, len(lanes))
+        except KeyError:  # a lane first driven on this step
+            for lane in set(lanes) - cache.keys():
+                cache[lane] = self._libsumo.lane.getMaxSpeed(lane) if lane else math.nan
+            return np.fromiter(map(cache.__getitem__, lanes), np.float64, len(lanes))
 
     def _frame(self, time: float) -> Frame:
         lib = self._libsumo
@@ -415,12 +428,16 @@ class SumoSession:
         records = [*vehicles.values(), *persons.values()]
         n = len(ids)
         nv = len(vehicles)
-        # The one unavoidable per-agent pass: unpacking SUMO's result dicts
-        # into flat lists; all arithmetic after it is vectorised.
-        pos = np.array([r[tc.VAR_POSITION] for r in records], dtype=np.float64).reshape(n, 2)
-        speed = np.array([r[tc.VAR_SPEED] for r in records], dtype=np.float64)
-        angle = np.array([r[tc.VAR_ANGLE] for r in records], dtype=np.float64)
-        lanes = [r[tc.VAR_LANE_ID] for r in records]
+        # The one unavoidable per-agent pass: unpacking SUMO's result dicts. Each
+        # column is one ``fromiter`` over an ``itemgetter`` (C loops, no Python
+        # bytecode per agent): about half the time of list comprehensions into
+        # ``np.array`` at the small scenes' 10-40 agents, where this is a fixed
+        # cost of every step.
+        pos = np.fromiter(chain.from_iterable(map(_POSITION, records)), np.float64, 2 * n)
+        pos = pos.reshape(n, 2)
+        speed = np.fromiter(map(_SPEED, records), np.float64, n)
+        angle = np.fromiter(map(_ANGLE, records), np.float64, n)
+        lanes = list(map(_LANE, records))
         if self.imposed_velocity:
             row_of = {a: k for k, a in enumerate(ids)}
             for agent, (vx, vy) in self.imposed_velocity.items():
@@ -428,26 +445,25 @@ class SumoSession:
                 if k is not None:
                     speed[k] = math.hypot(vx, vy)
                     angle[k] = (90.0 - math.degrees(math.atan2(vy, vx))) % 360.0
-        lane_pos = np.array([r[tc.VAR_LANEPOSITION] for r in records], dtype=np.float64)
-        static = np.array([self._static[a] for a in ids], dtype=np.float64).reshape(n, 4)
-        accel = np.zeros(n, dtype=np.float64)
+        lane_pos = np.fromiter(map(_LANE_POSITION, records), np.float64, n)
+        static = np.fromiter(chain.from_iterable(map(self._static.__getitem__, ids)),
+                             np.float64, 4 * n).reshape(n, 4)  # fmt: skip
+        accel = np.empty(n, dtype=np.float64)
         leader_id = np.full(n, "", dtype=object)
         leader_gap = np.full(n, math.nan, dtype=np.float64)
         if nv:
-            accel[:nv] = [r[tc.VAR_ACCELERATION] for r in vehicles.values()]
+            accel[:nv] = np.fromiter(map(_ACCELERATION, vehicles.values()), np.float64, nv)
             # SUMO measures the leader distance from the front bumper + minGap.
-            leaders = [r[tc.VAR_LEADER] for r in vehicles.values()]
-            leader_id[:nv] = [lead for lead, _ in leaders]
-            dist = np.array([d for _, d in leaders], dtype=np.float64)
+            lead, dist = zip(*map(_LEADER, vehicles.values()), strict=True)
+            leader_id[:nv] = lead
             has = leader_id[:nv] != ""
-            leader_gap[:nv] = np.where(has, dist + static[:nv, 3], math.nan)
+            leader_gap[:nv] = np.where(has, np.array(dist) + static[:nv, 3], math.nan)
         if n > nv:
             # SUMO has no acceleration for persons: difference the speed.
-            prev = np.array(
-                [self._person_speed.get(p, s) for p, s in zip(persons, speed[nv:], strict=True)]
-            )
+            now = speed[nv:].tolist()
+            prev = np.fromiter(map(self._person_speed.get, persons, now), np.float64, n - nv)
             accel[nv:] = (speed[nv:] - prev) / self._dt
-            self._person_speed.update(zip(persons, speed[nv:].tolist(), strict=True))
+            self._person_speed.update(zip(persons, now, strict=True))
 
         kind = static[:, 0].astype(np.int8)
         # Contiguous copies: column views of `static` would make numba compile its
@@ -456,12 +472,15 @@ class SumoSession:
         heading = np.deg2rad(90.0 - angle)
         heading = np.arctan2(np.sin(heading), np.cos(heading))
         cos_h, sin_h = np.cos(heading), np.sin(heading)
-        # Vehicles: SUMO's position is the front bumper; move to the box centre.
-        front_offset = np.where(kind == AgentKind.PEDESTRIAN, 0.0, 0.5 * length)
+        # Vehicles: SUMO's position is the front bumper; move to the box centre. (A
+        # plain int: numpy compares an IntEnum member several times slower.)
+        pedestrian = kind == _PEDESTRIAN
+        front_offset = 0.5 * length
+        front_offset[pedestrian] = 0.0
         x = pos[:, 0] - front_offset * cos_h
         y = pos[:, 1] - front_offset * sin_h
         speed_limit = self._lane_limits(lanes)
-        speed_limit[kind == AgentKind.PEDESTRIAN] = math.nan
+        speed_limit[pedestrian] = math.nan
         return Frame(
             step=self._step,
             time=time,
@@ -476,7 +495,7 @@ class SumoSession:
             accel=accel,
             length=length,
             width=width,
-            mass=self._mass[kind.astype(np.int64)],
+            mass=self._mass[kind],
             lane=np.array(lanes, dtype=object),
             lane_pos=lane_pos,
             speed_limit=speed_limit,
