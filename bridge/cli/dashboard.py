@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import ipaddress
 import signal
 import sys
@@ -51,6 +50,10 @@ def parse_http(text: str) -> tuple[str, int]:
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
+    # asyncio here, not at the top: every command imports this module to build its
+    # parser, and asyncio alone is ~30 ms of a run's start
+    import asyncio
+
     from bridge.dashboard.server import Dashboard, PortInUse, serve
     from bridge.dashboard.stored import StoredRun, StoredRunError
     from bridge.live.options import ZenohConfigError

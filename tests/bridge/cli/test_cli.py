@@ -239,3 +239,15 @@ def test_profile_shows_where_the_time_went(tmp_path, swig_step):
         background = {"engine", "hooks", "bookkeeping", "ParquetSink"}
         assert {f"{name} (2nd thread)" for name in background} <= rows.keys(), rows
         assert "waiting for the finisher" in serial, rows
+
+
+def test_building_the_parser_leaves_the_dashboards_server_libraries_unloaded():
+    # every command builds the whole parser; asyncio alone was ~30 ms of a run's start
+    code = (
+        "import sys; from bridge.cli import build_parser; build_parser(); "
+        "print(sorted(m for m in sys.modules"
+        " if m == 'asyncio' or m.startswith('bridge.dashboard')))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
