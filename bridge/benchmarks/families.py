@@ -99,9 +99,27 @@ def _over(full_us: float, ssm_us: float) -> float | None:
     return round(full_us / ssm_us, 3) if ssm_us > 0 else None
 
 
+def compile_bytecode() -> bool:
+    """Write the bytecode of risknet's own packages, as ``pip install`` does and as a
+    first import does unless ``PYTHONDONTWRITEBYTECODE`` is set: without it every run of
+    an editable install compiles its ~80 modules from source, ~0.2 s of a one-step run
+    (docs/performance.md), which no warm installation pays. True if all were written or
+    up to date (a read-only installation keeps what pip compiled)."""
+    import compileall
+
+    import bridge
+    import risknet
+    import sumo_scenarios
+
+    folders = [Path(package.__file__).parent for package in (bridge, risknet, sumo_scenarios)]
+    return all([compileall.compile_dir(folder, quiet=2) for folder in folders])
+
+
 def first_step_s(repeats: int, family: str = "intersection") -> dict:
     """Median wall time of ``risknet run FAMILY --duration 0.1`` (one step, Zenoh on, as
-    typed), after one warm-up run that fills the network and kernel caches."""
+    typed), after one warm-up run that fills the network and kernel caches, with the
+    bytecode written (:func:`compile_bytecode`)."""
+    bytecode = compile_bytecode()
     times = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats + 1):
@@ -119,4 +137,5 @@ def first_step_s(repeats: int, family: str = "intersection") -> dict:
         "first_step_s": round(statistics.median(times), 3),
         "first_step_s_runs": [round(t, 3) for t in times],
         "first_step_scenario": family,
+        "first_step_bytecode_written": bytecode,
     }
