@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bridge.benchmarks.sumo import compare, measure, pair_order
+from bridge.benchmarks.sumo import compare, compile_bytecode, measure, pair_order
 
 FAMILIES = ("highway", "intersection", "roundabout", "city")
 #: ~5,000 road users at once (no pedestrians: the scale figure is about vehicles)
@@ -97,22 +97,6 @@ def city_at_scale(duration: float, repeats: int, params=None, prefix: str = "cit
 def _over(full_us: float, ssm_us: float) -> float | None:
     """What risknet adds over what SSM adds (None when SSM adds nothing measurable)."""
     return round(full_us / ssm_us, 3) if ssm_us > 0 else None
-
-
-def compile_bytecode() -> bool:
-    """Write the bytecode of risknet's own packages, as ``pip install`` does and as a
-    first import does unless ``PYTHONDONTWRITEBYTECODE`` is set: without it every run of
-    an editable install compiles its ~80 modules from source, ~0.2 s of a one-step run
-    (docs/performance.md), which no warm installation pays. True if all were written or
-    up to date (a read-only installation keeps what pip compiled)."""
-    import compileall
-
-    import bridge
-    import risknet
-    import sumo_scenarios
-
-    folders = [Path(package.__file__).parent for package in (bridge, risknet, sumo_scenarios)]
-    return all([compileall.compile_dir(folder, quiet=2) for folder in folders])
 
 
 def first_step_s(repeats: int, family: str = "intersection") -> dict:

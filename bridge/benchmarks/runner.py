@@ -232,6 +232,10 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = (), on_section=None) 
         "section_wall_s": {},
         "errors": {},
     }
+    from bridge.benchmarks.sumo import compile_bytecode
+
+    # every section's child processes then read it, as a warm installation's do
+    report["bytecode_written"] = compile_bytecode()
     for name in only or SECTIONS:
         if on_section is not None:
             on_section(name)

@@ -49,6 +49,24 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def compile_bytecode() -> bool:
+    """Write the bytecode of risknet's own packages, as ``pip install`` does and as a
+    first import does unless ``PYTHONDONTWRITEBYTECODE`` is set. Without it, every
+    process of an editable install compiles the modules it imports from source: ~0.18 s
+    of a one-step run, and ~20 ms inside a full run's clock (the kernels' module and
+    the forecaster's, imported when the run starts), which no warm installation pays.
+    True if all were written or up to date (a read-only installation keeps what pip
+    compiled)."""
+    import compileall
+
+    import bridge
+    import risknet
+    import sumo_scenarios
+
+    folders = [Path(package.__file__).parent for package in (bridge, risknet, sumo_scenarios)]
+    return all([compileall.compile_dir(folder, quiet=2) for folder in folders])
+
+
 def _stepping(family, params, seed, duration, step_length, extra_args, tmp) -> dict:
     import sumo_scenarios
     from bridge.sim.session import SumoSession, build_sumo_command

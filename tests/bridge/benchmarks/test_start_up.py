@@ -6,7 +6,7 @@ import re
 import subprocess
 import sys
 
-from bridge.benchmarks.families import compile_bytecode
+from bridge.benchmarks.sumo import compile_bytecode
 
 
 def test_after_compiling_a_run_imports_no_project_module_from_source():
