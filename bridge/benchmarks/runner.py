@@ -184,11 +184,12 @@ def _families(quick: bool) -> dict:
 
     # 300 s simulated: a small scene's bare run of 60 s lasts ~0.5 s, about what the
     # full run's start-up (kernel loading) takes, so start-up would weigh as much as
-    # the steps (docs/performance.md, "Small scenes"). Five alternating pairs: a small
-    # scene's pair takes seconds, and the median of five sets aside two runs that a
-    # busy spell of the shared host slowed (three let one such run decide)
+    # the steps (docs/performance.md, "Small scenes"). Nine alternating pairs: a small
+    # scene's pair takes seconds, and on the shared host one invocation's five pairs
+    # spread over 0.41-0.86 (the roundabout) or 0.44-0.71 (the intersection), so the
+    # median of five moved with which pairs a busy spell hit
     return {
-        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 5),
+        **ratio_by_family(duration=60.0 if quick else 300.0, repeats=1 if quick else 9),
         **first_step_s(repeats=3),
     }
 
