@@ -15,10 +15,12 @@ from typing import TYPE_CHECKING
 from bridge.live.options import JSON, key
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import zenoh
 
     from bridge.sim.session import StepState
-    from risknet.frame import PairScores
+    from risknet.frame import PairScores, ScoredSteps
 
 NETWORK_TOPIC = "network"
 
@@ -47,6 +49,11 @@ class NetworkQueryable:
             query.reply(self.key, self.payload, encoding=self._encoding)
 
     def write(self, state: StepState, scores: PairScores) -> None:
+        pass
+
+    def write_steps(self, states: Sequence[StepState], batch: ScoredSteps) -> None:
+        # Nothing to do either; without it the run would cut each step's own scores out
+        # of every batch for ``write`` (~20 us a step at the default intersection).
         pass
 
     def close(self, status: str = "completed") -> None:

@@ -82,3 +82,25 @@ def test_a_budget_skips_whole_steps_never_one_table_of_a_step():
     assert sink.dropped_steps == 0
     assert sink.published["pairs"] == sink.published["agents"] == 10
     assert sink.over_budget["pairs"] == sink.over_budget["agents"] == 10
+
+
+def test_a_run_hands_the_queryable_its_batches_whole(tmp_path, monkeypatch):
+    # The queryable writes nothing per step: the run must not cut each step's own
+    # scores out of a batch for it (the Parquet sink takes batches whole too).
+    from bridge.sim.network import network_sink_factory
+    from bridge.sim.run import execute_run
+    from bridge.sim.spec import RunSpec
+    from risknet.frame import ScoredSteps
+
+    cut = []
+    step_scores = ScoredSteps.step_scores
+    monkeypatch.setattr(
+        ScoredSteps, "step_scores", lambda self, k: cut.append(k) or step_scores(self, k)
+    )
+    with LiveBus.open(listen=[f"tcp/127.0.0.1:{free_port()}"]) as bus:
+        summary = execute_run(
+            RunSpec("roundabout", duration=5.0, out=tmp_path / "data"),
+            sinks=[network_sink_factory(bus)],
+        )
+    assert summary.status == "completed" and summary.steps == 50
+    assert cut == []
