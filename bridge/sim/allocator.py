@@ -33,7 +33,6 @@ against 8.5 s for the run), while a steady working set does not raise the peak.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 
@@ -59,9 +58,10 @@ def retain_freed_heap(limit: int = DEFAULT_LIMIT) -> bool:
     if not sys.platform.startswith("linux") or "MALLOC_TRIM_THRESHOLD_" in os.environ:
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        # glibc's soname, not find_library: that runs ldconfig in a subprocess (~2 ms)
+        libc = ctypes.CDLL("libc.so.6")
         mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+    except (OSError, AttributeError):  # not glibc (musl has neither the name nor mallopt)
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     if mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD) != 1 or mallopt(M_TRIM_THRESHOLD, limit) != 1:

@@ -37,8 +37,12 @@ EXIT_SUMO_FAILED = 2  # the command line's code for errors that are not a crash
 
 
 def _libstdcxx():
-    name = ctypes.util.find_library("stdc++") or "libstdc++.so.6"
-    return ctypes.CDLL(name)
+    # The soname first (libsumo has loaded it already): find_library runs ldconfig in a
+    # subprocess, ~2 ms of every run's start.
+    try:
+        return ctypes.CDLL("libstdc++.so.6")
+    except OSError:
+        return ctypes.CDLL(ctypes.util.find_library("stdc++") or "libstdc++.so.6")
 
 
 class NogilStep:
