@@ -90,10 +90,11 @@ def _scaling(quick: bool) -> dict:
 def _sumo(quick: bool) -> dict:
     from bridge.benchmarks.sumo import compare
 
-    # 5 alternating repeats: with 3, the median ratio moved by +-0.04 between full
-    # runs on this shared machine. 60 s simulated in the quick bench too: with 10 s,
-    # start-up decided what risknet and SSM add per vehicle-step.
-    return compare(duration=60.0, repeats=1 if quick else 5)
+    # 9 alternating repeats: one invocation's five repeats spread over 0.63-0.94 (and
+    # 0.70-1.22) in e2e ratio on this shared machine, and what risknet adds per
+    # vehicle-step, a few us, is the difference of two such rates. 60 s simulated in
+    # the quick bench too: with 10 s, start-up decided what risknet and SSM add.
+    return compare(duration=60.0, repeats=1 if quick else 9)
 
 
 def _zenoh(quick: bool) -> dict:
