@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bridge.benchmarks.sumo import compare, compile_bytecode, measure, pair_order
+from bridge.benchmarks.sumo import compare, measure, pair_order
 
 FAMILIES = ("highway", "intersection", "roundabout", "city")
 #: ~5,000 road users at once (no pedestrians: the scale figure is about vehicles)
@@ -101,9 +101,8 @@ def _over(full_us: float, ssm_us: float) -> float | None:
 
 def first_step_s(repeats: int, family: str = "intersection") -> dict:
     """Median wall time of ``risknet run FAMILY --duration 0.1`` (one step, Zenoh on, as
-    typed), after one warm-up run that fills the network and kernel caches, with the
-    bytecode written (:func:`compile_bytecode`)."""
-    bytecode = compile_bytecode()
+    typed), after one warm-up run that fills the network and kernel caches. The bench
+    has written the bytecode before any section (``compile_bytecode``)."""
     times = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats + 1):
@@ -121,5 +120,4 @@ def first_step_s(repeats: int, family: str = "intersection") -> dict:
         "first_step_s": round(statistics.median(times), 3),
         "first_step_s_runs": [round(t, 3) for t in times],
         "first_step_scenario": family,
-        "first_step_bytecode_written": bytecode,
     }
