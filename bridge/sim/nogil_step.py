@@ -42,7 +42,10 @@ def _libstdcxx():
     try:
         return ctypes.CDLL("libstdc++.so.6")
     except OSError:
-        return ctypes.CDLL(ctypes.util.find_library("stdc++") or "libstdc++.so.6")
+        name = ctypes.util.find_library("stdc++")
+        if name is None:
+            raise
+        return ctypes.CDLL(name)
 
 
 class NogilStep:
